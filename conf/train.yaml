@@ -1,0 +1,44 @@
+# python train.py [key=value ...]   (Hydra; see README "Trajectory learning")
+defaults:
+  - _self_
+
+dataset:
+  root: null          # a LeRobot demo dataset in the heli_torch schema; null = fly demos first
+  repo_id: null       # default: the name of the root folder
+  maneuver: flip      # for the built-in default dataset (root: null)
+  n_demos: 5
+  seed: 0
+
+out_dir: null         # null = the Hydra run dir (outputs/train/<date>/<time>)
+overwrite: false      # replace the outputs of an existing out_dir
+resume: false         # continue an interrupted run in out_dir from its checkpoint.pt
+
+model:
+  params: ${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/model/sim_crude.json   # crude model identified on simulator flights
+  rotor: false
+
+# prior knowledge (paper 2.2.3): "auto" = conf/priors/<task>.yaml if it exists, else none;
+# or a list of {kind: stay_in_place|plane|altitude|custom, sigma, start, end, value, normal, fn}
+priors: auto
+
+learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
+  factor: 2
+  max_iters: 20
+  alignment: hard     # hard | soft
+  gamma: 1.0
+  band: 0.15
+  bias: true
+  drift: true
+  covariance: diag
+
+dtype: float64
+device: cpu
+threads: null
+tensorboard: true
+progress: true
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,327 @@
+"""Trajectory learning: the alternation of paper section 3.
+
+One iteration::
+
+    1. E-step (tau fixed): linearise the dynamics and observations around the current
+       trajectory estimate zbar and smooth:  p(dz | y, rho, gamma; tau, Sigma)  (Kalman
+       smoother; on the first iteration relinearise a few times: iterated EKS);
+    2. M-step: closed-form Sigma^(z), Sigma^(u), Sigma^(beta), Sigma^(delta), Sigma^(y)
+       from the smoothed moments; zbar <- zbar [+] E[dz];
+    3. alignment: tau^k = argmax_tau log P(y^k | z, tau) + log P(tau; d^k) by dynamic
+       programming against the new mean (the paper's approximation: z fixed at its
+       mean), or the soft-DTW posterior; d^k in closed form.
+
+The objective reported per iteration is ``log P(y, rho, gamma; tau, Sigma, d)`` of the
+linearised model (the smoother's marginal log-likelihood plus ``sum log d``), the
+quantity of eq. (11) that the alternation ascends.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..dynamics.base import DynamicsModel
+from ..state import boxminus
+from .alignment import estimate_step_probs, hard_align, soft_alignment_posterior
+from .kalman import LinearGaussianSSM, kalman_smoother
+from .trajectory import (
+    OBS_DIM,
+    HiddenTrajectory,
+    Layout,
+    LearnedTrajectory,
+    TrajectoryLearningConfig,
+    _observation_second_moment,
+    _process_second_moment,
+    _tie,
+    alignment_cost,
+    build_observations,
+    compress_observations,
+    initial_alignment,
+    initial_hidden,
+    linearize_transitions,
+    observed_bias,
+    slots_from_occupancy,
+    slots_from_tau,
+)
+
+__all__ = ["learn_trajectory"]
+
+
+def _diag_var(v, dtype, device) -> Tensor:
+    return torch.as_tensor(v, dtype=dtype, device=device).reshape(-1) ** 2
+
+
+def _check_inputs(state: Tensor, action: Tensor, lengths: Tensor) -> None:
+    if state.ndim != 3 or state.shape[-1] != 13:
+        raise ValueError(f"learn_trajectory: state must be (K, N, 13), got {tuple(state.shape)}")
+    if action.shape[:2] != state.shape[:2] or action.shape[-1] != 4:
+        raise ValueError(f"learn_trajectory: action must be (K, N, 4) matching state, got {tuple(action.shape)}")
+    if lengths.shape != (state.shape[0],):
+        raise ValueError(f"learn_trajectory: lengths must be (K,), got {tuple(lengths.shape)}")
+    if (lengths < 2).any():
+        bad = (lengths < 2).nonzero().flatten().tolist()
+        raise ValueError(f"learn_trajectory: demos {bad} have fewer than 2 frames")
+
+
+def learn_trajectory(
+    state: Tensor,
+    action: Tensor,
+    lengths: Tensor,
+    dt: float,
+    model: DynamicsModel | None = None,
+    config: TrajectoryLearningConfig | None = None,
+    callback: Callable[[int, dict], None] | None = None,
+    resume: dict | None = None,
+) -> LearnedTrajectory:
+    """Learn the intended trajectory from K demonstrations.
+
+    Args:
+        state: (K, N_max, 13) demo states (padded), the recordings' estimator output.
+        action: (K, N_max, 4) demo controls, ``action[j]`` held from frame j to j+1.
+        lengths: (K,) frames per demo.
+        dt: demo frame period (s).
+        model: the dynamics f (any :class:`DynamicsModel`; the crude model by default).
+        config: options, :class:`TrajectoryLearningConfig`.
+        callback: ``callback(iteration, record)`` after every iteration (progress bars,
+            TensorBoard, checkpoints); the record holds the objective, the current
+            estimates and ``record["checkpoint"]``, a dict of tensors that ``resume``
+            accepts to continue from that iteration.
+        resume: a checkpoint dict from a previous run on the same demos.
+
+    Returns:
+        :class:`LearnedTrajectory` with the hidden trajectory at ``dt / factor``.
+    """
+    from ..dynamics.crude import CrudeModel
+
+    cfg = config or TrajectoryLearningConfig()
+    dtype = cfg.dtype
+    dev = state.device
+    state = state.to(dtype)
+    action = action.to(dtype)
+    lengths = torch.as_tensor(lengths, device=dev).long()
+    _check_inputs(state, action, lengths)
+    model = model if model is not None else CrudeModel(dtype=dtype).to(dev)
+    timings = {"linearize": 0.0, "observations": 0.0, "smoother": 0.0, "mstep": 0.0, "alignment": 0.0}
+    t_start = time.perf_counter()
+
+    K, N, _ = state.shape
+    mask = torch.arange(N, device=dev)[None] < lengths[:, None]
+    T = int(round(cfg.factor * (lengths.to(torch.float64).mean().item() - 1))) + 1
+    dt_h = dt / cfg.factor
+    S = cfg.max_step
+    if (lengths > T).any():
+        raise ValueError(f"learn_trajectory: demos longer than the hidden trajectory T={T}; raise factor")
+    layout = Layout(K, cfg.bias, cfg.drift)
+    n = layout.dim
+
+    gamma = observed_bias(model, state, action, dt, mask) if cfg.bias else state.new_zeros(K, N, 6)
+    tau = initial_alignment(lengths, T, N)
+    d0 = torch.as_tensor(cfg.init_step_probs if cfg.init_step_probs is not None else [1.0 / S] * S, dtype=dtype, device=dev)
+    if d0.shape != (S,) or (d0 <= 0).any():
+        raise ValueError(f"init_step_probs must be {S} positive numbers, got {d0.tolist()}")
+    log_d = torch.log(d0 / d0.sum()).expand(K, S).clone()
+    z = initial_hidden(state, action, gamma, tau, lengths, T, layout)
+    z_init0 = HiddenTrajectory(z.state[:1].clone(), z.action[:1].clone(), z.bias[:1].clone(), z.drift[:, :1].clone())
+
+    # noise covariances (variances on the diagonal)
+    q_diag = [_diag_var(cfg.sigma_state, dtype, dev), _diag_var([cfg.sigma_control] * 4, dtype, dev)]
+    if cfg.bias:
+        q_diag.append(_diag_var(cfg.sigma_bias, dtype, dev))
+    if cfg.drift:
+        q_diag.append(_diag_var([cfg.sigma_drift] * 3 * K, dtype, dev))
+    Q = torch.diag(torch.cat(q_diag))
+    rows = OBS_DIM if cfg.bias else 16
+    r_diag = [_diag_var(cfg.sigma_obs_state, dtype, dev), _diag_var([cfg.sigma_obs_control] * 4, dtype, dev)]
+    if cfg.bias:
+        r_diag.append(_diag_var(cfg.sigma_obs_bias, dtype, dev))
+    Sigma_y = torch.diag(torch.cat(r_diag))
+    floors = {
+        "state": torch.diagonal(Q)[layout.S] * cfg.noise_floor,
+        "control": torch.diagonal(Q)[layout.U] * cfg.noise_floor,
+    }
+    if cfg.bias:
+        floors["bias"] = torch.diagonal(Q)[layout.B] * cfg.noise_floor
+    if cfg.drift:
+        floors["drift"] = torch.diagonal(Q)[layout.D(0)] * cfg.noise_floor
+    y_floor = torch.diagonal(Sigma_y) * cfg.noise_floor
+    P0 = torch.diag(
+        torch.cat(
+            [
+                torch.full((16,), cfg.prior_state**2, dtype=dtype, device=dev),
+                torch.full((6 if cfg.bias else 0,), cfg.prior_bias**2, dtype=dtype, device=dev),
+                torch.full((3 * K if cfg.drift else 0,), cfg.prior_drift**2, dtype=dtype, device=dev),
+            ]
+        )
+    )
+    times = torch.arange(T, device=dev, dtype=dtype) * dt_h
+    priors = _resolve_priors(cfg.priors, times, state, tau, dt_h)
+
+    objective: list[float] = []
+    history: list[dict] = []
+    start_it = 0
+    if resume is not None:
+        if resume.get("T") != T or resume.get("K") != K:
+            raise ValueError(f"resume: checkpoint is for K={resume.get('K')}, T={resume.get('T')}; these demos give K={K}, T={T}")
+        z = HiddenTrajectory(*(resume["z"][k].to(state) for k in ("state", "action", "bias", "drift")))
+        tau, log_d, Q, Sigma_y = (resume[k].to(dev) for k in ("tau", "log_d", "Q", "Sigma_y"))
+        objective, history = list(resume["objective"]), list(resume["history"])
+        start_it = cfg.max_iters if resume.get("converged") else int(resume["iteration"]) + 1
+    band = None if cfg.band is None else max(int(round(cfg.band * T)), 2 * S)
+    occupancy = None
+    sm = None
+    for it in range(start_it, cfg.max_iters):
+        # ---------------- E-step at fixed alignment (iterated linearisation)
+        slots = (
+            slots_from_tau(state, action, gamma, tau, T)
+            if occupancy is None
+            else slots_from_occupancy(state, action, gamma, occupancy)
+        )
+        passes = 1 + (cfg.relinearize_first if it == 0 else 0)
+        for p in range(passes):
+            t0 = time.perf_counter()
+            F, c = linearize_transitions(model, z, layout, dt_h)
+            timings["linearize"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
+            yc, Hc, mc, corr = compress_observations(obs.y, obs.H, obs.mask)
+            m0 = _prior_mean(z_init0, z, layout)
+            ssm = LinearGaussianSSM(
+                F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
+                R=torch.eye(n, dtype=dtype, device=dev)[None], m0=m0, P0=P0,
+            )  # fmt: skip
+            timings["observations"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            sm = kalman_smoother(ssm, yc, mc)
+            timings["smoother"] += time.perf_counter() - t0
+            if p < passes - 1:
+                z = z.boxplus(sm.mean, layout)
+        loglik = (sm.log_likelihood + corr - 0.5 * obs.logdet_R).item()
+        # ---------------- M-step
+        t0 = time.perf_counter()
+        if cfg.learn_noise:
+            Sq = _process_second_moment(F, c, sm.mean, sm.cov, sm.cross_cov)
+            Q = _tie(Sq, T - 1, layout, cfg.covariance == "full", floors)
+            Sy, cnt = _observation_second_moment(obs, sm.mean, sm.cov, rows)
+            Sy = Sy / cnt.clamp(min=1)
+            Sy = 0.5 * (Sy + Sy.T)
+            if cfg.covariance != "full":
+                Sy = torch.diag(torch.diagonal(Sy))
+            Sigma_y = Sy + torch.diag((y_floor - torch.diagonal(Sy)).clamp(min=0))
+        z = z.boxplus(sm.mean, layout)
+        timings["mstep"] += time.perf_counter() - t0
+        # ---------------- alignment step and closed-form d
+        t0 = time.perf_counter()
+        log_d_term = _log_d_term(tau, lengths, log_d) if occupancy is None else float("nan")
+        C = alignment_cost(z, state, action, gamma, torch.diagonal(Sigma_y), layout)
+        center = tau.clamp(min=0)
+        if cfg.alignment == "hard":
+            res = hard_align(C, log_d, lengths, start="fixed", end="fixed", band=band, band_center=center)
+            changed = int((res.tau != tau).sum())
+            tau = res.tau
+            log_d = estimate_step_probs(tau, lengths, num_steps=S).to(dtype)
+        elif cfg.alignment == "soft":
+            post = soft_alignment_posterior(C, log_d, lengths, gamma=cfg.gamma, start="fixed", end="fixed", band=band, band_center=center)
+            occupancy = post.occupancy
+            new_tau = _monotone_round(post.tau_mean, lengths, T)
+            changed = int((new_tau != tau).sum())
+            tau = new_tau
+            log_d = estimate_step_probs(post.step_counts, num_steps=S).to(dtype)
+        else:
+            raise ValueError(f"alignment must be 'hard' or 'soft', got {cfg.alignment!r}")
+        timings["alignment"] += time.perf_counter() - t0
+        obj = loglik + (0.0 if math.isnan(log_d_term) else log_d_term)
+        objective.append(obj)
+        rec = {"iteration": it, "objective": obj, "loglik": loglik, "tau_changed": changed, "elapsed": time.perf_counter() - t_start}
+        history.append(rec)
+        converged = False
+        if it + 1 >= cfg.min_iters and len(objective) >= 2:
+            rel = abs(objective[-1] - objective[-2]) / max(1.0, abs(objective[-2]))
+            converged = rel < cfg.tol and changed == 0
+        if callback is not None:
+            ckpt = {
+                "z": {"state": z.state, "action": z.action, "bias": z.bias, "drift": z.drift},
+                "tau": tau, "log_d": log_d, "Q": Q, "Sigma_y": Sigma_y, "iteration": it,
+                "objective": objective, "history": history, "T": T, "K": K, "converged": converged,
+            }  # fmt: skip
+            callback(it, {**rec, "z": z, "tau": tau, "sigma_y": torch.diagonal(Sigma_y).sqrt(), "checkpoint": ckpt})
+        if converged:
+            break
+    if sm is None:  # resumed from a finished run: one smoother pass for the posterior
+        slots = slots_from_tau(state, action, gamma, tau, T)
+        F, c = linearize_transitions(model, z, layout, dt_h)
+        obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
+        yc, Hc, mc, corr = compress_observations(obs.y, obs.H, obs.mask)
+        ssm = LinearGaussianSSM(
+            F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
+            R=torch.eye(n, dtype=dtype, device=dev)[None], m0=_prior_mean(z_init0, z, layout), P0=P0,
+        )  # fmt: skip
+        sm = kalman_smoother(ssm, yc, mc)
+
+    std = torch.diagonal(sm.cov, dim1=-2, dim2=-1).clamp(min=0).sqrt()
+    noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in _noise_blocks(layout)}
+    noise["observation"] = torch.diagonal(Sigma_y).sqrt()
+    timings["total"] = time.perf_counter() - t_start
+    return LearnedTrajectory(
+        state=z.state, action=z.action, bias=z.bias, drift=z.drift, state_std=std[:, layout.S], dt=dt_h,
+        tau=tau, log_d=log_d, noise=noise, objective=objective, history=history, observed_bias=gamma, timings=timings,
+    )  # fmt: skip
+
+
+def _noise_blocks(layout: Layout):
+    from .trajectory import _blocks
+
+    return _blocks(layout)
+
+
+def _prior_mean(z0: HiddenTrajectory, z: HiddenTrajectory, layout: Layout) -> Tensor:
+    """The initial-state prior ``N(z_init_0, P0)`` expressed in the tangent at ``zbar_0``."""
+    m = z.state.new_zeros(layout.dim)
+    m[layout.S] = boxminus(z0.state[0], z.state[0])
+    m[layout.U] = z0.action[0] - z.action[0]
+    if layout.bias:
+        m[layout.B] = z0.bias[0] - z.bias[0]
+    if layout.drift:
+        for k in range(layout.n_demos):
+            m[layout.D(k)] = z0.drift[k, 0] - z.drift[k, 0]
+    return m
+
+
+def _log_d_term(tau: Tensor, lengths: Tensor, log_d: Tensor) -> float:
+    """``sum_k sum_j log d^k_{tau_j - tau_{j-1}}``."""
+    steps = tau[:, 1:] - tau[:, :-1]
+    valid = (tau[:, 1:] >= 0) & (tau[:, :-1] >= 0)
+    idx = (steps - 1).clamp(0, log_d.shape[-1] - 1)
+    return float(torch.where(valid, torch.gather(log_d, 1, idx), torch.zeros_like(idx, dtype=log_d.dtype)).sum())
+
+
+def _monotone_round(tau_mean: Tensor, lengths: Tensor, T: int) -> Tensor:
+    """Round expected indices to integers keeping ``tau_{j+1} > tau_j`` and in ``[0, T)``."""
+    tau = torch.round(tau_mean).long()
+    K, N = tau.shape
+    for k in range(K):
+        n = int(lengths[k])
+        t = tau[k, :n]
+        t = torch.maximum(t, torch.arange(n, device=t.device))  # room for earlier frames
+        t = torch.cummax(t - torch.arange(n, device=t.device), 0).values + torch.arange(n, device=t.device)
+        tau[k, :n] = t.clamp(max=T - 1)
+        tau[k, n:] = -1
+    return tau
+
+
+def _resolve_priors(priors, times: Tensor, state: Tensor, tau: Tensor, dt_h: float):
+    """Each prior with its value (estimated from the demo frames aligned into its
+    window when not given) and its (T,) window mask."""
+    out = []
+    for p in priors:
+        window = p.window_mask(times)
+        if not window.any():
+            raise ValueError(f"prior {p.kind}: window [{p.start}, {p.end}) s contains no hidden step")
+        inwin = (tau >= 0) & window[tau.clamp(min=0)]
+        value = p.resolve_value(state[inwin])
+        out.append((p, value.to(state), window))
+    return out

@@ -1,0 +1,604 @@
+"""The generative model of multiple demonstrations (paper section 2) and its EM (section 3).
+
+Hidden trajectory, t = 0..T-1, hidden step ``dt_h = dt_demo / factor`` (T = factor x
+mean demo length, factor 2 by default as in the paper)::
+
+    z_t = (s_t, u_t, beta_t, delta^1_t .. delta^K_t)        tangent size 12 + 4 + 6 + 3K
+
+    s_{t+1}       = f(s_t, u_t) + beta_t + eps^(z)     (eq. 5-6; beta adds to the accelerations)
+    u_{t+1}       = u_t + eps^(u)                       (footnote 1)
+    beta_{t+1}    = beta_t + eps^(beta)                 (eq. 7, slow random walk)
+    delta^k_{t+1} = delta^k_t + eps^(delta)             (eq. 9, drift of demo k, position only)
+    rho_t         = kappa(z_t) + omega                  (eq. 8, prior knowledge)
+    y^k_j         = z_{tau^k_j} + (delta^k, 0) + eps^(y)  (eq. 10; states, controls)
+    gamma^k_j     = beta_{tau^k_j} + eps^(gamma)        (the "observed bias")
+    P(tau^k_{j+1} - tau^k_j = s) = d^k_s, s in {1, 2, 3}  (eq. 3)
+
+The observed bias of a demo transition is the paper's ``y^k_{j+1} - f(y^k_j)``
+expressed as accelerations: ``gamma^k_j = (v_b, w)(y_{j+1}) - (v_b, w)(f(y_j, u_j))``
+divided by the demo's frame period (body-frame velocity change, rates).
+
+E-step: with tau fixed, the model is a nonlinear Gaussian state-space model; we
+linearise it around the current trajectory estimate (iterated extended Kalman
+smoother: the linearisation point is the previous smoothed mean) and run the
+batched smoother of :mod:`heli_torch.inference.kalman` in the tangent space.
+M-step: closed-form covariance updates from the smoothed moments (diagonal by
+default) and the closed-form d. Alignment: tau by dynamic programming on the
+observation log-likelihoods against the current mean (hard DP of
+:mod:`heli_torch.inference.alignment`, or its soft-DTW posterior). As in the paper
+we alternate one EM iteration with one alignment step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from ..dynamics.base import DynamicsModel
+from ..geometry import quat_log, quat_mul, quat_conj, quat_normalize, quat_rotate_inv, quat_canonical
+from ..state import QUAT, RATE, VEL, boxminus, boxplus
+from .priors import Prior
+
+__all__ = [
+    "TrajectoryLearningConfig",
+    "HiddenTrajectory",
+    "LearnedTrajectory",
+    "Layout",
+    "observed_bias",
+    "initial_alignment",
+]
+
+OBS_DIM = 22  # per demo frame: 12 state tangent + 4 controls + 6 observed bias
+
+
+@dataclass
+class TrajectoryLearningConfig:
+    """Options of :func:`learn_trajectory` (all sigmas are standard deviations; the
+    process-noise ones are per hidden step)."""
+
+    factor: int = 2  # T = factor * mean demo length; hidden dt = demo dt / factor
+    max_step: int = 3  # tau steps in {1..max_step}
+    init_step_probs: Sequence[float] | None = None  # default uniform
+    max_iters: int = 20
+    min_iters: int = 3
+    tol: float = 1e-5  # relative change of the objective
+    relinearize_first: int = 3  # extra smoother passes on the first iteration
+    alignment: str = "hard"  # "hard" | "soft"
+    gamma: float = 1.0  # soft-DTW temperature
+    band: float | None = 0.15  # DP band: +- this fraction of T around the previous tau (None = full)
+    bias: bool = True
+    drift: bool = True
+    covariance: str = "diag"  # "diag" | "full" (process and observation noise)
+    learn_noise: bool = True
+    # initial noise levels
+    sigma_state: Sequence[float] = (0.005, 0.005, 0.005, 0.02, 0.02, 0.02, 0.003, 0.003, 0.003, 0.05, 0.05, 0.05)
+    sigma_control: float = 0.03
+    sigma_bias: Sequence[float] = (0.1, 0.1, 0.2, 0.5, 0.5, 0.5)
+    sigma_drift: float = 0.02
+    sigma_obs_state: Sequence[float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 0.3, 0.3, 0.3)
+    sigma_obs_control: float = 0.1
+    sigma_obs_bias: Sequence[float] = (2.0, 2.0, 3.0, 5.0, 5.0, 5.0)
+    prior_state: float = 10.0  # std of the initial tangent state around its initial guess
+    prior_bias: float = 2.0
+    prior_drift: float = 1.0
+    noise_floor: float = 1e-4  # relative floor on learned variances
+    priors: list[Prior] = field(default_factory=list)
+    dtype: torch.dtype = torch.float64
+
+
+@dataclass
+class Layout:
+    """Positions of the blocks in the augmented tangent vector."""
+
+    n_demos: int
+    bias: bool = True
+    drift: bool = True
+
+    S = slice(0, 12)
+    U = slice(12, 16)
+
+    @property
+    def B(self) -> slice:
+        return slice(16, 22) if self.bias else slice(16, 16)
+
+    @property
+    def base(self) -> int:
+        return 22 if self.bias else 16
+
+    def D(self, k: int) -> slice:
+        if not self.drift:
+            return slice(self.base, self.base)
+        return slice(self.base + 3 * k, self.base + 3 * k + 3)
+
+    @property
+    def dim(self) -> int:
+        return self.base + (3 * self.n_demos if self.drift else 0)
+
+
+@dataclass
+class HiddenTrajectory:
+    """The linearisation point / estimate of z: ``state (T,13)``, ``action (T,4)``,
+    ``bias (T,6)``, ``drift (K,T,3)``."""
+
+    state: Tensor
+    action: Tensor
+    bias: Tensor
+    drift: Tensor
+
+    def boxplus(self, dz: Tensor, layout: Layout) -> "HiddenTrajectory":
+        """``z [+] dz`` for a tangent trajectory ``dz (T, n)``."""
+        state = boxplus(self.state, dz[:, layout.S])
+        action = self.action + dz[:, layout.U]
+        bias = self.bias + dz[:, layout.B] if layout.bias else self.bias
+        if layout.drift:
+            drift = self.drift + torch.stack([dz[:, layout.D(k)] for k in range(layout.n_demos)], 0)
+        else:
+            drift = self.drift
+        return HiddenTrajectory(state, action, bias, drift)
+
+
+@dataclass
+class LearnedTrajectory:
+    """What trajectory learning returns (all tensors on the input device)."""
+
+    state: Tensor  # (T, 13)
+    action: Tensor  # (T, 4)
+    bias: Tensor  # (T, 6) beta_t, body accelerations m/s^2, rad/s^2
+    drift: Tensor  # (K, T, 3) delta^k_t, m
+    state_std: Tensor  # (T, 12) posterior std of the state tangent
+    dt: float  # hidden step, s
+    tau: Tensor  # (K, N_max) long, -1 padded
+    log_d: Tensor  # (K, S)
+    noise: dict[str, Tensor]  # learned std per block
+    objective: list[float]
+    history: list[dict]
+    observed_bias: Tensor  # (K, N_max, 6) gamma^k_j
+    timings: dict[str, float]
+
+    @property
+    def fps(self) -> float:
+        return 1.0 / self.dt
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def observed_bias(model: DynamicsModel, state: Tensor, action: Tensor, dt: float, mask: Tensor) -> Tensor:
+    """The paper's observed bias ``y_{j+1} - f(y_j)`` as body accelerations.
+
+    ``gamma_j = ([R(q_{j+1})^T v_{j+1} - R(qhat)^T vhat], w_{j+1} - what) / dt`` with
+    ``(vhat, qhat, what) = f(y_j, u_j)``. ``state (K, N, 13)``, ``action (K, N, 4)``,
+    ``mask (K, N)``; returns ``(K, N, 6)``, zero where frame j+1 is missing.
+    """
+    pred = model.step(state[:, :-1], action[:, :-1], dt)
+    vb_next = quat_rotate_inv(state[:, 1:, QUAT], state[:, 1:, VEL])
+    vb_pred = quat_rotate_inv(pred[..., QUAT], pred[..., VEL])
+    g = torch.cat((vb_next - vb_pred, state[:, 1:, RATE] - pred[..., RATE]), -1) / dt
+    valid = mask[:, 1:] & mask[:, :-1]
+    g = torch.where(valid[..., None], g, torch.zeros_like(g))
+    return torch.cat((g, torch.zeros_like(g[:, :1])), 1)
+
+
+def initial_alignment(lengths: Tensor, T: int, n_max: int) -> Tensor:
+    """Linear stretch ``tau^k_j = round(j (T-1)/(N_k-1))``; ``(K, N_max)`` long, -1 padded."""
+    K = lengths.shape[0]
+    j = torch.arange(n_max, device=lengths.device)[None].expand(K, n_max).to(torch.float64)
+    scale = (T - 1) / (lengths.to(torch.float64) - 1).clamp(min=1)
+    tau = torch.round(j * scale[:, None]).long()
+    return torch.where(j < lengths[:, None], tau, torch.full_like(tau, -1))
+
+
+def average_quaternions(q: Tensor, w: Tensor) -> Tensor:
+    """Weighted mean rotation of ``q (..., M, 4)`` with weights ``w (..., M)``: signs are
+    aligned to the first then the weighted sum is normalised (chordal mean)."""
+    ref = q[..., :1, :]
+    sign = torch.where((q * ref).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q)
+    s = (q * sign * w[..., None]).sum(-2)
+    return quat_normalize(s + 1e-12 * ref[..., 0, :])
+
+
+def so3_left_jacobian_inv(e: Tensor) -> Tensor:
+    """``J_l^{-1}(e) = I - 1/2 [e]x + (1/th^2 - (1 + cos th) / (2 th sin th)) [e]x^2``,
+    with the series ``1/12 + th^2/720`` for the last coefficient near zero.
+    ``log(exp(a) exp(e)) = e + J_l^{-1}(e) a + O(a^2)``."""
+    from ..geometry import skew
+
+    th2 = (e * e).sum(-1)
+    small = th2 < 1e-8
+    th = torch.sqrt(torch.where(small, torch.ones_like(th2), th2))
+    coef = torch.where(
+        small,
+        1.0 / 12 + th2 / 720,
+        1.0 / torch.where(small, torch.ones_like(th2), th2) - (1 + torch.cos(th)) / (2 * th * torch.sin(th)),
+    )
+    S = skew(e)
+    eye = torch.eye(3, dtype=e.dtype, device=e.device)
+    return eye - 0.5 * S + coef[..., None, None] * (S @ S)
+
+
+def interpolate_demos_on_grid(state: Tensor, tau: Tensor, lengths: Tensor, T: int) -> tuple[Tensor, Tensor]:
+    """Each demo resampled on the hidden grid through its alignment: for hidden t,
+    the fractional frame ``j(t)`` inverts ``tau`` piecewise linearly; vectors are
+    interpolated linearly, quaternions by normalised lerp. Returns ``(K, T, D)`` values
+    and a ``(K, T)`` mask of t inside ``[tau_0, tau_last]``."""
+    K, N, Dm = state.shape
+    t = torch.arange(T, device=state.device, dtype=torch.float64)
+    out = state.new_zeros(K, T, Dm)
+    inside = torch.zeros(K, T, dtype=torch.bool, device=state.device)
+    for k in range(K):
+        n = int(lengths[k])
+        tk = tau[k, :n].to(torch.float64)
+        idx = torch.searchsorted(tk, t, right=True).clamp(1, n - 1)
+        t0, t1 = tk[idx - 1], tk[idx]
+        w = ((t - t0) / (t1 - t0).clamp(min=1e-9)).clamp(0, 1).to(state.dtype)[:, None]
+        a, b = state[k, idx - 1], state[k, idx]
+        v = a + w * (b - a)
+        if Dm >= 10:
+            qa, qb = a[:, QUAT], b[:, QUAT]
+            qb = torch.where((qa * qb).sum(-1, keepdim=True) < 0, -qb, qb)
+            v[:, QUAT] = quat_normalize(qa + w * (qb - qa))
+        out[k] = v
+        inside[k] = (t >= tk[0]) & (t <= tk[-1])
+    return out, inside
+
+
+def initial_hidden(demo_state, demo_action, gamma, tau, lengths, T, layout: Layout) -> HiddenTrajectory:
+    """Initial estimate of z: the mean of the demos resampled through ``tau`` (the
+    naive time-normalised average), zero drift; the bias starts at the mean observed bias."""
+    xs, inside = interpolate_demos_on_grid(demo_state, tau, lengths, T)
+    us, _ = interpolate_demos_on_grid(demo_action, tau, lengths, T)
+    gs, _ = interpolate_demos_on_grid(gamma, tau, lengths, T)
+    w = inside.to(xs.dtype)
+    wsum = w.sum(0).clamp(min=1e-9)[:, None]
+    mean = (xs * w[..., None]).sum(0) / wsum
+    mean[:, QUAT] = average_quaternions(xs[..., QUAT].transpose(0, 1), w.transpose(0, 1))
+    action = (us * w[..., None]).sum(0) / wsum
+    bias = (gs * w[..., None]).sum(0) / wsum if layout.bias else mean.new_zeros(T, 6)
+    drift = mean.new_zeros(layout.n_demos, T, 3)
+    return HiddenTrajectory(mean, action, bias, drift)
+
+
+def linearize_transitions(model: DynamicsModel, z: HiddenTrajectory, layout: Layout, dt: float):
+    """Linear-Gaussian transition in the tangent around ``z``:
+    ``dz_{t+1} = F_t dz_t + c_t + eps``, where for the state block
+    ``F = [A B G]`` (A, B, G: Jacobians of ``s_{t+1} [-] sbar_{t+1}`` with respect to the
+    state tangent, controls and bias) and ``c = f(zbar_t) [-] sbar_{t+1}`` (the defect);
+    the other blocks are random walks (identity, ``c = zbar_t - zbar_{t+1}``).
+    Returns ``F (T-1, n, n)``, ``c (T-1, n)``, computed in one batched ``jacfwd``."""
+    T = z.state.shape[0]
+    n = layout.dim
+    s0, u0, b0, s1 = z.state[:-1], z.action[:-1], z.bias[:-1], z.state[1:]
+    tt = torch.arange(T - 1, device=z.state.device)
+    use_bias = layout.bias
+
+    def g(ds, du, db, s, u, b, sn, ti):
+        xn = model.step(boxplus(s, ds), u + du, dt, ti, (b + db) if use_bias else None)
+        return boxminus(xn, sn)
+
+    zs = s0.new_zeros(T - 1, 12)
+    zu = s0.new_zeros(T - 1, 4)
+    zb = s0.new_zeros(T - 1, 6)
+    c_s = torch.func.vmap(g)(zs, zu, zb, s0, u0, b0, s1, tt)
+    A, B, G = torch.func.vmap(torch.func.jacfwd(g, argnums=(0, 1, 2)))(zs, zu, zb, s0, u0, b0, s1, tt)
+    F = torch.eye(n, dtype=s0.dtype, device=s0.device).repeat(T - 1, 1, 1)
+    F[:, layout.S, layout.S] = A
+    F[:, layout.S, layout.U] = B
+    if use_bias:
+        F[:, layout.S, layout.B] = G
+    c = s0.new_zeros(T - 1, n)
+    c[:, layout.S] = c_s
+    c[:, layout.U] = u0 - z.action[1:]
+    if use_bias:
+        c[:, layout.B] = b0 - z.bias[1:]
+    if layout.drift:
+        for k in range(layout.n_demos):
+            c[:, layout.D(k)] = z.drift[k, :-1] - z.drift[k, 1:]
+    return F, c
+
+
+@dataclass
+class Observations:
+    """Linearised observations of the hidden steps, ``y_t = H_t dz_t + v``, with
+    ``m = K * 22 + (prior rows)`` rows per step, whitened so that ``Cov(v) = I``:
+    ``y (T, m)``, ``H (T, m, n)``, ``mask (T, m)``. ``raw`` keeps the unwhitened demo
+    residuals and Jacobians ``(T, K, 22[, n])`` for the M-step."""
+
+    y: Tensor
+    H: Tensor
+    mask: Tensor
+    slot_y: Tensor  # (T, K, 22) residuals about the nominal, unwhitened
+    slot_H: Tensor  # (T, K, 22, n)
+    slot_mask: Tensor  # (T, K)
+    logdet_R: Tensor  # scalar: sum over observed rows of log det of their noise covariance
+    slot_w: Tensor  # (T, K) slot weights (1 for hard alignment)
+
+
+@dataclass
+class SlotData:
+    """What each demo says about each hidden step: ``state (T, K, 13)``, ``action (T, K, 4)``,
+    ``gamma (T, K, 6)`` and a weight ``w (T, K)`` (0 = no observation).
+
+    Hard alignment: frame j of demo k fills slot ``(tau^k_j, k)`` with weight 1 (at most
+    one frame per slot since steps are >= 1). Soft alignment: with occupancies
+    ``w_jt = P(tau_j = t)``, ``sum_j w_jt log N(y_j | z_t, Sigma) = W_t log N(ybar_t | z_t,
+    Sigma / W_t) + const`` with ``W_t = sum_j w_jt`` and ``ybar_t`` the weighted mean, so
+    the expected complete-data log-likelihood is that of one pseudo-observation per slot
+    with precision scaled by ``W_t`` (deviation from the paper, which aligns hard only).
+    """
+
+    state: Tensor
+    action: Tensor
+    gamma: Tensor
+    w: Tensor
+
+
+def slots_from_tau(demo_state, demo_action, gamma, tau, T: int) -> SlotData:
+    K = tau.shape[0]
+    kk, jj = (tau >= 0).nonzero(as_tuple=True)
+    tt = tau[kk, jj]
+    st = demo_state.new_zeros(T, K, demo_state.shape[-1])
+    st[..., 6] = 1.0
+    ac = demo_action.new_zeros(T, K, 4)
+    ga = gamma.new_zeros(T, K, 6)
+    w = demo_state.new_zeros(T, K)
+    st[tt, kk] = demo_state[kk, jj]
+    ac[tt, kk] = demo_action[kk, jj]
+    ga[tt, kk] = gamma[kk, jj]
+    w[tt, kk] = 1.0
+    return SlotData(st, ac, ga, w)
+
+
+def slots_from_occupancy(demo_state, demo_action, gamma, occ: Tensor, min_weight: float = 1e-3) -> SlotData:
+    """``occ (K, N, T)`` soft occupancies -> weighted pseudo-observations per slot."""
+    W = occ.sum(1)  # (K, T)
+    Wc = W.clamp(min=1e-12)[..., None]
+    vec = torch.cat((demo_state[..., 0:6], demo_state[..., 10:13]), -1)
+    mean_vec = occ.transpose(1, 2) @ vec / Wc  # (K, T, 9)
+    q = demo_state[..., QUAT]
+    # chordal mean of quaternions: signs aligned to each demo's first frame, continuous per demo
+    q = _continuous_quats(q)
+    mean_q = quat_normalize(occ.transpose(1, 2) @ q + 1e-12)
+    st = torch.cat((mean_vec[..., 0:6], mean_q, mean_vec[..., 6:9]), -1)
+    ac = occ.transpose(1, 2) @ demo_action / Wc
+    ga = occ.transpose(1, 2) @ gamma / Wc
+    w = torch.where(W > min_weight, W, torch.zeros_like(W))
+    return SlotData(st.transpose(0, 1), ac.transpose(0, 1), ga.transpose(0, 1), w.transpose(0, 1))
+
+
+def _continuous_quats(q: Tensor) -> Tensor:
+    """Flip signs along each sequence ``(K, N, 4)`` so neighbours have ``q_j . q_{j-1} >= 0``."""
+    d = (q[:, 1:] * q[:, :-1]).sum(-1)
+    flips = torch.cumsum((d < 0).to(torch.int64), 1) % 2
+    sign = torch.cat((torch.ones_like(flips[:, :1]), 1 - 2 * flips), 1).to(q)
+    return q * sign[..., None]
+
+
+def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
+    """Residuals ``r0`` (M, 22) and Jacobians ``H`` (M, 22, n) of every observed slot
+    about the nominal ``z``, ``r(dz) = r0 - H dz``, with the slots' (t, k) and weights."""
+    tt, kk = (slots.w > 0).nonzero(as_tuple=True)
+    y = slots.state[tt, kk]
+    s = z.state[tt]
+    n = layout.dim
+    M = kk.shape[0]
+    r = y.new_zeros(M, OBS_DIM)
+    dpos = y[:, 0:3] - s[:, 0:3]
+    if layout.drift:
+        dpos = dpos - z.drift[kk, tt]
+    r[:, 0:3] = dpos
+    r[:, 3:6] = y[:, 3:6] - s[:, 3:6]
+    e = quat_log(quat_mul(quat_conj(s[:, QUAT]), y[:, QUAT]))
+    r[:, 6:9] = e
+    r[:, 9:12] = y[:, RATE] - s[:, RATE]
+    r[:, 12:16] = slots.action[tt, kk] - z.action[tt]
+    if layout.bias:
+        r[:, 16:22] = slots.gamma[tt, kk] - z.bias[tt]
+    H = y.new_zeros(M, OBS_DIM, n)
+    eye3 = torch.eye(3, dtype=y.dtype, device=y.device)
+    H[:, 0:3, 0:3] = eye3
+    H[:, 3:6, 3:6] = eye3
+    # log(exp(-dphi) exp(e)) = e - J_l^{-1}(e) dphi
+    H[:, 6:9, 6:9] = so3_left_jacobian_inv(e)
+    H[:, 9:12, 9:12] = eye3
+    H[:, 12:16, layout.U] = torch.eye(4, dtype=y.dtype, device=y.device)
+    if layout.bias:
+        H[:, 16:22, layout.B] = torch.eye(6, dtype=y.dtype, device=y.device)
+    if layout.drift:
+        rows = torch.arange(M, device=y.device)
+        for i in range(3):
+            H[rows, i, layout.base + 3 * kk + i] = 1.0
+    return r, H, tt, kk, slots.w[tt, kk]
+
+
+def _prior_rows(z: HiddenTrajectory, priors: list[tuple[Prior, Tensor, Tensor]], layout: Layout):
+    """Rows of the prior observations ``rho = kappa(z_t) + omega`` linearised at ``z``:
+    residual ``rho - kappa(sbar_t)`` and ``H = d kappa(sbar [+] ds) / d ds``, whitened by
+    ``1/sigma``; ``(T, P)``, ``(T, P, n)``, mask ``(T, P)``."""
+    T = z.state.shape[0]
+    n = layout.dim
+    ys, Hs, ms = [], [], []
+    for prior, value, window in priors:
+        def kap(ds, s, prior=prior):
+            return prior.kappa(boxplus(s, ds))
+
+        zs = z.state.new_zeros(T, 12)
+        k0 = torch.func.vmap(kap)(zs, z.state)
+        J = torch.func.vmap(torch.func.jacfwd(kap))(zs, z.state)  # (T, r, 12)
+        r = k0.shape[-1]
+        Hp = z.state.new_zeros(T, r, n)
+        Hp[:, :, layout.S] = J
+        ys.append((value.to(k0) - k0) / prior.sigma)
+        Hs.append(Hp / prior.sigma)
+        ms.append(window[:, None].expand(T, r))
+    if not ys:
+        e = z.state.new_zeros(T, 0)
+        return e, z.state.new_zeros(T, 0, n), torch.zeros(T, 0, dtype=torch.bool, device=z.state.device)
+    return torch.cat(ys, 1), torch.cat(Hs, 1), torch.cat(ms, 1)
+
+
+def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs_chol: Tensor, priors) -> Observations:
+    """Assemble the whitened observation model.
+
+    Each slot is whitened by ``sqrt(w) L^{-1}`` with ``Sigma^(y) = L L^T`` the observation
+    covariance (state, control and bias noise): ``y' = sqrt(w) L^{-1} r0``,
+    ``H' = sqrt(w) L^{-1} H``, so the smoother sees unit noise.
+    """
+    T, K = slots.w.shape
+    n = layout.dim
+    r, H, tt, kk, w = _demo_residuals(z, slots, layout)
+    rows = OBS_DIM if layout.bias else 16
+    slot_y = r.new_zeros(T, K, OBS_DIM)
+    slot_H = r.new_zeros(T, K, OBS_DIM, n)
+    slot_mask = torch.zeros(T, K, dtype=torch.bool, device=r.device)
+    slot_w = r.new_zeros(T, K)
+    slot_y[tt, kk] = r
+    slot_H[tt, kk] = H
+    slot_mask[tt, kk] = True
+    slot_w[tt, kk] = w
+    sw = slot_w.sqrt()[..., None]
+    Linv_y = torch.linalg.solve_triangular(obs_chol, slot_y[..., :rows, None], upper=False)[..., 0] * sw
+    Linv_H = torch.linalg.solve_triangular(obs_chol, slot_H[..., :rows, :], upper=False) * sw[..., None]
+    py, pH, pm = _prior_rows(z, priors, layout)
+    y = torch.cat((Linv_y.reshape(T, K * rows), py), 1)
+    Hw = torch.cat((Linv_H.reshape(T, K * rows, n), pH), 1)
+    mask = torch.cat((slot_mask[..., None].expand(T, K, rows).reshape(T, K * rows), pm), 1)
+    # log det of the unwhitened noise covariance of every observed row (the likelihood
+    # of the residuals is that of the whitened ones times |det(whitening)|)
+    logdet = (2 * torch.log(torch.diagonal(obs_chol)).sum() * slot_mask.sum() - rows * torch.log(w).sum())
+    for (p, v, _), m in zip(priors, _split_prior_masks(pm, priors)):
+        logdet = logdet + 2 * math.log(p.sigma) * m.sum()
+    return Observations(y, Hw, mask, slot_y, slot_H, slot_mask, logdet, slot_w)
+
+
+def _split_prior_masks(pm: Tensor, priors) -> list[Tensor]:
+    out, i = [], 0
+    for p, v, _ in priors:
+        r = v.numel()
+        out.append(pm[:, i : i + r])
+        i += r
+    return out
+
+
+# --------------------------------------------------------------------------- M-step
+
+
+def _process_second_moment(F, c, mean, cov, cross) -> Tensor:
+    """``sum_t E[e_t e_t^T]`` with ``e_t = dz_{t+1} - F_t dz_t - c_t`` under the smoothed
+    posterior: ``(m_{t+1} - F m_t - c)(.)^T + P_{t+1} - F C_t^T - C_t F^T + F P_t F^T``,
+    ``C_t = Cov(dz_{t+1}, dz_t)``. Returns ``(n, n)``."""
+    res = mean[1:] - (F @ mean[:-1, :, None])[..., 0] - c
+    FC = F @ cross.transpose(-1, -2)
+    S = res[:, :, None] * res[:, None, :] + cov[1:] - FC - FC.transpose(-1, -2) + F @ cov[:-1] @ F.transpose(-1, -2)
+    return S.sum(0)
+
+
+def _observation_second_moment(obs: Observations, mean, cov, rows: int) -> tuple[Tensor, Tensor]:
+    """``sum_slots w E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
+    ``sum w``. (With soft alignment the scatter of the frames around their slot mean is
+    not included: a slight underestimate of the observation noise.)"""
+    m = obs.slot_mask
+    Hm = obs.slot_H[m][:, :rows]  # (M, rows, n)
+    tt = m.nonzero(as_tuple=True)[0]
+    w = obs.slot_w[m]
+    res = obs.slot_y[m][:, :rows] - (Hm @ mean[tt][:, :, None])[..., 0]
+    S = res[:, :, None] * res[:, None, :] + Hm @ cov[tt] @ Hm.transpose(-1, -2)
+    return (S * w[:, None, None]).sum(0), w.sum()
+
+
+def _blocks(layout: Layout) -> list[tuple[str, list[slice]]]:
+    """Tied covariance blocks of the process noise: drift shares one 3x3 over demos."""
+    b = [("state", [layout.S]), ("control", [layout.U])]
+    if layout.bias:
+        b.append(("bias", [layout.B]))
+    if layout.drift:
+        b.append(("drift", [layout.D(k) for k in range(layout.n_demos)]))
+    return b
+
+
+def _tie(S: Tensor, count: float, layout: Layout, full: bool, floor: dict[str, Tensor]) -> Tensor:
+    """The tied process covariance ``(n, n)`` from the summed second moment: one block
+    per kind (state, control, bias; the drift block shared by all demos), diagonal
+    unless ``full``, with its diagonal floored."""
+    n = layout.dim
+    Q = S.new_zeros(n, n)
+    for name, sls in _blocks(layout):
+        blk = sum(S[sl, sl] for sl in sls) / (count * len(sls))
+        blk = 0.5 * (blk + blk.T)
+        if not full:
+            blk = torch.diag(torch.diagonal(blk))
+        blk = blk + torch.diag((floor[name] - torch.diagonal(blk)).clamp(min=0))
+        for sl in sls:
+            Q[sl, sl] = blk
+    return Q
+
+
+# --------------------------------------------------------------------------- alignment cost
+
+
+def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout) -> Tensor:
+    """``C[k, j, t] = 1/2 |r(y^k_j, z_t)|^2_{Sigma^(y)}``, the negative log-likelihood (up
+    to a constant per frame) of frame j of demo k at hidden step t, ``(K, N, T)``.
+
+    Every part of the residual is a difference of feature vectors, so C is a batched
+    squared distance (one matmul, like ``torch.cdist``): positions (with demo k's drift
+    ``delta^k_t``), velocities, rates, controls and observed bias, each over its std;
+    attitude by the chordal metric ``|q1 q1^T - q2 q2^T|_F^2 = 2 sin^2(theta/2) ~
+    theta^2/2`` of the rotation angle, scaled by the mean attitude variance (the exact
+    log map would not factor into a matmul).
+    """
+    sd = obs_var.sqrt()
+    rows = OBS_DIM if layout.bias else 16
+
+    def feats(state, action, gam, pos):
+        q = state[..., QUAT]
+        qq = (q[..., :, None] * q[..., None, :]).flatten(-2)
+        rot_sd = sd[6:9].pow(2).mean().sqrt()
+        parts = [
+            pos / sd[0:3],
+            state[..., 3:6] / sd[3:6],
+            state[..., RATE] / sd[9:12],
+            action / sd[12:16],
+            qq * (math.sqrt(2.0) / rot_sd),
+        ]
+        if layout.bias:
+            parts.append(gam / sd[16:rows])
+        return torch.cat(parts, -1)
+
+    fy = feats(demo_state, demo_action, gamma, demo_state[..., 0:3])  # (K, N, D)
+    pos_z = z.state[None, :, 0:3] + (z.drift if layout.drift else 0.0)  # (K, T, 3)
+    K = demo_state.shape[0]
+    fz = feats(z.state[None].expand(K, -1, -1), z.action[None].expand(K, -1, -1), z.bias[None].expand(K, -1, -1), pos_z)
+    d2 = (fy * fy).sum(-1, keepdim=True) + (fz * fz).sum(-1)[:, None, :] - 2 * fy @ fz.transpose(1, 2)
+    return 0.5 * d2.clamp(min=0)
+
+
+def compress_observations(y: Tensor, H: Tensor, mask: Tensor, rel_tol: float = 1e-12) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Exact information-form compression of whitened observations ``y = H x + v``,
+    ``v ~ N(0, I_m)``, to at most ``n`` rows per step.
+
+    With ``J = H^T H = V diag(lam) V^T`` and ``h = H^T y``, the pseudo-observation
+    ``y' = lam^{-1/2} V^T h = lam^{1/2} V^T x + v'``, ``v' ~ N(0, I_r)`` (rows with
+    ``lam > 0``), has the same likelihood function of ``x``, and
+    ``log p(y) = log p(y') - 1/2 (|y|^2 - |y'|^2) - 1/2 (m - r) log(2 pi)``;
+    that correction (summed over t) is returned with ``y' (T, n)``, ``H' (T, n, n)``,
+    ``mask' (T, n)``. The smoother then works with n-row observations instead of
+    m = 22 K + priors.
+    """
+    Hm = H * mask[..., None]
+    ym = y * mask
+    J = Hm.transpose(-1, -2) @ Hm
+    h = (Hm.transpose(-1, -2) @ ym[..., None])[..., 0]
+    lam, V = torch.linalg.eigh(0.5 * (J + J.transpose(-1, -2)))
+    keep = lam > rel_tol * lam.amax(-1, keepdim=True).clamp(min=1e-300)
+    lam_k = torch.where(keep, lam, torch.ones_like(lam))
+    yp = torch.where(keep, (V.transpose(-1, -2) @ h[..., None])[..., 0] / lam_k.sqrt(), torch.zeros_like(lam))
+    Hp = torch.where(keep[..., None], lam_k.sqrt()[..., None] * V.transpose(-1, -2), torch.zeros_like(V))
+    m_t = mask.sum(-1)
+    r_t = keep.sum(-1)
+    corr = -0.5 * ((ym * ym).sum() - (yp * yp).sum()) - 0.5 * math.log(2 * math.pi) * (m_t - r_t).sum()
+    return yp, Hp, keep, corr

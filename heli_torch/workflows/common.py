@@ -1,0 +1,82 @@
+"""Helpers shared by the workflows: output directories that never overwrite silently,
+JSON artefacts, and the one-line error reporting of the commands."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+__all__ = ["CommandError", "prepare_out_dir", "write_json", "run_cli", "to_jsonable", "set_threads"]
+
+
+class CommandError(RuntimeError):
+    """An error a command reports as one line (no traceback)."""
+
+
+def prepare_out_dir(path: str | Path, overwrite: bool = False, resume: bool = False, marker: str | None = None) -> Path:
+    """Create ``path``; an existing non-empty directory is an error unless ``overwrite``
+    (its contents are then replaced piece by piece as outputs are written, never
+    deleted up front) or ``resume`` (a previous run of the same command, recognised by
+    ``marker``, is continued)."""
+    p = Path(path).expanduser().resolve()
+    if p.exists() and not p.is_dir():
+        raise CommandError(f"out_dir {p} exists and is not a directory")
+    if p.exists() and any(p.iterdir()):
+        if resume and marker is not None and (p / marker).exists():
+            return p
+        if not overwrite:
+            raise CommandError(
+                f"out_dir {p} already exists and is not empty; pass overwrite=true to replace its outputs"
+                + (" or resume=true to continue it" if marker else "")
+            )
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def to_jsonable(x):
+    if isinstance(x, torch.Tensor):
+        return to_jsonable(x.detach().cpu().tolist())
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def write_json(path: str | Path, obj) -> Path:
+    """Write JSON atomically (temporary file, then rename)."""
+    p = Path(path)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(to_jsonable(obj), indent=2) + "\n")
+    os.replace(tmp, p)
+    return p
+
+
+def set_threads(n: int | None) -> None:
+    if n:
+        torch.set_num_threads(int(n))
+
+
+def run_cli(fn: Callable[[], object]) -> int:
+    """Run a command body; known errors print one line to stderr and exit 2."""
+    from ..data.validate import DatasetError
+
+    try:
+        fn()
+    except (CommandError, DatasetError, FileExistsError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0

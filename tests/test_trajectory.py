@@ -1,0 +1,169 @@
+"""Trajectory learning (EM with the extended Kalman smoother and DP alignment) against
+ground truth: synthetic demos of a crude-model trajectory with known warps and drift."""
+
+import math
+
+import pytest
+import torch
+
+from heli_torch.dynamics import CrudeModel
+from heli_torch.inference.em import learn_trajectory
+from heli_torch.inference.kalman import LinearGaussianSSM, kalman_smoother
+from heli_torch.inference.priors import Prior, prior_from_dict
+from heli_torch.inference.trajectory import (
+    TrajectoryLearningConfig,
+    compress_observations,
+    initial_alignment,
+    interpolate_demos_on_grid,
+    so3_left_jacobian_inv,
+)
+from heli_torch.geometry import quat_exp, quat_log, quat_mul
+from heli_torch.metrics import aligned_error, position_spread
+
+from synthetic import make_synthetic
+
+D = torch.float64
+
+
+def test_left_jacobian_inverse_matches_autodiff():
+    g = torch.Generator().manual_seed(0)
+    for e in [torch.randn(3, generator=g, dtype=D) * 0.7, torch.full((3,), 1e-6, dtype=D)]:
+        J = torch.func.jacfwd(lambda a: quat_log(quat_mul(quat_exp(a), quat_exp(e))))(torch.zeros(3, dtype=D))
+        assert torch.allclose(J, so3_left_jacobian_inv(e), atol=1e-9)
+
+
+def test_compressed_observations_give_the_same_posterior_and_likelihood():
+    """Information-form compression is exact: same smoothed moments and log-likelihood."""
+    g = torch.Generator().manual_seed(1)
+    T, n, m = 12, 4, 9
+    F = torch.eye(n, dtype=D).repeat(T - 1, 1, 1) + 0.1 * torch.randn(T - 1, n, n, generator=g, dtype=D)
+    c = 0.1 * torch.randn(T - 1, n, generator=g, dtype=D)
+    Q = torch.eye(n, dtype=D)[None] * 0.2
+    H = torch.randn(T, m, n, generator=g, dtype=D)
+    y = torch.randn(T, m, generator=g, dtype=D)
+    mask = torch.rand(T, m, generator=g) > 0.4
+    mask[3] = False  # a step with no observation at all
+    R = torch.eye(m, dtype=D)[None]
+    base = dict(F=F, c=c, Q=Q.expand(T - 1, n, n), m0=torch.zeros(n, dtype=D), P0=torch.eye(n, dtype=D) * 4)
+    full = kalman_smoother(LinearGaussianSSM(H=H, e=torch.zeros_like(y), R=R, **base), y, mask)
+    yc, Hc, mc, corr = compress_observations(y, H, mask)
+    comp = kalman_smoother(LinearGaussianSSM(H=Hc, e=torch.zeros_like(yc), R=torch.eye(n, dtype=D)[None], **base), yc, mc)
+    assert torch.allclose(full.mean, comp.mean, atol=1e-9)
+    assert torch.allclose(full.cov, comp.cov, atol=1e-9)
+    assert torch.allclose(full.cross_cov, comp.cross_cov, atol=1e-9)
+    assert torch.allclose(full.log_likelihood, comp.log_likelihood + corr, atol=1e-8)
+
+
+def test_initial_alignment_and_grid_interpolation_invert_each_other():
+    lengths = torch.tensor([5, 4])
+    tau = initial_alignment(lengths, 9, 5)
+    assert tau[0].tolist() == [0, 2, 4, 6, 8]
+    assert tau[1, :4].tolist() == [0, 3, 5, 8] and tau[1, 4] == -1
+    x = torch.zeros(2, 5, 13, dtype=D)
+    x[..., 6] = 1
+    x[..., 0] = torch.arange(5, dtype=D)
+    xs, inside = interpolate_demos_on_grid(x, tau, lengths, 9)
+    assert inside.all()
+    assert torch.allclose(xs[0, :, 0], torch.arange(9, dtype=D) / 2)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return make_synthetic(duration=4.0, n_demos=4, seed=3)
+
+
+@pytest.fixture(scope="module")
+def learned(synthetic):
+    s = synthetic
+    cfg = TrajectoryLearningConfig(max_iters=25)
+    return learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg)
+
+
+def test_em_beats_the_demos_and_the_naive_mean(synthetic, learned):
+    s = synthetic
+    truth = s.truth_state
+    err = aligned_error(learned.state, truth)["rms_pos"]
+    demo_err = [aligned_error(s.state[k, : s.lengths[k]], truth)["rms_pos"] for k in range(len(s.lengths))]
+    tau0 = initial_alignment(s.lengths, learned.state.shape[0], s.state.shape[1])
+    xs, _ = interpolate_demos_on_grid(s.state, tau0, s.lengths, learned.state.shape[0])
+    naive = aligned_error(xs.mean(0), truth)["rms_pos"]
+    assert err < min(demo_err), (err, demo_err)
+    assert err <= 0.5 * sum(demo_err) / len(demo_err), (err, demo_err)
+    assert err < naive, (err, naive)
+
+
+def test_em_objective_increases(learned):
+    obj = learned.objective
+    assert len(obj) >= 3
+    # the alternation with the DP step is approximate (z fixed at its mean), so allow
+    # a tiny relative slack after the first iterations
+    for a, b in zip(obj[1:], obj[2:]):
+        assert b >= a - 1e-6 * abs(a), obj
+
+
+def test_alignment_recovers_the_true_warp(synthetic, learned):
+    """Median |tau_hat - tau_true| <= 2 hidden steps, with tau_true the hidden step of
+    each frame's nominal time after the learned trajectory is aligned to the truth."""
+    s = synthetic
+    # learned hidden step -> truth time: align truth (at hidden resolution) onto learned
+    al = aligned_error(learned.state, s.truth_state)
+    # al["tau"][i] is the index into the learned trajectory resampled to 2*(Tf-1)+1
+    # frames; map back to learned steps
+    T = learned.state.shape[0]
+    Tf = s.truth_state.shape[0]
+    learned_of_truth = al["tau"].to(D) * (T - 1) / (2 * (Tf - 1))
+    errs = []
+    for k in range(len(s.lengths)):
+        n = int(s.lengths[k])
+        truth_idx = s.warp[k, :n] / s.truth_dt
+        tau_true = torch.from_numpy(
+            __import__("numpy").interp(truth_idx.numpy(), torch.arange(Tf, dtype=D).numpy(), learned_of_truth.numpy())
+        )
+        errs.append((learned.tau[k, :n].to(D) - tau_true).abs())
+    med = torch.cat(errs).median().item()
+    assert med <= 2.0, med
+
+
+def test_learned_noise_levels_are_sensible(learned):
+    obs = learned.noise["observation"]
+    # position observation noise: the demos' white noise (0.05 m) plus unexplained drift
+    assert (obs[0:3] > 0.02).all() and (obs[0:3] < 0.5).all(), obs
+    assert torch.isfinite(learned.state).all()
+    assert (learned.state[:, 6:10].norm(dim=-1) - 1).abs().max() < 1e-9
+
+
+def test_stay_in_place_prior_reduces_spread():
+    s = make_synthetic(duration=3.0, n_demos=3, seed=5, drift_step=0.03)
+    base = TrajectoryLearningConfig(max_iters=6)
+    free = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), base)
+    cfg = TrajectoryLearningConfig(max_iters=6, priors=[Prior("stay_in_place", sigma=0.05)])
+    pinned = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg)
+    assert position_spread(pinned.state) < 0.5 * position_spread(free.state)
+    assert position_spread(pinned.state) < 0.3
+
+
+def test_soft_alignment_runs_and_learns(synthetic):
+    s = synthetic
+    cfg = TrajectoryLearningConfig(max_iters=6, alignment="soft", gamma=1.0)
+    res = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg)
+    demo_err = [aligned_error(s.state[k, : s.lengths[k]], s.truth_state)["rms_pos"] for k in range(len(s.lengths))]
+    assert aligned_error(res.state, s.truth_state)["rms_pos"] < min(demo_err)
+
+
+def test_float32_path_runs(synthetic):
+    s = make_synthetic(duration=2.0, n_demos=2, seed=7)
+    cfg = TrajectoryLearningConfig(max_iters=3, dtype=torch.float32)
+    res = learn_trajectory(s.state.float(), s.action.float(), s.lengths, 1 / s.fps, CrudeModel(dtype=torch.float32), cfg)
+    assert res.state.dtype == torch.float32 and torch.isfinite(res.state).all()
+
+
+def test_bad_inputs_raise_clear_errors():
+    s = make_synthetic(duration=1.0, n_demos=2, seed=1)
+    with pytest.raises(ValueError, match=r"state must be \(K, N, 13\)"):
+        learn_trajectory(s.state[..., :12], s.action, s.lengths, 0.02)
+    with pytest.raises(ValueError, match="fewer than 2 frames"):
+        learn_trajectory(s.state, s.action, torch.tensor([1, 5]), 0.02)
+    with pytest.raises(ValueError, match="prior kind"):
+        Prior("hover_here")
+    with pytest.raises(ValueError, match="unknown field"):
+        prior_from_dict({"kind": "plane", "normal": [0, 1, 0], "colour": "red"})
