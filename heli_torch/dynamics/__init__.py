@@ -12,3 +12,10 @@ from .crude import (
     crude_accel as crude_accel,
     crude_features as crude_features,
 )
+from .identify import (
+    IdentificationResult as IdentificationResult,
+    identify as identify,
+    load_params as load_params,
+    multistep_prediction_error as multistep_prediction_error,
+    one_step_error as one_step_error,
+)

@@ -260,4 +260,7 @@ class TimeVaryingCrudeModel(DynamicsModel):
         if t is None:
             raise ValueError("TimeVaryingCrudeModel.accel needs the time index t")
         t = torch.as_tensor(t, device=self.theta.device).clamp(0, self.horizon - 1)
-        return crude_accel(x, u, self.theta[t].to(x.dtype), self.rotor, self.omega0)
+        # index_select, not theta[t]: a 0-d tensor index is read with .item(), which
+        # breaks vmap (linearize with a time index)
+        th = self.theta.index_select(0, t.reshape(-1)).reshape(*t.shape, self.theta.shape[-1])
+        return crude_accel(x, u, th.to(x.dtype), self.rotor, self.omega0)
