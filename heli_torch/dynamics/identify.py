@@ -93,6 +93,8 @@ from .prediction import check_episodes, multistep_prediction_error, one_step_err
 
 __all__ = [
     "IdentificationResult",
+    "RegressionSystem",
+    "regression_system",
     "identify",
     "multistep_prediction_error",
     "one_step_error",
@@ -392,6 +394,61 @@ def identify(
         rank_deficient=tuple(bad),
         options={"dt": h, "hac_lag": lag, "omega0": omega0, "ridge": lam.tolist(), "prior": theta0.tolist()},
     )
+
+
+@dataclass
+class RegressionSystem:
+    """The least-squares system of ``rk4_consistent`` without solving it, for weighted
+    variants (the local models of paper section 4 weight every sample by its aligned
+    time): ``blocks[key] = (names, Y (K, M, r), X (K, M, r, P_b))`` with the block's
+    equations ``Y = X theta_b``; ``valid (K, M)``; ``centre (K, M)`` the frame index at
+    each window's centre; ``window`` k."""
+
+    blocks: dict
+    valid: Tensor
+    centre: Tensor
+    window: int
+    names: tuple[str, ...]
+
+
+def regression_system(
+    states: Tensor,
+    actions: Tensor,
+    dt: float,
+    lengths: Tensor | None = None,
+    rotor: bool = False,
+    window: int | None = None,
+    kernel: str = "box",
+    omega0: float = NOMINAL_ROTOR_SPEED,
+    correction_model: DynamicsModel | None = None,
+) -> RegressionSystem:
+    """Build the ``rk4_consistent`` regression (module doc) of recorded flights.
+
+    ``correction_model`` supplies ``xdot`` for the Euler-Maclaurin end correction of the
+    feature integrals (``None``: plain trapezoid).
+    """
+    x, u, lengths = check_episodes(states, actions, lengths, ROTOR_STATE_DIM if rotor else None)
+    x = x[..., : ROTOR_STATE_DIM if rotor else STATE_DIM]
+    h = float(dt)
+    k = max(1, round(DEFAULT_WINDOW_S / h)) if window is None else int(window)
+    K, N = x.shape[:2]
+    M = N - k
+    dev = x.device
+    valid = torch.arange(max(M, 0), device=dev)[None, :] + k <= lengths[:, None] - 1
+    w = kernel_weights(kernel, k, _D, dev)
+    x0, x1, uu = x[:, :-1], x[:, 1:], u[:, :-1]
+    g_down = x.new_tensor([0.0, 0.0, GRAVITY])
+    y1 = torch.cat((x1[..., 3:6] - x0[..., 3:6] - g_down * h, x1[..., 10:] - x0[..., 10:]), -1) / h
+    Y = window_filter(y1, w)
+    trap = 0.5 * h * (_integrand(x0, uu, rotor, omega0) + _integrand(x1, uu, rotor, omega0))
+    if correction_model is not None:
+        trap = trap + (h * h / 12.0) * (
+            _integrand_rate(x0, uu, correction_model.derivative(x0, uu), rotor, omega0)
+            - _integrand_rate(x1, uu, correction_model.derivative(x1, uu), rotor, omega0)
+        )
+    blocks = _integral_blocks(Y, window_filter(trap / h, w), rotor)
+    centre = torch.arange(max(M, 0), device=dev)[None, :].expand(K, -1) + k // 2
+    return RegressionSystem(blocks, valid, centre, k, CrudeModel.param_names_for(rotor))
 
 
 # ----------------------------------------------------------------------------- fit and score

@@ -1,0 +1,112 @@
+"""Local models (paper section 4) against ground truth."""
+
+import math
+
+import pytest
+import torch
+
+from heli_torch.dynamics import CrudeModel, TimeVaryingCrudeModel, identify
+from heli_torch.dynamics.crude import PARAM_NAMES
+from heli_torch.models.local import LocalModelConfig, fit_local_models, load_local_models, save_local_models
+from heli_torch.state import boxminus, hover_state
+
+D = torch.float64
+
+
+def _flights(model, K=4, duration=4.0, fps=50, seed=0, noise=0.0):
+    """Open-loop flights of ``model`` (time index = hidden step at 2 x fps) with the same
+    nominal controls plus per-flight random excitation."""
+    g = torch.Generator().manual_seed(seed)
+    dt = 1.0 / fps
+    N = int(duration * fps)
+    t = torch.arange(N, dtype=D) * dt
+    base = torch.zeros(N, 4, dtype=D)
+    base[:, 3] = 0.233 + 0.05 * torch.sin(2 * math.pi * t / 2.0)
+    base[:, 1] = 0.05 * torch.sin(2 * math.pi * t / 1.5)
+    base[:, 0] = 0.04 * torch.sin(2 * math.pi * t / 1.8)
+    u = base[None].repeat(K, 1, 1) + 0.04 * torch.randn(K, N, 4, generator=g, dtype=D)
+    x = hover_state((K,), 20.0)
+    xs = [x]
+    for j in range(N - 1):
+        # two hidden steps per frame; the local model index advances by 2 per frame
+        x = model.step(x, u[:, j], dt / 2, t=torch.full((K,), 2 * j))
+        x = model.step(x, u[:, j], dt / 2, t=torch.full((K,), 2 * j + 1))
+        xs.append(x)
+    X = torch.stack(xs, 1)
+    if noise:
+        X = X.clone()
+        X[..., 0:6] += noise * torch.randn(X[..., 0:6].shape, generator=g, dtype=D)
+    return X, u, torch.full((K,), N), dt
+
+
+def test_equal_weights_and_no_ridge_equal_least_squares():
+    crude = CrudeModel()
+    X, u, L, dt = _flights(crude, K=3, duration=3.0)
+    tau = (2 * torch.arange(X.shape[1]))[None].expand(3, -1)
+    lm = fit_local_models(X, u, L, tau, dt, dt / 2, 5, crude, LocalModelConfig(sigma_s=1e6, ridge=0.0, correct=False))
+    ls = identify(X, u, dt, L, iterations=0)
+    for t in range(5):
+        assert torch.allclose(lm.theta[t], ls.theta, rtol=1e-8, atol=1e-8)
+
+
+def _rollout_error(model, X, u, dt, horizon, starts, tv):
+    errs = []
+    for j0 in starts:
+        x = X[:, j0]
+        for i in range(horizon):
+            j = j0 + i
+            if tv:
+                x = model.step(x, u[:, j], dt / 2, t=torch.full((X.shape[0],), 2 * j))
+                x = model.step(x, u[:, j], dt / 2, t=torch.full((X.shape[0],), 2 * j + 1))
+            else:
+                x = model.step(x, u[:, j], dt)
+        errs.append(boxminus(x, X[:, j0 + horizon]))
+    return torch.stack(errs)  # (S, K, 12)
+
+
+def test_local_models_beat_the_crude_model_on_held_out_data(tmp_path):
+    """Truth: the collective gain and pitch damping change along the trajectory. The
+    local models fitted on aligned demos predict held-out flights better over 1 s, per
+    axis group, than the best single crude model."""
+    T = 400  # hidden steps (4 s at 100 Hz)
+    base = CrudeModel()
+    theta = base.theta.repeat(T, 1).clone()
+    s = torch.arange(T, dtype=D) / T
+    theta[:, PARAM_NAMES.index("C_4")] *= 1 + 0.35 * torch.sin(2 * math.pi * s)
+    theta[:, PARAM_NAMES.index("B_y")] *= 1 + 0.5 * torch.cos(2 * math.pi * s)
+    theta[:, PARAM_NAMES.index("D_2")] = 2.0 * torch.sin(4 * math.pi * s)
+    truth = TimeVaryingCrudeModel(theta)
+    X, u, L, dt = _flights(truth, K=6, duration=4.0, seed=1, noise=0.01)
+    train, test = slice(0, 5), slice(5, 6)
+    tau = (2 * torch.arange(X.shape[1]))[None].expand(5, -1)
+    crude = identify(X[train], u[train], dt, L[train]).model
+    lm = fit_local_models(X[train], u[train], L[train], tau, dt, dt / 2, T, crude, LocalModelConfig(sigma_s=0.4, ridge=5.0))
+    H = 50  # 1 s
+    starts = list(range(0, X.shape[1] - H - 1, 10))
+    e_crude = _rollout_error(crude, X[test], u[test], dt, H, starts, tv=False)
+    e_local = _rollout_error(lm.model, X[test], u[test], dt, H, starts, tv=True)
+    for name, sl in (("pos", slice(0, 3)), ("vel", slice(3, 6)), ("att", slice(6, 9)), ("rate", slice(9, 12))):
+        rc = e_crude[..., sl].norm(dim=-1).pow(2).mean().sqrt()
+        rl = e_local[..., sl].norm(dim=-1).pow(2).mean().sqrt()
+        assert rl < 0.7 * rc, (name, float(rl), float(rc))
+    # and the local thrust acceleration at the flown collective follows the truth (C_4
+    # and D_4 alone are nearly collinear within one window, which the ridge resolves)
+    u4 = u[train, :, 3].mean(0).repeat_interleave(2)[50:350]
+    c4, d4 = PARAM_NAMES.index("C_4"), PARAM_NAMES.index("D_4")
+    a_loc = lm.theta[50:350, c4] * u4 + lm.theta[50:350, d4]
+    a_true = theta[50:350, c4] * u4 + theta[50:350, d4]
+    a_glob = crude.theta[c4] * u4 + crude.theta[d4]
+    assert (a_loc - a_true).abs().mean() < 0.8 * (a_glob - a_true).abs().mean()
+    # round trip through files
+    save_local_models(tmp_path / "local", lm)
+    lm2 = load_local_models(tmp_path / "local")
+    assert torch.allclose(lm2.theta, lm.theta)
+
+
+def test_bad_inputs():
+    crude = CrudeModel()
+    X, u, L, dt = _flights(crude, K=2, duration=1.0)
+    with pytest.raises(ValueError, match="sigma_s"):
+        fit_local_models(X, u, L, torch.zeros(2, X.shape[1], dtype=torch.long), dt, dt / 2, 10, crude, LocalModelConfig(sigma_s=0))
+    with pytest.raises(ValueError, match="tau must be"):
+        fit_local_models(X, u, L, torch.zeros(2, 3, dtype=torch.long), dt, dt / 2, 10, crude)
