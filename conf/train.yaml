@@ -31,6 +31,10 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   drift: true
   covariance: diag
 
+local_models:         # paper section 4; null to skip
+  sigma_s: 1.0        # time bandwidth of the weights exp(-(t - t')^2 / sigma^2), s
+  ridge: 20.0         # pull toward the crude model, in samples
+
 dtype: float64
 device: cpu
 threads: null

@@ -8,6 +8,7 @@ Outputs in ``out_dir``::
     alignment.json   per demo: episode index, tau (hidden step of every frame), d
     noise.json       the learned noise standard deviations per block, and d
     summary.json     objective per iteration, timings, sizes, inputs
+    local_models.*   the local models of section 4 (theta per hidden step, safetensors + JSON)
     checkpoint.pt    EM state after the last iteration (``resume=true`` continues from it)
     tb/              TensorBoard: objective, noise, alignment/path/bias figures
 """
@@ -160,6 +161,18 @@ def run_train(cfg: dict) -> dict:
         task=tasks[0] if len(tasks) == 1 else "learned",
         overwrite=True,
     )
+    local = None
+    lm_cfg = cfg.get("local_models")
+    if lm_cfg is not None and lm_cfg is not False:
+        from ..models.local import LocalModelConfig, fit_local_models, save_local_models
+
+        t0 = time.perf_counter()
+        local = fit_local_models(
+            demos.state, demos.action, demos.lengths, learned.tau.clamp(min=0), demos.dt, learned.dt,
+            learned.state.shape[0], model, LocalModelConfig(**dict(lm_cfg)),
+        )  # fmt: skip
+        save_local_models(out / "local_models", local)
+        t_local = time.perf_counter() - t0
     d = learned.log_d.exp()
     write_json(
         out / "alignment.json",
@@ -189,7 +202,8 @@ def run_train(cfg: dict) -> dict:
         "iterations": len(learned.objective),
         "objective": learned.objective,
         "history": learned.history,
-        "timings_s": {"load": t_load, "learn": t_learn, **learned.timings},
+        "timings_s": {"load": t_load, "learn": t_learn, **learned.timings, **({"local_models": t_local} if local is not None else {})},
+        "local_models": None if local is None else {"sigma_s": local.sigma_s, "ridge": local.ridge, "steps": int(local.theta.shape[0])},
         "model": {"params": (cfg.get("model") or {}).get("params"), "names": list(model.param_names)},
         "priors": priors,
         "device": str(device),
