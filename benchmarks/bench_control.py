@@ -1,0 +1,292 @@
+"""Receding-horizon control step: heli_torch vs mpc.pytorch vs crocoddyl, same process.
+
+One control step = one re-solve over a 40-step (2 s at 20 Hz) horizon with one
+iLQR/DDP iteration, warm-started from the previous step. Real-time factor = control
+period (0.05 s) / time per step.
+
+- heli_torch: RecedingHorizonController on the crude model (13-D state, quaternion
+  tangent 12-D, box-constrained controls), flying a climbing turn in closed loop on the
+  exact model with small process noise. Linearisation "fd" (default) and "autodiff".
+- mpc.pytorch (pip ``mpc``): MPC(lqr_iter=1, AUTO_DIFF) on the same crude-model step
+  (it treats the 13 values as Euclidean), quadratic tracking cost, box bounds.
+- crocoddyl (pip ``crocoddyl``): FDDP, maxiter=1, on a 13-D free-flyer (pinocchio free
+  flyer, 5 kg, the crude model's inertia) with 4 thrusters, RK4, the same horizon.
+
+Also: heli_torch with 2 intra-op threads, 8 flights batched, "autodiff", and a
+benchmark-only lean crude-model derivative (same equations, fewer ops); the floor rows
+time the model's own 41 sequential steps. Methods run round robin, so that a busy
+machine slows each alike; medians and minima are printed.
+
+Run: ``.venv/bin/python benchmarks/bench_control.py [--steps 30] [--slow-steps 4] [--skip-peers]``
+Missing peers are reported and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+import warnings
+
+import torch
+
+from heli_torch.control import RecedingHorizonController
+from heli_torch.dynamics import CrudeModel
+from heli_torch.state import boxplus, hover_state
+
+DT, H = 0.05, 40
+Q = torch.tensor([1.0] * 3 + [0.1] * 3 + [1.0] * 3 + [0.1] * 3, dtype=torch.float64)
+
+
+def _bump(t, t0, t1):
+    s = ((t - t0) / (t1 - t0)).clamp(0, 1)
+    return 0.5 - 0.5 * torch.cos(2 * math.pi * s)
+
+
+class LeanCrudeModel(CrudeModel):
+    """Benchmark-only prototype, not library code: the crude model's derivative (same
+    equations, no rotor) in ~25 tensor ops instead of ~450, to show how much of a control
+    step is the model's op count. Checked against :class:`CrudeModel` before timing.
+
+    ``R(q)`` and ``q * (0, w)`` are quadratic/bilinear in their inputs, so each is one
+    product with a constant tensor; the accelerations are one product of the features
+    ``(v_body, w, u, 1, qr, pr, pq)`` with a (14, 6) matrix built from theta."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        from heli_torch.geometry import quat_mul, skew
+
+        def rot(q):  # R(q) - I = 2 w [v]x + 2 [v]x^2, as geometry.quat_rotate (any |q|)
+            w, v = q[:1], q[1:]
+            return 2 * w * skew(v) + 2 * (torch.outer(v, v) - (v @ v) * torch.eye(3, dtype=q.dtype))
+
+        q0 = torch.randn(4, dtype=torch.float64)
+        C = 0.5 * torch.func.hessian(rot)(q0)  # (3, 3, 4, 4), exact (quadratic)
+        self.register_buffer("_Cr", C.permute(2, 3, 0, 1).reshape(16, 9))
+        self.register_buffer("_I3", torch.eye(3, dtype=torch.float64))
+        pure = lambda q, w: 0.5 * quat_mul(q, torch.cat((w.new_zeros(1), w)))  # noqa: E731
+        T = torch.func.jacrev(lambda q: torch.func.jacrev(pure, argnums=1)(q, torch.zeros(3, dtype=torch.float64)))(q0)
+        self.register_buffer("_Tq", T.permute(2, 1, 0).reshape(12, 4))  # qdot = (q x w) @ Tq
+        th = dict(zip(self.param_names, self.theta.tolist()))
+        M = torch.zeros(14, 6, dtype=torch.float64)  # rows: ub vb wb p q r u1 u2 u3 u4 1 qr pr pq
+        M[0, 0], M[1, 1], M[2, 2] = th["A_x"], th["A_y"], th["A_z"]
+        M[3, 3], M[4, 4], M[5, 5] = th["B_x"], th["B_y"], th["B_z"]
+        M[6, 3], M[7, 4], M[8, 5], M[9, 2] = th["C_1"], th["C_2"], th["C_3"], th["C_4"]
+        M[10] = torch.tensor([0.0, th["D_0"], th["D_4"], th["D_1"], th["D_2"], th["D_3"]], dtype=torch.float64)
+        M[11, 3], M[12, 4], M[13, 5] = th["E_x"], th["E_y"], th["E_z"]
+        self.register_buffer("_M", M)
+        self.register_buffer("_g", torch.tensor([0.0, 0.0, 9.80665], dtype=torch.float64))
+
+    def derivative(self, x, u, t=None, bias=None):
+        q, w, v = x[..., 6:10], x[..., 10:13], x[..., 3:6]
+        R = ((q[..., :, None] * q[..., None, :]).flatten(-2) @ self._Cr).unflatten(-1, (3, 3)) + self._I3
+        vb = (v[..., None, :] @ R)[..., 0, :]  # R^T v
+        prods = w[..., [1, 0, 0]] * w[..., [2, 2, 1]]
+        phi = torch.cat((vb, w, u, torch.ones_like(w[..., :1]), prods), -1)
+        a = phi @ self._M
+        if bias is not None:
+            a = a + bias
+        vdot = (R @ a[..., :3, None])[..., 0] + self._g
+        qdot = (q[..., :, None] * w[..., None, :]).flatten(-2) @ self._Tq
+        return torch.cat((v, vdot, qdot, a[..., 3:6]), -1)
+
+
+def reference(model: CrudeModel, T: int):
+    """A climbing turn of T steps from hover (feasible for the crude model)."""
+    t = torch.arange(T, dtype=torch.float64) * DT
+    u = torch.zeros(T, 4, dtype=torch.float64)
+    u[:, 3] = model.hover_collective() + 0.08 * _bump(t, 0.0, T * DT)
+    u[:, 0] = 0.03 * _bump(t, 0.2, T * DT * 0.8)
+    u[:, 1] = -0.02 * _bump(t, 0.1, T * DT * 0.5)
+    u[:, 2] = 0.06 * _bump(t, 0.3, T * DT)
+    x = model.rollout(hover_state(), u[:-1], DT)
+    return x, u
+
+
+SIGMA = torch.tensor([1e-3] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-2] * 3, dtype=torch.float64)
+
+
+def make_ours(model, xr, ur, batch, linearization, threads):
+    """One closed-loop control step per call (process noise on the exact model);
+    returns the seconds of the re-solve."""
+    mpc = RecedingHorizonController(model, xr, ur, Q=Q, R=0.1, S=1.0, horizon=H, iters_per_step=1,
+                                    linearization=linearization)  # fmt: skip
+    mpc.full_horizon_solve()
+    gen = torch.Generator().manual_seed(0)
+    state = {"x": xr[0].expand(batch, -1).clone()}
+
+    def step(t):
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        u = mpc.act(state["x"], t)
+        dt = time.perf_counter() - t0
+        noise = torch.randn(batch, 12, generator=gen, dtype=torch.float64) * SIGMA
+        state["x"] = boxplus(model.step(state["x"], u, DT), noise)
+        return dt
+
+    return step
+
+
+def make_floor(model, xr, ur):
+    """The model's own sequential rollout over the horizon: the floor of a forward pass."""
+    x, u = xr[None, 0], ur[None, 0]
+
+    def step(t):
+        torch.set_num_threads(1)
+        t0 = time.perf_counter()
+        for _ in range(H + 1):
+            model.step(x, u, DT)
+        return time.perf_counter() - t0
+
+    return step
+
+
+def make_mpc_pytorch(model, xr, ur):
+    warnings.filterwarnings("ignore", category=UserWarning)  # its deprecated torch.lu calls
+    from mpc import mpc as mpcp
+
+    n, m = 13, 4
+
+    class Dyn(torch.nn.Module):
+        def forward(self, x, u):
+            return model.step(x, u, DT)
+
+    w = torch.cat((torch.tensor([1.0] * 3 + [0.1] * 3 + [1.0] * 4 + [0.1] * 3, dtype=torch.float64),
+                   torch.full((m,), 0.1, dtype=torch.float64)))  # fmt: skip
+    C = torch.diag(w).expand(H, 1, n + m, n + m)
+    dyn = Dyn()
+    state = {"x": xr[0][None].clone(), "u": ur[:H, None].clone()}
+    ones = torch.ones(H, 1, m, dtype=torch.float64)
+
+    def step(t):
+        torch.set_num_threads(1)
+        tau = torch.arange(t, t + H).clamp(max=xr.shape[0] - 1)
+        target = torch.cat((xr[tau], ur[tau]), -1)[:, None]  # (H, 1, n+m)
+        c = -(C @ target[..., None])[..., 0]
+        ctrl = mpcp.MPC(n, m, H, u_lower=-ones, u_upper=ones, u_init=state["u"], lqr_iter=1,
+                        grad_method=mpcp.GradMethods.AUTO_DIFF, exit_unconverged=False, backprop=False,
+                        verbose=-1, n_batch=1)  # fmt: skip
+        t0 = time.perf_counter()
+        _, u_sol, _ = ctrl(state["x"], mpcp.QuadCost(C, c), dyn)
+        dt = time.perf_counter() - t0
+        state["x"] = model.step(state["x"], u_sol[0], DT)
+        state["u"] = torch.cat((u_sol[1:], u_sol[-1:]), 0).detach()
+        return dt
+
+    return step
+
+
+def make_crocoddyl():
+    import crocoddyl
+    import numpy as np
+    import pinocchio as pin
+
+    pm = pin.Model()
+    jid = pm.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root_joint")
+    pm.appendBodyToJoint(jid, pin.Inertia(5.0, np.zeros(3), np.diag([0.18, 0.34, 0.28])), pin.SE3.Identity())
+    state = crocoddyl.StateMultibody(pm)
+    thrusters = []
+    for i, (px, py) in enumerate(((0.3, 0.0), (0.0, 0.3), (-0.3, 0.0), (0.0, -0.3))):
+        M = pin.SE3(np.eye(3), np.array([px, py, 0.0]))
+        kind = crocoddyl.ThrusterType.CW if i % 2 == 0 else crocoddyl.ThrusterType.CCW
+        thrusters.append(crocoddyl.Thruster(M, 0.02, kind, -40.0, 40.0))
+    act = crocoddyl.ActuationModelFloatingBaseThrusters(state, thrusters)
+    nu = act.nu
+    x_goal = state.zero()
+    x_goal[:3] = [1.0, 0.5, 1.0]
+    u_hover = np.full(nu, 5.0 * 9.81 / 4)
+
+    def node():
+        costs = crocoddyl.CostModelSum(state, nu)
+        costs.addCost("x", crocoddyl.CostModelResidual(state, crocoddyl.ResidualModelState(state, x_goal, nu)), 1.0)
+        costs.addCost("u", crocoddyl.CostModelResidual(state, crocoddyl.ResidualModelControl(state, u_hover)), 0.1)
+        dam = crocoddyl.DifferentialActionModelFreeFwdDynamics(state, act, costs)
+        return crocoddyl.IntegratedActionModelRK(dam, crocoddyl.RKType.four, DT)
+
+    problem = crocoddyl.ShootingProblem(state.zero(), [node() for _ in range(H)], node())
+    solver = crocoddyl.SolverFDDP(problem)
+    warm = {"xs": [state.zero()] * (H + 1), "us": [u_hover] * H, "x": state.zero()}
+
+    def step(t):
+        problem.x0 = warm["x"]
+        t0 = time.perf_counter()
+        solver.solve(warm["xs"], warm["us"], 1, False)
+        dt = time.perf_counter() - t0
+        warm["x"] = np.array(solver.xs[1])
+        warm["xs"] = list(solver.xs[1:]) + [solver.xs[-1]]
+        warm["us"] = list(solver.us[1:]) + [solver.us[-1]]
+        return dt
+
+    return step
+
+
+def _row(name, times, base=None):
+    """Median and minimum time per step (the minimum is robust to preemption on a busy
+    machine), real-time factors, and the ratio to ours (median)."""
+    med, best = statistics.median(times), min(times)
+    ratio = "" if base is None else f"{med / base:.2f}x"
+    print(f"{name:56s} {1e3 * med:9.2f} {1e3 * best:9.2f} {DT / med:8.2f}x {DT / best:8.2f}x {ratio:>9s}")
+    return med
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=30, help="timed control steps per method")
+    ap.add_argument("--slow-steps", type=int, default=4, help="timed steps for mpc.pytorch (seconds each)")
+    ap.add_argument("--skip-peers", action="store_true")
+    args = ap.parse_args()
+
+    model, lean = CrudeModel(), LeanCrudeModel()
+    xs, us = torch.randn(16, 13, dtype=torch.float64), torch.randn(16, 4, dtype=torch.float64)
+    gap = (lean.step(xs, us, DT) - model.step(xs, us, DT)).abs().max().item()
+    T = args.steps + H + 10
+    xr, ur = reference(model, T)
+    t0 = time.perf_counter()
+    RecedingHorizonController(model, xr, ur, Q=Q, R=0.1, S=1.0, horizon=H).full_horizon_solve()
+    t_full = time.perf_counter() - t0
+
+    runners = {}  # name -> (step function, number of timed steps)
+    for th in (1, 2):
+        runners[f"heli_torch ilqr fd, 1 flight, {th} thread(s)"] = (make_ours(model, xr, ur, 1, "fd", th), args.steps)
+    runners["heli_torch ilqr fd, 8 flights, 1 thread"] = (make_ours(model, xr, ur, 8, "fd", 1), args.steps)
+    runners["heli_torch ilqr autodiff, 1 flight, 1 thread"] = (make_ours(model, xr, ur, 1, "autodiff", 1), args.steps)
+    runners["heli_torch ilqr fd, 1 flight, lean model step*"] = (make_ours(lean, xr, ur, 1, "fd", 1), args.steps)
+    runners["heli_torch ilqr fd, 8 flights, lean model step*"] = (make_ours(lean, xr, ur, 8, "fd", 1), args.steps)
+    runners[f"  floor: {H + 1} sequential crude-model steps"] = (make_floor(model, xr, ur), args.steps)
+    runners[f"  floor: {H + 1} sequential lean* model steps"] = (make_floor(lean, xr, ur), args.steps)
+    if not args.skip_peers:
+        try:
+            name = "mpc.pytorch MPC lqr_iter=1 AUTO_DIFF, 13 states"
+            runners[name] = (make_mpc_pytorch(model, xr, ur), args.slow_steps)
+        except ImportError as e:
+            print(f"mpc.pytorch not available ({e}); pip install mpc")
+        try:
+            runners["crocoddyl FDDP maxiter=1, 13-D free flyer, 4 thrusters"] = (make_crocoddyl(), args.steps)
+        except ImportError as e:
+            print(f"crocoddyl not available ({e}); pip install crocoddyl")
+
+    # round robin, so that a busy machine slows every method alike; 2 warm-up steps each
+    times = {name: [] for name in runners}
+    for t in range(args.steps + 2):
+        for name, (step, n) in runners.items():
+            if t < n + 2:
+                dt = step(t)
+                if t >= 2:
+                    times[name].append(dt)
+    torch.set_num_threads(1)
+
+    print(f"horizon {H} steps x {DT} s, 1 iteration per step, crude model (13-D state); torch {torch.__version__}; "
+          f"{args.steps} timed steps, round robin")  # fmt: skip
+    print(f"full-horizon solve over {T - 1} steps (crude model, fd): {t_full:.2f} s")
+    print(f"{'method':56s} {'ms med':>9s} {'ms min':>9s} {'RT med':>9s} {'RT min':>9s} {'vs ours':>9s}")
+    base = None
+    for name, v in times.items():
+        med = _row(name, v, base)
+        base = med if base is None else base
+    print(f"* benchmark-only prototype of the crude-model derivative in ~25 ops; max |step difference| {gap:.1e}")
+    print("RT = real-time factor, control period 0.05 s / time per step; 'vs ours' = median / first row")
+
+
+if __name__ == "__main__":
+    main()
