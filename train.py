@@ -19,7 +19,7 @@ os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
 
 
 def _priors_library() -> dict:
-    return {p.stem: OmegaConf.to_container(OmegaConf.load(p)) for p in sorted((HERE / "conf" / "priors").glob("*.yaml"))}
+    return {p.stem: OmegaConf.to_container(OmegaConf.load(p)) for p in sorted((HERE / "conf" / "prior_sets").glob("*.yaml"))}
 
 
 @hydra.main(config_path="conf", config_name="train", version_base=None)

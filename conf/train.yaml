@@ -17,7 +17,8 @@ model:
   params: ${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/model/sim_crude.json   # crude model identified on simulator flights
   rotor: false
 
-# prior knowledge (paper 2.2.3): "auto" = conf/priors/<task>.yaml if it exists, else none;
+# prior knowledge (paper 2.2.3): "auto" = conf/prior_sets/<task>.yaml if it exists, else none;
+# a name = that file (e.g. priors=none);
 # or a list of {kind: stay_in_place|plane|altitude|custom, sigma, start, end, value, normal, fn}
 priors: auto
 

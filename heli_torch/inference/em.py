@@ -40,7 +40,7 @@ from .trajectory import (
     _tie,
     alignment_cost,
     build_observations,
-    compress_observations,
+    compress_information,
     initial_alignment,
     initial_hidden,
     linearize_transitions,
@@ -188,7 +188,7 @@ def learn_trajectory(
             timings["linearize"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
-            yc, Hc, mc, corr = compress_observations(obs.y, obs.H, obs.mask)
+            yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
             m0 = _prior_mean(z_init0, z, layout)
             ssm = LinearGaussianSSM(
                 F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
@@ -205,7 +205,11 @@ def learn_trajectory(
         t0 = time.perf_counter()
         if cfg.learn_noise:
             Sq = _process_second_moment(F, c, sm.mean, sm.cov, sm.cross_cov)
-            Q = _tie(Sq, T - 1, layout, cfg.covariance == "full", floors)
+            Q_new = _tie(Sq, T - 1, layout, cfg.covariance == "full", floors)
+            if layout.drift and not cfg.learn_drift_noise:
+                for k in range(K):
+                    Q_new[layout.D(k), layout.D(k)] = Q[layout.D(k), layout.D(k)]
+            Q = Q_new
             Sy, cnt = _observation_second_moment(obs, sm.mean, sm.cov, rows)
             Sy = Sy / cnt.clamp(min=1)
             Sy = 0.5 * (Sy + Sy.T)
@@ -255,7 +259,7 @@ def learn_trajectory(
         slots = slots_from_tau(state, action, gamma, tau, T)
         F, c = linearize_transitions(model, z, layout, dt_h)
         obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
-        yc, Hc, mc, corr = compress_observations(obs.y, obs.H, obs.mask)
+        yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
         ssm = LinearGaussianSSM(
             F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
             R=torch.eye(n, dtype=dtype, device=dev)[None], m0=_prior_mean(z_init0, z, layout), P0=P0,

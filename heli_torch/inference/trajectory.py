@@ -75,11 +75,16 @@ class TrajectoryLearningConfig:
     drift: bool = True
     covariance: str = "diag"  # "diag" | "full" (process and observation noise)
     learn_noise: bool = True
+    # Deviation: the drift variance Sigma^(delta) is prior knowledge (how fast a pilot
+    # wanders), not learned by default: learned freely, EM lets the drift random walk
+    # absorb every position residual (the position observation noise collapses to ~0)
+    # and the positions stop informing the alignment.
+    learn_drift_noise: bool = False
     # initial noise levels
     sigma_state: Sequence[float] = (0.005, 0.005, 0.005, 0.02, 0.02, 0.02, 0.003, 0.003, 0.003, 0.05, 0.05, 0.05)
     sigma_control: float = 0.03
     sigma_bias: Sequence[float] = (0.1, 0.1, 0.2, 0.5, 0.5, 0.5)
-    sigma_drift: float = 0.02
+    sigma_drift: float = 0.01
     sigma_obs_state: Sequence[float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 0.3, 0.3, 0.3)
     sigma_obs_control: float = 0.1
     sigma_obs_bias: Sequence[float] = (2.0, 2.0, 3.0, 5.0, 5.0, 5.0)
@@ -303,19 +308,22 @@ def linearize_transitions(model: DynamicsModel, z: HiddenTrajectory, layout: Lay
 
 @dataclass
 class Observations:
-    """Linearised observations of the hidden steps, ``y_t = H_t dz_t + v``, with
-    ``m = K * 22 + (prior rows)`` rows per step, whitened so that ``Cov(v) = I``:
-    ``y (T, m)``, ``H (T, m, n)``, ``mask (T, m)``. ``raw`` keeps the unwhitened demo
-    residuals and Jacobians ``(T, K, 22[, n])`` for the M-step."""
+    """Linearised, whitened observations of the hidden steps in information form:
+    ``J_t = sum H_i^T H_i (T, n, n)``, ``h_t = sum H_i^T y_i (T, n)`` over the observed
+    rows ``i`` at step t (demo slots and priors), ``rows (T,)`` their number and ``yy =
+    sum |y_i|^2``; this is all the smoother needs (see :func:`compress_information`).
+    The slot-level residuals ``r0 (M, 22)``, Jacobians ``H (M, 22, n)`` (unwhitened),
+    steps ``t (M,)`` and weights ``w (M,)`` are kept for the M-step."""
 
-    y: Tensor
-    H: Tensor
-    mask: Tensor
-    slot_y: Tensor  # (T, K, 22) residuals about the nominal, unwhitened
-    slot_H: Tensor  # (T, K, 22, n)
-    slot_mask: Tensor  # (T, K)
+    J: Tensor
+    h: Tensor
+    rows: Tensor
+    yy: Tensor
+    slot_r: Tensor
+    slot_H: Tensor
+    slot_t: Tensor
+    slot_w: Tensor
     logdet_R: Tensor  # scalar: sum over observed rows of log det of their noise covariance
-    slot_w: Tensor  # (T, K) slot weights (1 for hard alignment)
 
 
 @dataclass
@@ -442,37 +450,39 @@ def _prior_rows(z: HiddenTrajectory, priors: list[tuple[Prior, Tensor, Tensor]],
 
 
 def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs_chol: Tensor, priors) -> Observations:
-    """Assemble the whitened observation model.
+    """Assemble the whitened observation model in information form.
 
     Each slot is whitened by ``sqrt(w) L^{-1}`` with ``Sigma^(y) = L L^T`` the observation
     covariance (state, control and bias noise): ``y' = sqrt(w) L^{-1} r0``,
-    ``H' = sqrt(w) L^{-1} H``, so the smoother sees unit noise.
+    ``H' = sqrt(w) L^{-1} H``, so the smoother sees unit noise; prior rows are whitened
+    by ``1/sigma``. Only the per-step sums ``J_t, h_t`` are formed (no dense
+    ``(T, 22 K, n)`` matrix).
     """
     T, K = slots.w.shape
     n = layout.dim
     r, H, tt, kk, w = _demo_residuals(z, slots, layout)
     rows = OBS_DIM if layout.bias else 16
-    slot_y = r.new_zeros(T, K, OBS_DIM)
-    slot_H = r.new_zeros(T, K, OBS_DIM, n)
-    slot_mask = torch.zeros(T, K, dtype=torch.bool, device=r.device)
-    slot_w = r.new_zeros(T, K)
-    slot_y[tt, kk] = r
-    slot_H[tt, kk] = H
-    slot_mask[tt, kk] = True
-    slot_w[tt, kk] = w
-    sw = slot_w.sqrt()[..., None]
-    Linv_y = torch.linalg.solve_triangular(obs_chol, slot_y[..., :rows, None], upper=False)[..., 0] * sw
-    Linv_H = torch.linalg.solve_triangular(obs_chol, slot_H[..., :rows, :], upper=False) * sw[..., None]
+    sw = w.sqrt()[:, None]
+    yw = torch.linalg.solve_triangular(obs_chol, r[:, :rows, None], upper=False)[..., 0] * sw
+    Hw = torch.linalg.solve_triangular(obs_chol, H[:, :rows, :], upper=False) * sw[..., None]
+    J = r.new_zeros(T, n, n).index_add_(0, tt, Hw.transpose(-1, -2) @ Hw)
+    h = r.new_zeros(T, n).index_add_(0, tt, (Hw.transpose(-1, -2) @ yw[..., None])[..., 0])
+    nrows = torch.zeros(T, dtype=torch.long, device=r.device).index_add_(0, tt, torch.full_like(tt, rows))
+    yy = (yw * yw).sum()
     py, pH, pm = _prior_rows(z, priors, layout)
-    y = torch.cat((Linv_y.reshape(T, K * rows), py), 1)
-    Hw = torch.cat((Linv_H.reshape(T, K * rows, n), pH), 1)
-    mask = torch.cat((slot_mask[..., None].expand(T, K, rows).reshape(T, K * rows), pm), 1)
+    if py.shape[1]:
+        pHm = pH * pm[..., None]
+        pym = py * pm
+        J = J + pHm.transpose(-1, -2) @ pHm
+        h = h + (pHm.transpose(-1, -2) @ pym[..., None])[..., 0]
+        nrows = nrows + pm.sum(1)
+        yy = yy + (pym * pym).sum()
     # log det of the unwhitened noise covariance of every observed row (the likelihood
     # of the residuals is that of the whitened ones times |det(whitening)|)
-    logdet = (2 * torch.log(torch.diagonal(obs_chol)).sum() * slot_mask.sum() - rows * torch.log(w).sum())
+    logdet = 2 * torch.log(torch.diagonal(obs_chol)).sum() * tt.numel() - rows * torch.log(w).sum()
     for (p, v, _), m in zip(priors, _split_prior_masks(pm, priors)):
         logdet = logdet + 2 * math.log(p.sigma) * m.sum()
-    return Observations(y, Hw, mask, slot_y, slot_H, slot_mask, logdet, slot_w)
+    return Observations(J, h, nrows, yy, r, H, tt, w, logdet)
 
 
 def _split_prior_masks(pm: Tensor, priors) -> list[Tensor]:
@@ -501,11 +511,9 @@ def _observation_second_moment(obs: Observations, mean, cov, rows: int) -> tuple
     """``sum_slots w E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
     ``sum w``. (With soft alignment the scatter of the frames around their slot mean is
     not included: a slight underestimate of the observation noise.)"""
-    m = obs.slot_mask
-    Hm = obs.slot_H[m][:, :rows]  # (M, rows, n)
-    tt = m.nonzero(as_tuple=True)[0]
-    w = obs.slot_w[m]
-    res = obs.slot_y[m][:, :rows] - (Hm @ mean[tt][:, :, None])[..., 0]
+    Hm = obs.slot_H[:, :rows]  # (M, rows, n)
+    tt, w = obs.slot_t, obs.slot_w
+    res = obs.slot_r[:, :rows] - (Hm @ mean[tt][:, :, None])[..., 0]
     S = res[:, :, None] * res[:, None, :] + Hm @ cov[tt] @ Hm.transpose(-1, -2)
     return (S * w[:, None, None]).sum(0), w.sum()
 
@@ -577,28 +585,31 @@ def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var:
     return 0.5 * d2.clamp(min=0)
 
 
-def compress_observations(y: Tensor, H: Tensor, mask: Tensor, rel_tol: float = 1e-12) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Exact information-form compression of whitened observations ``y = H x + v``,
-    ``v ~ N(0, I_m)``, to at most ``n`` rows per step.
+def compress_information(J: Tensor, h: Tensor, rows: Tensor, yy: Tensor, rel_tol: float = 1e-12):
+    """Exact compression of whitened observations ``y = H x + v``, ``v ~ N(0, I_m)``, given
+    in information form ``J = H^T H``, ``h = H^T y``, to at most ``n`` rows per step.
 
-    With ``J = H^T H = V diag(lam) V^T`` and ``h = H^T y``, the pseudo-observation
-    ``y' = lam^{-1/2} V^T h = lam^{1/2} V^T x + v'``, ``v' ~ N(0, I_r)`` (rows with
-    ``lam > 0``), has the same likelihood function of ``x``, and
-    ``log p(y) = log p(y') - 1/2 (|y|^2 - |y'|^2) - 1/2 (m - r) log(2 pi)``;
-    that correction (summed over t) is returned with ``y' (T, n)``, ``H' (T, n, n)``,
-    ``mask' (T, n)``. The smoother then works with n-row observations instead of
-    m = 22 K + priors.
+    With ``J = V diag(lam) V^T``, the pseudo-observation ``y' = lam^{-1/2} V^T h =
+    lam^{1/2} V^T x + v'``, ``v' ~ N(0, I_r)`` (rows with ``lam > 0``), has the same
+    likelihood function of ``x`` (``h`` lies in the range of ``J``), and
+    ``log p(y) = log p(y') - 1/2 (|y|^2 - |y'|^2) - 1/2 (m - r) log(2 pi)``. Returns
+    ``y' (T, n)``, ``H' (T, n, n)``, ``mask' (T, n)`` and that correction (summed over t).
     """
-    Hm = H * mask[..., None]
-    ym = y * mask
-    J = Hm.transpose(-1, -2) @ Hm
-    h = (Hm.transpose(-1, -2) @ ym[..., None])[..., 0]
     lam, V = torch.linalg.eigh(0.5 * (J + J.transpose(-1, -2)))
     keep = lam > rel_tol * lam.amax(-1, keepdim=True).clamp(min=1e-300)
     lam_k = torch.where(keep, lam, torch.ones_like(lam))
     yp = torch.where(keep, (V.transpose(-1, -2) @ h[..., None])[..., 0] / lam_k.sqrt(), torch.zeros_like(lam))
     Hp = torch.where(keep[..., None], lam_k.sqrt()[..., None] * V.transpose(-1, -2), torch.zeros_like(V))
-    m_t = mask.sum(-1)
     r_t = keep.sum(-1)
-    corr = -0.5 * ((ym * ym).sum() - (yp * yp).sum()) - 0.5 * math.log(2 * math.pi) * (m_t - r_t).sum()
+    corr = -0.5 * (yy - (yp * yp).sum()) - 0.5 * math.log(2 * math.pi) * (rows - r_t).sum()
     return yp, Hp, keep, corr
+
+
+def compress_observations(y: Tensor, H: Tensor, mask: Tensor, rel_tol: float = 1e-12):
+    """:func:`compress_information` of dense whitened observations ``y (T, m)``,
+    ``H (T, m, n)`` with a row mask ``(T, m)``."""
+    Hm = H * mask[..., None]
+    ym = y * mask
+    J = Hm.transpose(-1, -2) @ Hm
+    h = (Hm.transpose(-1, -2) @ ym[..., None])[..., 0]
+    return compress_information(J, h, mask.sum(-1), (ym * ym).sum(), rel_tol)

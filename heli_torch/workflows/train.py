@@ -71,7 +71,7 @@ def resolve_priors(spec, tasks: list[str], library: dict) -> list:
         return list(library.get(tasks[0], [])) if len(tasks) == 1 else []
     if isinstance(spec, str):
         if spec not in library:
-            raise CommandError(f"priors: no prior set named {spec!r}; available: {sorted(library)} (conf/priors/)")
+            raise CommandError(f"priors: no prior set named {spec!r}; available: {sorted(library)} (conf/prior_sets/)")
         return list(library[spec])
     return list(spec)
 
