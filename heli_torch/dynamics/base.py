@@ -41,7 +41,9 @@ def rigid_body_derivative(x: Tensor, accel: Tensor) -> Tensor:
     w = x[..., RATE]
     vdot = quat_rotate(q, accel[..., 0:3])
     vdot = vdot + vdot.new_tensor([0.0, 0.0, GRAVITY])
-    qdot = 0.5 * quat_mul(q, torch.cat((torch.zeros_like(w[..., :1]), w), dim=-1))
+    # q * (0, w) = (-v.w, q_w w + v x w), written out (fewer ops than quat_mul)
+    qv = q[..., 1:]
+    qdot = 0.5 * torch.cat((-(qv * w).sum(-1, keepdim=True), q[..., :1] * w + torch.linalg.cross(qv, w)), dim=-1)
     return torch.cat((x[..., 3:6], vdot, qdot, accel[..., 3:6], accel[..., 6:]), dim=-1)
 
 

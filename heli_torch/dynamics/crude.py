@@ -167,14 +167,52 @@ def _split_theta(theta: Tensor, rotor: bool) -> list[Tensor]:
     return [theta[..., idx] for idx in axis_param_index(rotor)]
 
 
+# Dense form of the same equations, for speed (one matmul instead of ~50 small ops):
+# a = phi(x, u) @ M(theta), phi = (u_b, v_b, w_b, p, q, r, u1 s, u2 s, u3 s, u4 s, s, 1, qr, pr, pq).
+_DENSE_FEATURES = ("ub", "vb", "wb", "p", "q", "r", "u1s", "u2s", "u3s", "u4s", "s", "one", "qr", "pr", "pq")
+_DENSE_ENTRIES = (  # (parameter, feature, axis)
+    ("A_x", "ub", 0), ("A_y", "vb", 1), ("D_0", "one", 1), ("A_z", "wb", 2), ("C_4", "u4s", 2), ("D_4", "s", 2),
+    ("B_x", "p", 3), ("C_1", "u1s", 3), ("D_1", "one", 3), ("E_x", "qr", 3),
+    ("B_y", "q", 4), ("C_2", "u2s", 4), ("D_2", "one", 4), ("E_y", "pr", 4),
+    ("B_z", "r", 5), ("C_3", "u3s", 5), ("D_3", "one", 5), ("E_z", "pq", 5),
+)  # fmt: skip
+_SELECT_CACHE: dict = {}
+
+
+def _selection(dtype, device) -> Tensor:
+    key = (dtype, device)
+    if key not in _SELECT_CACHE:
+        S = torch.zeros(len(PARAM_NAMES), len(_DENSE_FEATURES) * 6, dtype=dtype, device=device)
+        for name, feat, axis in _DENSE_ENTRIES:
+            S[PARAM_NAMES.index(name), _DENSE_FEATURES.index(feat) * 6 + axis] = 1.0
+        _SELECT_CACHE[key] = S
+    return _SELECT_CACHE[key]
+
+
 def crude_accel(
     x: Tensor, u: Tensor, theta: Tensor, rotor: bool = False, omega0: float = NOMINAL_ROTOR_SPEED
 ) -> Tensor:
     """Accelerations ``(..., 6 or 7)`` of the crude model with parameters ``theta``
-    (``(..., 18)`` or ``(..., 24)`` with the rotor terms, broadcast over the batch)."""
-    feats = crude_features(x, u, rotor, omega0)
-    thetas = _split_theta(theta, rotor)
-    return torch.stack([(f * th).sum(-1) for f, th in zip(feats, thetas)], dim=-1)
+    (``(..., 18)`` or ``(..., 24)`` with the rotor terms, broadcast over the batch).
+
+    Computed as ``phi(x, u) @ M(theta)`` with the 15 distinct regressors of
+    :func:`crude_features` and ``M`` the (15, 6) matrix that places every parameter;
+    the tests check it against the per-axis features."""
+    vb = quat_rotate_inv(x[..., QUAT], x[..., VEL])
+    w = x[..., RATE]
+    s = _rotor_scale(x, rotor, omega0)[..., None]
+    one = torch.ones_like(s)
+    prods = w[..., [1, 0, 0]] * w[..., [2, 2, 1]]  # qr, pr, pq
+    phi = torch.cat((vb, w, u * s, s, one, prods), -1)
+    M = (theta[..., : len(PARAM_NAMES)] @ _selection(theta.dtype, theta.device)).unflatten(-1, (len(_DENSE_FEATURES), 6))
+    a = (phi[..., None, :] @ M)[..., 0, :]
+    if rotor:
+        th_r = theta[..., len(PARAM_NAMES) :]
+        ub, vbv, wb = vb.unbind(-1)
+        om = x[..., OMEGA]
+        fr = torch.stack((torch.ones_like(om), om, u[..., 3], torch.sqrt(ub * ub + vbv * vbv + 1e-12), u[..., 0] ** 2 + u[..., 1] ** 2, wb), -1)
+        a = torch.cat((a, (fr * th_r).sum(-1, keepdim=True)), -1)
+    return a
 
 
 class CrudeModel(DynamicsModel):
