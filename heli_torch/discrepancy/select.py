@@ -1,0 +1,317 @@
+r"""Locate the mismatch, explain it with named physics, and fit the augmented model.
+
+**Noise level.** Per row, the residual ``e_j`` of non-overlapping windows (stride
+``k``) has a white part of variance ``sigma_n^2`` estimated from its second
+difference, which cancels slow (structured) model error::
+
+    sigma_n^2 = median-based var(e_j - (e_{j-1} + e_{j+1})/2) / 1.5
+
+**Locate.** Windows of ``locate_s`` seconds: ``chi2 = sum_j e_j^2 / sigma_n^2`` over
+their ``n`` samples, flagged where its chi-square tail probability is below
+``alpha / n_windows`` (Bonferroni); regimes: quartile bins of airspeed, height,
+collective, tilt and rates with their mean ``e^2 / sigma_n^2``.
+
+**Explain** (forward stepwise group selection, robust to noise, collinearity and
+closed-loop correlation). Start from the crude model refitted (18 parameters). At each
+step, every remaining term at every grid value ``eta`` is added and the *whole* model
+refitted (so parameters that had absorbed an effect give it back: concealment is
+undone), and scored by block cross-validation: the data are cut into ``segment_s``
+pieces, each held out in turn,
+
+    CV_row = sum_folds || W (y_f - X_f theta_{-f}) ||^2_row
+
+The best term is accepted if its coefficients have their physical signs (a lag or a
+lift gain is positive), if it lowers ``CV`` on its own rows by at least ``min_gain``
+(relative) *and* its coefficients pass a Wald test
+``c^T Cov(c)^-1 c > chi2_{J, 1 - alpha}`` with the sandwich covariance whose score
+covariance comes from the residual spectrum (:func:`heli_torch.dynamics._lsq.spectral_meat`,
+valid for the strongly correlated residuals of overlapping windows and colored sensor
+noise). Held-out scoring is what makes closed-loop data safe: a term that only fits the
+pilot's correlation of inputs with the state does not predict held-out blocks.
+(Deviation from instrumental variables: not used; the block CV plays their role.)
+
+**Unexplained.** After selection, a row whose residual still has structured variance
+above ``unexplained_ratio`` times its white-noise level is reported as ``unexplained``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..dynamics._lsq import spectral_meat
+from ..dynamics.crude import PARAM_NAMES
+from .design import ROW_NAMES, Design
+from .terms import AXES, TERMS
+
+__all__ = ["SelectionOptions", "Selection", "select_terms", "noise_level", "locate", "fit_columns"]
+
+
+@dataclass
+class SelectionOptions:
+    """Knobs of :func:`select_terms` (defaults tuned on the benchmark's null cases)."""
+
+    min_gain: float = 0.04  # relative CV improvement on the term's rows
+    alpha: float = 1e-6  # Wald test level
+    max_terms: int = 4
+    unexplained_ratio: float = 4.0  # structured / white residual variance
+    ridge: float = 1e-8  # relative ridge of each solve (numerical only)
+    locate_s: float = 2.0
+    locate_alpha: float = 1e-3
+
+
+@dataclass
+class Selection:
+    """What :func:`select_terms` found.
+
+    Attributes:
+        terms: ``[(name, eta)]`` accepted, in acceptance order.
+        theta: ``(18,)`` refitted crude parameters; coefs: ``{name: (J,)}``;
+            stderr: ``{name: (J,)}``; wald: ``{name: chi2}``.
+        cv: ``{"baseline": (6,), "final": (6,)}`` CV sums of squares per row (noise units).
+        gain: ``{name: relative CV gain when accepted}``.
+        variance_explained: ``{name: fraction of the baseline residual (on its rows) the
+            term removes, drop-one in the final model}``.
+        unexplained: rows (names) with structured residual left.
+        residual_baseline, residual_final: ``(K, M, 6)`` residuals (row units).
+        history: per step, the best candidates' scores (for the report).
+    """
+
+    terms: list
+    theta: Tensor
+    coefs: dict
+    stderr: dict
+    wald: dict
+    cv: dict
+    gain: dict
+    variance_explained: dict
+    unexplained: list
+    residual_baseline: Tensor
+    residual_final: Tensor
+    structured_ratio: dict
+    history: list = field(default_factory=list)
+
+
+def _solve(G: Tensor, b: Tensor, ridge: float) -> Tensor:
+    """Batched ``(G + ridge diag(G)) theta = b`` with unit-diagonal scaling; columns with no
+    data get 0."""
+    d = torch.diagonal(G, dim1=-2, dim2=-1)
+    good = d > 1e-12 * d.amax(-1, keepdim=True).clamp(min=1e-300)
+    s = torch.where(good, d, torch.ones_like(d)).rsqrt()
+    A = G * s[..., :, None] * s[..., None, :]
+    A = A + torch.diag_embed(torch.where(good, ridge + 0 * d, torch.ones_like(d)))
+    th = torch.linalg.solve(A, (b * s)[..., None])[..., 0] * s
+    return torch.where(good, th, torch.zeros_like(th))
+
+
+def fit_columns(design: Design, cols: list[int], ridge: float = 1e-8) -> tuple[Tensor, Tensor]:
+    """In-sample weighted least squares on columns ``cols``: ``(theta (C,), residual
+    (K, M, 6))`` (residual in row units, zero on invalid windows)."""
+    G, b, _ = design.stats()
+    ci = torch.tensor(cols, device=G.device)
+    th = _solve(G.sum((0, 1))[ci][:, ci], b.sum((0, 1))[ci], ridge)
+    r = (design.Y - design.X[..., ci] @ th) * design.valid[..., None]
+    return th, r
+
+
+def _cv_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
+    """Leave-one-block-out CV sum of squares per row ``(6,)`` (noise units)."""
+    G, b, yy = design.stats()
+    ci = torch.tensor(cols, device=G.device)
+    Gs, bs = G[:, :, ci][..., ci], b[:, :, ci]  # (S, 6, C, C), (S, 6, C)
+    Gt, bt = Gs.sum((0, 1)), bs.sum((0, 1))
+    Gf, bf = Gs.sum(1), bs.sum(1)
+    th = _solve(Gt - Gf, bt - bf, ridge)  # (S, C) trained without fold s
+    sse = yy - 2 * (bs * th[:, None]).sum(-1) + torch.einsum("sp,srpq,sq->sr", th, Gs, th)
+    return sse.sum(0)
+
+
+def _wald(design: Design, cols: list[int], sub: list[int], ridge: float) -> tuple[Tensor, Tensor, float]:
+    """Coefficients, standard errors and Wald chi2 of positions ``sub`` of ``cols``
+    (sandwich covariance, spectral score covariance)."""
+    w = (1.0 / design.sigma).to(design.X)
+    ci = torch.tensor(cols, device=design.X.device)
+    Xw = design.X[..., ci] * w[:, None]
+    th, r = fit_columns(design, cols, ridge)
+    rw = r * w
+    vm = design.valid.to(Xw)
+    A = torch.einsum("kmrp,kmrq,km->pq", Xw, Xw, vm)
+    Ainv = torch.linalg.pinv(A)
+    S = spectral_meat(Xw, rw, design.valid)
+    cov = Ainv @ S @ Ainv
+    si = torch.tensor(sub, device=A.device)
+    c, C = th[si], cov[si][:, si]
+    chi2 = float(c @ torch.linalg.pinv(C) @ c)
+    return c, torch.sqrt(torch.diagonal(C).clamp(min=0)), chi2
+
+
+def _chi2_quantile(J: int, alpha: float) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.isf(alpha, J))
+
+
+def noise_level(design: Design, r: Tensor) -> tuple[Tensor, Tensor]:
+    """White noise ``sigma_n (6,)`` and total RMS ``(6,)`` of the residual ``r (K, M, 6)``
+    on non-overlapping windows (row units; see the module docstring)."""
+    k = design.window
+    e = r[:, ::k]
+    v = design.valid[:, ::k]
+    d = e[:, 1:-1] - 0.5 * (e[:, :-2] + e[:, 2:])
+    dv = v[:, 1:-1] & v[:, :-2] & v[:, 2:]
+    sig, tot = [], []
+    for i in range(6):
+        di = d[..., i][dv]
+        sig.append(1.4826 * (di - di.median()).abs().median() / math.sqrt(1.5))
+        ei = e[..., i][v]
+        tot.append(torch.sqrt((ei * ei).mean()))
+    return torch.stack(sig).clamp(min=1e-12), torch.stack(tot)
+
+
+def locate(design: Design, r: Tensor, sigma_n: Tensor, opts: SelectionOptions | None = None) -> dict:
+    """Where the residual ``r (K, M, 6)`` exceeds the noise: flagged windows and regimes.
+
+    Returns:
+        ``{"windows": [{"episode", "t0_s", "t1_s", "axes", "chi2_per_dof"}], "regimes":
+        [{"variable", "range", "axes", "excess"}], "axes": {row: chi2_per_dof}}``.
+    """
+    from scipy.stats import chi2 as chi2d
+
+    opts = opts or SelectionOptions()
+    k = design.window
+    e = (r / sigma_n)[:, ::k]
+    v = design.valid[:, ::k]
+    K, J = v.shape
+    per = max(1, int(round(opts.locate_s / (k * design.dt))))
+    nwin = max(1, J // per)
+    windows = []
+    tests = K * nwin * 6
+    for ep in range(K):
+        for wi in range(nwin):
+            sl = slice(wi * per, (wi + 1) * per)
+            vv = v[ep, sl]
+            n = int(vv.sum())
+            if n < 3:
+                continue
+            axes = []
+            ratio = 0.0
+            for i in range(6):
+                c2 = float((e[ep, sl, i][vv] ** 2).sum())
+                if chi2d.sf(c2, n) < opts.locate_alpha / tests:
+                    axes.append(ROW_NAMES[i])
+                    ratio = max(ratio, c2 / n)
+            if axes:
+                t0 = float(design.t_c[::k][sl][0]) - 0.5 * k * design.dt
+                windows.append({"episode": ep, "t0_s": round(t0, 3), "t1_s": round(t0 + per * k * design.dt, 3),
+                                "axes": axes, "chi2_per_dof": round(ratio, 2)})  # fmt: skip
+    regimes = []
+    for name, var in design.regime.items():
+        if name == "time_s":
+            continue
+        z = var[:, ::k][v]
+        ee = e[v]
+        qs = torch.quantile(z, torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0], dtype=z.dtype))
+        for b in range(4):
+            m = (z >= qs[b]) & (z <= qs[b + 1])
+            if int(m.sum()) < 5:
+                continue
+            ex = (ee[m] ** 2).mean(0)
+            bad = [ROW_NAMES[i] for i in range(6) if float(ex[i]) > 2.0]
+            if bad:
+                regimes.append({"variable": name, "range": [round(float(qs[b]), 3), round(float(qs[b + 1]), 3)],
+                                "axes": bad, "excess": round(float(ex.max()), 2)})  # fmt: skip
+    tot = (e[v] ** 2).mean(0)
+    return {"windows": windows, "regimes": regimes, "axes": {ROW_NAMES[i]: round(float(tot[i]), 3) for i in range(6)}}
+
+
+def _rows_of(name: str) -> list[int]:
+    """Residual rows a term's axes map to (linear body axes -> the three NED rows)."""
+    axes = TERMS[name].axes
+    rows = sorted({i for a in axes if a < 3 for i in range(3)} | {a for a in axes if a >= 3})
+    return rows
+
+
+def select_terms(design: Design, candidates: list[str] | None = None, opts: SelectionOptions | None = None) -> Selection:
+    """Forward stepwise selection of candidate terms (module docstring).
+
+    Args:
+        design: from :func:`.design.build_design` (holding the candidates' columns).
+        candidates: term names to consider (default every term in the design).
+        opts: :class:`SelectionOptions`.
+    """
+    opts = opts or SelectionOptions()
+    names = sorted({n for n, _ in design.blocks}) if candidates is None else list(candidates)
+    for n in names:
+        if not any(key[0] == n for key in design.blocks):
+            raise ValueError(f"candidate {n!r} has no columns in the design; built with {sorted({k[0] for k in design.blocks})}")
+    chosen: list = []
+    cv_base = _cv_rows(design, design.columns([]), opts.ridge)
+    cv_cur = cv_base
+    gain, history = {}, []
+    for _ in range(opts.max_terms):
+        scores = []
+        for n in names:
+            if any(c[0] == n for c in chosen):
+                continue
+            rows = _rows_of(n)
+            for key in (k for k in design.blocks if k[0] == n):
+                cv = _cv_rows(design, design.columns(chosen + [key]), opts.ridge)
+                g = float((cv_cur[rows] - cv[rows]).sum() / cv_cur[rows].sum())
+                scores.append((g, key, cv))
+        if not scores:
+            break
+        scores.sort(key=lambda s: -s[0])
+        history.append([{"term": k[0], "eta": k[1], "cv_gain": round(g, 5)} for g, k, _ in scores[:6]])
+        accepted = False
+        for g, key, cv in scores:
+            if g < opts.min_gain:
+                break
+            cols = design.columns(chosen + [key])
+            s0, J = design.blocks[key]
+            sub = [cols.index(s0 + j) for j in range(J)]
+            c, _, chi2 = _wald(design, cols, sub, opts.ridge)
+            signs = TERMS[key[0]].signs
+            physical = all(sg * float(v) >= 0 for sg, v in zip(signs, c)) if signs else True
+            if physical and chi2 > _chi2_quantile(J, opts.alpha):
+                chosen.append(key)
+                gain[key[0]] = g
+                cv_cur = cv
+                accepted = True
+                break
+        if not accepted:
+            break
+    cols = design.columns(chosen)
+    th, r_fin = fit_columns(design, cols, opts.ridge)
+    _, r_base = fit_columns(design, design.columns([]), opts.ridge)
+    coefs, stderr, wald, ve = {}, {}, {}, {}
+    w = (1.0 / design.sigma).to(r_fin)
+    for key in chosen:
+        s0, J = design.blocks[key]
+        sub = [cols.index(s0 + j) for j in range(J)]
+        c, se, chi2 = _wald(design, cols, sub, opts.ridge)
+        coefs[key[0]], stderr[key[0]], wald[key[0]] = c, se, chi2
+        rows = _rows_of(key[0])
+        _, r_drop = fit_columns(design, design.columns([k for k in chosen if k != key]), opts.ridge)
+        ss = lambda rr: float(((rr * w)[..., rows] ** 2).sum())  # noqa: E731
+        ve[key[0]] = max(0.0, (ss(r_drop) - ss(r_fin)) / max(ss(r_base), 1e-300))
+    sig_n, tot = noise_level(design, r_fin)
+    ratio = {ROW_NAMES[i]: float(tot[i] ** 2 / sig_n[i] ** 2) for i in range(6)}
+    unexplained = [n for n, v in ratio.items() if v > opts.unexplained_ratio]
+    return Selection(
+        terms=chosen, theta=th[: design.n_crude], coefs=coefs, stderr=stderr, wald=wald,
+        cv={"baseline": cv_base, "final": cv_cur}, gain=gain, variance_explained=ve,
+        unexplained=unexplained, residual_baseline=r_base, residual_final=r_fin,
+        structured_ratio=ratio, history=history,
+    )  # fmt: skip
+
+
+def crude_params(theta: Tensor) -> dict[str, float]:
+    return dict(zip(PARAM_NAMES, (float(v) for v in theta)))
+
+
+AXIS_OF_ROW = {"vel_n": "acc_u", "vel_e": "acc_v", "vel_d": "acc_w", "rate_p": "acc_p", "rate_q": "acc_q",
+               "rate_r": "acc_r"}  # fmt: skip
+_ = AXES
