@@ -1,0 +1,31 @@
+# python eval.py [learned=DIR] [out_dir=DIR] [key=value ...]   (Hydra)
+learned: null         # a train.py output dir; null = learn a flip first (or reuse out_dir/learned)
+out_dir: null         # null = the Hydra run dir
+overwrite: false
+model: local          # local (the local models of section 4) | crude
+seed: 0
+threads: 1            # control loops are per-op-overhead bound: 1 thread is fastest
+env:
+  id: HeliTorch-v0    # any gymnasium env of the project's conventions
+  entry_point: null   # MODULE:CLASS to register env.id on the fly
+  kwargs:             # passed to gymnasium.make (HeliTorch-v0: config, dt, max_episode_steps)
+    dt: 0.02
+    max_episode_steps: 100000
+control:
+  dt: 0.05            # re-solve period (s): 20 Hz, paper section 5.3
+  horizon: 40         # 2 s
+  iters_per_step: 1
+  weights: {pos: 1.0, vel: 0.3, att: 5.0, rate: 0.3, control: 0.5, control_rate: 2.0}
+train:                # used when learned is null (see conf/train.yaml)
+  dataset: {root: null, maneuver: flip, n_demos: 5, seed: 0}
+  model: {params: "${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/model/sim_crude.json"}
+  priors: auto
+  priors_library: null
+  learning: {max_iters: 20}
+  local_models: {sigma_s: 1.0, ridge: 20.0}
+  progress: false
+hydra:
+  run:
+    dir: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,44 @@
+#!/usr/bin/env python
+"""Fly a learned trajectory with receding-horizon DDP in the simulator (paper section 5).
+
+    python eval.py                                  # learns a flip first, then flies it
+    python eval.py learned=DIR out_dir=DIR [model=crude] [env.id=ID env.entry_point=MOD:CLS]
+
+Configuration: conf/eval.yaml (Hydra). Outputs: see heli_torch/workflows/evaluate.py.
+"""
+
+import os
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+HERE = Path(__file__).resolve().parent
+os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
+
+
+@hydra.main(config_path="conf", config_name="eval", version_base=None)
+def main(cfg: DictConfig) -> None:
+    import logging
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from heli_torch.workflows.common import run_cli
+    from heli_torch.workflows.evaluate import run_eval
+
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)
+    d = OmegaConf.to_container(cfg, resolve=True)
+    if d.get("out_dir") is None:
+        d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / "run")
+    if d.get("train") is not None:
+        d["train"]["priors_library"] = {
+            p.stem: OmegaConf.to_container(OmegaConf.load(p)) for p in sorted((HERE / "conf" / "prior_sets").glob("*.yaml"))
+        }
+    rc = run_cli(lambda: run_eval(d))
+    if rc:
+        sys.exit(rc)
+
+
+if __name__ == "__main__":
+    main()
