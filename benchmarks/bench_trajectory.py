@@ -111,7 +111,7 @@ def run(maneuver: str, args) -> dict:
     demos = load_demos(root)
     tens, meta = read_ground_truth(root)
     intended = tens["intended_state"].double()
-    model = CrudeModel(load_params(ROOT / "conf" / "model" / "sim_crude.json"))
+    model = CrudeModel(load_params(ROOT / "conf" / "identified" / "sim_crude.json"))
     prior_file = ROOT / "conf" / "prior_sets" / f"{maneuver}.yaml"
     priors = OmegaConf.to_container(OmegaConf.load(prior_file)) if prior_file.exists() else []
     rows = {}

@@ -1,13 +1,13 @@
 """Identify the crude model of the simulator and report its held-out prediction error.
 
-    .venv/bin/python benchmarks/identify_sim.py [--episodes 20] [--duration 60] [--seed 0] [--out conf/model/sim_crude.json]
+    .venv/bin/python benchmarks/identify_sim.py [--episodes 20] [--duration 60] [--seed 0] [--out conf/identified/sim_crude.json]
 
 Excitation flights (a stabilising feedback around hover plus multisine/filtered-noise
 inputs, heli_torch.dynamics.excitation) are flown in the full-effects simulator and
 recorded through its sensors; the crude model is identified by least squares
 (heli_torch.dynamics.identify) on 75 % of the episodes and scored by 1 s open-loop
 prediction on the rest. The parameters are the learner's default crude model
-(`conf/model/sim_crude.json`, used by train.py): the paper's "single generic model
+(`conf/identified/sim_crude.json`, used by train.py): the paper's "single generic model
 learned from a large corpus of data that is not specific to the trajectory".
 """
 
@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "conf" / "model" / "sim_crude.json"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "conf" / "identified" / "sim_crude.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()

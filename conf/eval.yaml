@@ -18,7 +18,7 @@ control:
   weights: {pos: 1.0, vel: 0.3, att: 5.0, rate: 0.3, control: 0.5, control_rate: 2.0}
 train:                # used when learned is null (see conf/train.yaml)
   dataset: {root: null, maneuver: flip, n_demos: 5, seed: 0}
-  model: {params: "${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/model/sim_crude.json"}
+  model: {params: "${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/identified/sim_crude.json"}
   priors: auto
   priors_library: null
   learning: {max_iters: 20}

@@ -14,7 +14,7 @@ overwrite: false      # replace the outputs of an existing out_dir
 resume: false         # continue an interrupted run in out_dir from its checkpoint.pt
 
 model:
-  params: ${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/model/sim_crude.json   # crude model identified on simulator flights
+  params: ${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/identified/sim_crude.json   # crude model identified on simulator flights
   rotor: false
 
 # prior knowledge (paper 2.2.3): "auto" = conf/prior_sets/<task>.yaml if it exists, else none;

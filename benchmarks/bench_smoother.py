@@ -1,0 +1,202 @@
+"""Smoother speed at the trajectory-learning size: 37 tangent states, 17 observations.
+
+Runs, in one process and interleaved per repeat (so that machine load hits all alike):
+
+- ours: ``extended_smoother`` (linearised around a nominal, all t at once) with the
+  parallel (associative scan) and the sequential (RTS) linear smoother, the classic
+  EKF-RTS (``linearization="filter"``), and the linear smoothers alone on the
+  linearised model;
+- dynamax (JAX, jit-compiled, compile time excluded): its serial extended Kalman
+  smoother on the same nonlinear model, and its serial and parallel linear smoothers
+  on the same linearised model;
+- pykalman: its (numpy) Kalman smoother on the same linearised model.
+
+Prints microseconds per time step (the fastest of ``--repeats``) and the ratio to
+dynamax's extended smoother, and checks that the linear smoothers agree.
+
+Usage: python benchmarks/bench_smoother.py [--T 1000 6000] [--threads 1] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _parse():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--T", type=int, nargs="+", default=[1000, 6000])
+    ap.add_argument("--n", type=int, default=37)
+    ap.add_argument("--k", type=int, default=17)
+    ap.add_argument("--threads", type=int, default=1, help="intra-op threads for torch, XLA and BLAS")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--ekf-max-T", type=int, default=1000, help="skip our per-step EKF-RTS above this T")
+    ap.add_argument("--no-peers", action="store_true")
+    return ap.parse_args()
+
+
+ARGS = _parse()
+# thread settings must be in place before numpy / jax are imported
+for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(var, str(ARGS.threads))
+if ARGS.threads == 1:
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from heli_torch.inference.extended import extended_smoother, linearize  # noqa: E402
+from heli_torch.inference.kalman import kalman_smoother  # noqa: E402
+
+torch.set_num_threads(ARGS.threads)
+D = torch.float64
+
+
+def problem(T: int, n: int, k: int, seed: int = 0):
+    """A stable mildly nonlinear model f(x) = A x + 0.05 sin(x), h(x) = H x."""
+    g = np.random.default_rng(seed)
+    A = np.eye(n) + 0.05 * g.standard_normal((n, n)) / np.sqrt(n)
+    A /= max(1.0, np.abs(np.linalg.eigvals(A)).max() / 0.995)
+    H = g.standard_normal((k, n)) / np.sqrt(n)
+    Q = 0.01 * np.eye(n)
+    R = 0.1 * np.eye(k)
+    x = np.zeros(n)
+    ys = []
+    for _ in range(T):
+        ys.append(H @ x + np.sqrt(0.1) * g.standard_normal(k))
+        x = A @ x + 0.05 * np.sin(x) + 0.1 * g.standard_normal(n)
+    return A, H, Q, R, np.stack(ys)
+
+
+def torch_fns(A, H):
+    At, Ht = torch.tensor(A, dtype=D), torch.tensor(H, dtype=D)
+    f = lambda x, t: x @ At.T + 0.05 * torch.sin(x)  # noqa: E731
+    h = lambda x, t: x @ Ht.T  # noqa: E731
+    return f, h
+
+
+def timed(fn, sync=lambda r: r):
+    t0 = time.perf_counter()
+    r = sync(fn())
+    return time.perf_counter() - t0, r
+
+
+def main() -> None:
+    print(f"# smoother benchmark: n={ARGS.n} states, k={ARGS.k} observations, float64, "
+          f"threads={ARGS.threads}, torch {torch.__version__}, best of {ARGS.repeats}")  # fmt: skip
+    peers = {}
+    if not ARGS.no_peers:
+        try:
+            import jax
+
+            jax.config.update("jax_enable_x64", True)
+            import jax.numpy as jnp
+            from dynamax.linear_gaussian_ssm import inference as dlin
+            from dynamax.linear_gaussian_ssm import parallel_inference as dpar
+            from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_smoother
+
+            peers["dynamax"] = (jax, jnp, dlin, dpar, ParamsNLGSSM, extended_kalman_smoother)
+            print(f"# dynamax with jax {jax.__version__}")
+        except ImportError as err:
+            print(f"# dynamax not available ({err}); pip install dynamax 'jax[cpu]'")
+        try:
+            import pykalman
+
+            peers["pykalman"] = pykalman
+        except ImportError:
+            print("# pykalman not available; pip install pykalman")
+    rows = []
+    for T in ARGS.T:
+        n, k = ARGS.n, ARGS.k
+        A, H, Q, R, y = problem(T, n, k)
+        f, h = torch_fns(A, H)
+        yt = torch.tensor(y, dtype=D)
+        Qt, Rt = torch.tensor(Q, dtype=D), torch.tensor(R, dtype=D)
+        x0, P0 = torch.zeros(n, dtype=D), torch.eye(n, dtype=D)
+        nominal = torch.zeros(T, n, dtype=D)
+        model, _ = linearize(f, h, nominal, x0, P0, Qt, Rt)
+        cases = {
+            "ours EKS nominal+parallel": lambda: extended_smoother(f, h, yt, x0, P0, Qt, Rt, nominal, method="parallel"),
+            "ours EKS nominal+sequential": lambda: extended_smoother(
+                f, h, yt, x0, P0, Qt, Rt, nominal, method="sequential"
+            ),
+            "ours linear parallel": lambda: kalman_smoother(model, yt, method="parallel"),
+            "ours linear sequential": lambda: kalman_smoother(model, yt, method="sequential"),
+        }
+        if T <= ARGS.ekf_max_T:
+            cases["ours EKF-RTS (filter lin.)"] = lambda: extended_smoother(
+                f, h, yt, x0, P0, Qt, Rt, linearization="filter"
+            )
+        sync = {}
+        ref_linear = {}
+        if "dynamax" in peers:
+            jax, jnp, dlin, dpar, ParamsNLGSSM, eks = peers["dynamax"]
+            Aj, Hj = jnp.asarray(A), jnp.asarray(H)
+            params = ParamsNLGSSM(
+                initial_mean=jnp.zeros(n), initial_covariance=jnp.eye(n),
+                dynamics_function=lambda x: Aj @ x + 0.05 * jnp.sin(x), dynamics_covariance=jnp.asarray(Q),
+                emission_function=lambda x: Hj @ x, emission_covariance=jnp.asarray(R),
+            )  # fmt: skip
+            yj = jnp.asarray(y)
+            eks_jit = jax.jit(lambda yy: eks(params, yy))
+            # the linearised model in dynamax's convention: entry t+1 maps z_t -> z_{t+1}
+            Fd = jnp.concatenate((jnp.zeros((1, n, n)), jnp.asarray(model.F.numpy())))
+            bd = jnp.concatenate((jnp.zeros((1, n)), jnp.asarray(model.c.numpy())))
+            lparams = dlin.ParamsLGSSM(
+                initial=dlin.ParamsLGSSMInitial(mean=jnp.zeros(n), cov=jnp.eye(n)),
+                dynamics=dlin.ParamsLGSSMDynamics(weights=Fd, bias=bd, input_weights=jnp.zeros((n, 0)),
+                                                  cov=jnp.asarray(Q)),
+                emissions=dlin.ParamsLGSSMEmissions(weights=jnp.asarray(H), bias=jnp.zeros(k),
+                                                    input_weights=jnp.zeros((k, 0)), cov=jnp.asarray(R)),
+            )  # fmt: skip
+            lin_ser = jax.jit(lambda yy: dlin.lgssm_smoother(lparams, yy))
+            lin_par = jax.jit(lambda yy: dpar.lgssm_smoother(lparams, yy))
+            block = lambda r: jax.block_until_ready(r)  # noqa: E731
+            for name, fn in (("dynamax EKS (jit, serial)", eks_jit), ("dynamax linear serial (jit)", lin_ser),
+                             ("dynamax linear parallel (jit)", lin_par)):  # fmt: skip
+                t0 = time.perf_counter()
+                block(fn(yj))  # compile
+                print(f"# {name}: compiled in {time.perf_counter() - t0:.1f} s (T={T})")
+                cases[name] = (lambda fn=fn: fn(yj))
+                sync[name] = block
+            ref_linear["dynamax linear serial (jit)"] = None
+        if "pykalman" in peers:
+            kf = peers["pykalman"].KalmanFilter(
+                transition_matrices=model.F.numpy(), transition_offsets=model.c.numpy(),
+                transition_covariance=Q, observation_matrices=H, observation_offsets=np.zeros(k),
+                observation_covariance=R, initial_state_mean=np.zeros(n), initial_state_covariance=np.eye(n),
+            )  # fmt: skip
+            cases["pykalman linear (numpy)"] = lambda: kf.smooth(y)
+        best = {name: float("inf") for name in cases}
+        results = {}
+        for _ in range(ARGS.repeats):
+            for name, fn in cases.items():
+                dt, r = timed(fn, sync.get(name, lambda r: r))
+                best[name] = min(best[name], dt)
+                results[name] = r
+        # agreement of the linear smoothers on the same linearised model
+        ours = results["ours linear parallel"]
+        checks = {"ours linear sequential": results["ours linear sequential"].mean.numpy()}
+        if "dynamax linear serial (jit)" in results:
+            checks["dynamax linear serial (jit)"] = np.asarray(results["dynamax linear serial (jit)"].smoothed_means)
+            checks["dynamax linear parallel (jit)"] = np.asarray(
+                results["dynamax linear parallel (jit)"].smoothed_means
+            )
+        if "pykalman linear (numpy)" in results:
+            checks["pykalman linear (numpy)"] = results["pykalman linear (numpy)"][0]
+        diffs = {name: float(np.abs(v - ours.mean.numpy()).max()) for name, v in checks.items()}
+        base = best.get("dynamax EKS (jit, serial)")
+        for name, dt in best.items():
+            rows.append((T, name, dt / T * 1e6, None if base is None else dt / base, diffs.get(name)))
+    print(f"{'T':>6}  {'method':<32} {'us/step':>10} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
+    for T, name, us, ratio, diff in rows:
+        r = "" if ratio is None else f"{ratio:.2f}"
+        d = "" if diff is None else f"{diff:.1e}"
+        print(f"{T:>6}  {name:<32} {us:>10.1f} {r:>14} {d:>15}")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
