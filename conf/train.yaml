@@ -38,7 +38,7 @@ local_models:         # paper section 4; null to skip
 
 dtype: float64
 device: cpu
-threads: null
+threads: 1            # small-op workloads: 1 intra-op thread is fastest on few cores
 tensorboard: true
 progress: true
 
