@@ -647,6 +647,7 @@ def autorotation(altitude: float = 60.0, speed: float = 9.0, sink: float = 5.0, 
     away (nose up) and lets the sink rate follow the height, touching down on rotor
     energy. Ground at pos_d = 0."""
     p = _Program(pos=(0.0, 0.0, -altitude))
+    p.hover(1.0)
     p.accelerate(3.0, speed, name="enter")
     p.cruise(1.0)
     p.set_engine(False)

@@ -7,20 +7,25 @@ The control law (:func:`pilot_action`), batched over demos ``(B,)``, cascaded:
    ``e_p = p_ref + delta_t - p`` (``delta_t``: the pilot's slow setpoint drift, the
    paper's demonstration drift) and ``e_v = v_ref - v``;
 2. rotor force needed per unit mass ``f = a_des - g e_down - R(q) a_drag(v_body)``
-   (the crude model's drag and tail side force, the pilot's experience);
+   (the crude model's drag ``A v`` and tail side force ``D_0``: the pilot's experience),
+   and the reference's own ``f_ref`` (without ``D_0``);
 3. desired attitude ``q_des = exp(phi_c) * q_ref``: the reference attitude tilted by
-   the rotation ``phi_c`` (NED, bounded by ``max_tilt``) that takes the reference's
-   force direction ``f_ref`` to ``f``. Upright or inverted, this points the rotor axis
-   so that its (signed) thrust gives ``f``: no special case for inverted flight;
-4. signed thrust along the current body up axis ``n = -z_b``, ``kappa = n . f/|f|``:
-   ``T = |f| kappa (1 + eps^2) / (kappa^2 + eps^2)`` (``~ |f| / kappa`` for a
-   tilted rotor, smoothly 0 when the rotor is edge-on, negative when inverted),
-   collective ``u_4 = (-T/s - D_4) / C_4`` with ``s = (Omega/Omega_0)^2``;
-   in autorotation the collective governs rotor speed instead:
-   ``u_4 = min(u_4(T), u_4^auto + k_Omega (Omega - Omega_set)/Omega_0)``;
+   the rotation ``phi_c`` (NED, bounded by ``max_tilt``) that takes ``f_ref`` to ``f``.
+   Upright or inverted, this points the rotor axis so that its signed thrust gives
+   ``f``: no special case for inverted flight;
+4. signed thrust along the current body up axis ``n = -z_b``:
+   ``T = T_ref + n . (f - f_ref)`` (``T_ref``: the maneuver's thrust feedforward,
+   negative when inverted), bounded, collective ``u_4 = (-T/s - D_4) / C_4`` with
+   ``s = (Omega/Omega_0)^2``. In an autorotation glide the collective governs rotor
+   speed instead, ``u_4 = u_4^auto + k_Omega (Omega/Omega_0 - 0.9)``, and below the
+   flare height the landing flies by height: ground speed fading with height,
+   sink rate ``0.3 + k_h h``, level reference attitude;
 5. attitude: ``e_R = log(q^-1 q_des)`` (body), ``w_cmd = R_e w_ref + K_R e_R``,
    ``alpha = R_e alpha_ref + K_w (w_cmd - w)``, and the cyclic/pedal from inverting
-   the crude model ``alpha_p = B_x p + C_1 u_1 s + D_1 + E_x q r`` (and q, r).
+   the crude model ``pdot = B_x p + C_1 u_1 s + D_1 + E_x q r`` (and q, r) with the
+   damping offset at the commanded rate ``p_cmd`` (the helicopter's own damping stays
+   in the loop) and, a deviation from the crude model, the cyclic authority the pilot
+   feels growing with thrust, ``(K + T) / (K + g)``.
 
 :class:`PerfectPilot` flies at nominal timing with tuned gains. :class:`HumanPilot`
 (one per demo, its own seed) draws a smooth monotone time warp ``s = w(t)``, a
@@ -33,7 +38,7 @@ stacks to fly ``B`` demos in one batched simulator.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import NamedTuple, Sequence
 
 import torch
@@ -176,7 +181,8 @@ class HumanPilot:
     Args:
         seed: this demo's seed.
         tempo_spread: std of the overall tempo (log-rate; clipped to +-2 std): the demo
-            lasts ``duration / tempo`` give or take (0.1 ~ +-20 % at the extremes).
+            lasts ``duration / tempo`` give or take (0.07: +-15 % at the extremes, about
+            +-20 % with the local variation).
         local_tempo: amplitude of the smooth within-maneuver rate variation (log-rate,
             three random sinusoids with periods 2-8 s).
         delay: range (s) of the reaction delay.
@@ -192,15 +198,15 @@ class HumanPilot:
     def __init__(
         self,
         seed: int,
-        tempo_spread: float = 0.09,
-        local_tempo: float = 0.06,
+        tempo_spread: float = 0.07,
+        local_tempo: float = 0.05,
         delay: tuple[float, float] = (0.1, 0.2),
-        anticipation: tuple[float, float] = (0.6, 1.0),
+        anticipation: tuple[float, float] = (0.3, 0.7),
         skill: float = 0.6,
         gain_spread: float = 0.2,
         stick_noise: tuple[float, float, float, float] = (0.03, 0.03, 0.03, 0.015),
         noise_tau: float = 0.3,
-        drift: float = 2.0,
+        drift: float = 1.3,
         drift_tau: float = 2.0,
         base_gains: PilotGains | None = None,
     ):
@@ -353,15 +359,15 @@ def pilot_action(
     a_des = a_ref + a_fb
 
     # 2. force needed (nominal drag and tail side force of the crude model)
-    def drag(qq, vv):
+    def drag(qq, vv, side):
         vb = quat_rotate_inv(qq, vv)
-        db = torch.stack(
-            (model["A_x"] * vb[:, 0], model["A_y"] * vb[:, 1] + model["D_0"], model["A_z"] * vb[:, 2]), -1
-        )
+        db = torch.stack((model["A_x"] * vb[:, 0], model["A_y"] * vb[:, 1] + side, model["A_z"] * vb[:, 2]), -1)
         return quat_rotate(qq, db)
 
-    f = a_des - g_vec - drag(q, v)
-    f_ref = a_ref - g_vec - drag(q_ref, v_ref)
+    # (the reference leaves the tail rotor's side force D_0 out: the tilt correction
+    # below leans against it)
+    f = a_des - g_vec - drag(q, v, model["D_0"])
+    f_ref = a_ref - g_vec - drag(q_ref, v_ref, 0.0)
 
     # 3. desired attitude: reference tilted by the rotation f_ref -> f (bounded)
     cr = torch.linalg.cross(f_ref, f)
