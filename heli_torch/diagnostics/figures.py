@@ -18,7 +18,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
 
-from ..geometry import quat_to_euler  # noqa: E402
 from ..state import ACCEL_NAMES, CONTROL_NAMES  # noqa: E402
 
 __all__ = ["demos_vs_learned", "path_plots", "bias_plots", "alignment_paths", "objective_plot"]
@@ -34,7 +33,15 @@ def _series(state: Tensor, action: Tensor, what: str) -> tuple[Tensor, list[str]
     if what == "position":
         return state[..., 0:3], ["north (m)", "east (m)", "down (m)"]
     if what == "attitude":
-        return torch.rad2deg(quat_to_euler(state[..., 6:10])), ["roll (deg)", "pitch (deg)", "yaw (deg)"]
+        # quaternion components, sign-continuous along each series (Euler angles jump by
+        # 360 deg through the vertical in flips and loops)
+        q = state[..., 6:10]
+        qs = q if q.ndim == 3 else q[None]
+        d = (qs[:, 1:] * qs[:, :-1]).sum(-1)
+        flips = torch.cumsum((d < 0).to(torch.int64), 1) % 2
+        sign = torch.cat((torch.ones_like(flips[:, :1]), 1 - 2 * flips), 1).to(q)
+        qs = qs * sign[..., None]
+        return (qs if q.ndim == 3 else qs[0]), ["quat_w", "quat_x", "quat_y", "quat_z"]
     if what == "controls":
         return action, list(CONTROL_NAMES)
     raise ValueError(f"unknown series {what!r}")
