@@ -166,7 +166,7 @@ def main() -> None:
     ap.add_argument("--maneuvers", default="flip,loop,tictoc,airshow")
     ap.add_argument("--n-demos", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--data", default=str(ROOT / "outputs" / "bench_demos"))
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--no-tslearn", action="store_true")

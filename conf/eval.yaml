@@ -21,7 +21,7 @@ train:                # used when learned is null (see conf/train.yaml)
   model: {params: "${oc.env:HELI_TORCH_ROOT,${hydra:runtime.cwd}}/conf/identified/sim_crude.json"}
   priors: auto
   priors_library: null
-  learning: {max_iters: 20}
+  learning: {max_iters: 10}
   local_models: {sigma_s: 1.0, ridge: 20.0}
   progress: false
 hydra:

@@ -24,7 +24,7 @@ priors: auto
 
 learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   factor: 2
-  max_iters: 20
+  max_iters: 10
   alignment: hard     # hard | soft
   gamma: 1.0
   band: 0.15

@@ -64,7 +64,7 @@ class TrajectoryLearningConfig:
     factor: int = 2  # T = factor * mean demo length; hidden dt = demo dt / factor
     max_step: int = 3  # tau steps in {1..max_step}
     init_step_probs: Sequence[float] | None = None  # default uniform
-    max_iters: int = 20
+    max_iters: int = 10  # the errors against ground truth stop changing after ~10 (benchmarks/bench_trajectory.py)
     min_iters: int = 3
     tol: float = 1e-5  # relative change of the objective
     relinearize_first: int = 3  # extra smoother passes on the first iteration
