@@ -1,7 +1,7 @@
 """Trajectory learning scored against ground truth, with the peers, side by side.
 
     .venv/bin/python benchmarks/bench_trajectory.py [--maneuvers flip,loop,tictoc,airshow]
-        [--n-demos 5] [--seed 0] [--data DIR] [--iters 20] [--json OUT.json]
+        [--n-demos 5] [--seed 0] [--data DIR] [--iters 10] [--json OUT.json]
 
 For each maneuver: 5 human-like demos are flown in the full-effects simulator (or read
 from ``DIR/<maneuver>`` if present), the intended trajectory is read from the
