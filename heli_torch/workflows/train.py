@@ -103,6 +103,7 @@ def run_train(cfg: dict) -> dict:
     if cfg.get("out_dir") is None:
         raise CommandError("out_dir: required")
     resume = bool(cfg.get("resume", False))
+    learning_config(cfg.get("learning"), None, dtype)  # reject bad options before creating anything
     out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)), resume, CHECKPOINT)
     ds = dict(cfg.get("dataset") or {})
     root = ds.get("root")
