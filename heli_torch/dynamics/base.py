@@ -25,7 +25,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..geometry import quat_mul, quat_rotate, quat_normalize
+from ..geometry import quat_normalize, quat_rotate
 from ..state import GRAVITY, QUAT, RATE, STATE_DIM, boxminus, boxplus
 
 __all__ = ["DynamicsModel", "rigid_body_derivative", "rk4_step"]

@@ -80,6 +80,7 @@ from torch import Tensor
 from ..geometry import quat_normalize, quat_rotate_inv, quat_to_rotmat
 from ..state import ACCEL_NAMES, GRAVITY, QUAT, ROTOR_STATE_DIM, STATE_DIM
 from ._lsq import KERNELS, hac_meat, kernel_weights, ridge_solve, smoothing_weights, spectral_meat, window_filter
+from .base import DynamicsModel
 from .crude import (
     AXIS_TERMS,
     NOMINAL_ROTOR_SPEED,

@@ -32,15 +32,14 @@ we alternate one EM iteration with one alignment step.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..geometry import quat_log, quat_mul, quat_conj, quat_normalize, quat_rotate_inv, quat_canonical
+from ..geometry import quat_conj, quat_log, quat_mul, quat_normalize, quat_rotate_inv
 from ..state import QUAT, RATE, VEL, boxminus, boxplus
 from .priors import Prior
 
