@@ -76,3 +76,15 @@ def test_bad_learning_option_is_named(dataset, tmp_path):
     with pytest.raises(CommandError, match="unknown option"):
         run_train(_cfg(root, tmp_path / "o", learning={"max_iter": 3}))
     assert not (tmp_path / "o").exists()  # nothing created
+
+
+def test_train_accepts_an_augmented_model_from_diagnose(dataset, tmp_path):
+    from heli_torch.discrepancy.augmented import AugmentedModel
+    from heli_torch.dynamics import DEFAULT_PARAMS
+
+    root, _ = dataset
+    consts = {k: DEFAULT_PARAMS[k] for k in ("C_4", "D_4", "A_x", "A_y", "A_z")}
+    path = AugmentedModel(dict(DEFAULT_PARAMS), [], consts).save(tmp_path / "augmented_model.json")
+    summary = run_train(_cfg(root, tmp_path / "out", model={"params": str(path)}))
+    assert summary["model"]["kind"] == "AugmentedModel"
+    assert (tmp_path / "out" / "trajectory" / "meta" / "info.json").exists()

@@ -46,20 +46,36 @@ def learning_config(d: dict | None, priors: list | None, dtype: torch.dtype) -> 
 def load_dynamics(spec: dict, dtype: torch.dtype):
     """The learner's dynamics model f: ``{"params": path-or-null, "rotor": bool}``.
     ``params`` is a JSON file written by ``python -m heli_torch.identify`` (flat by
-    name or under ``"params"``); null uses the XCell defaults."""
+    name or under ``"params"``), or the ``augmented_model.json`` of ``diagnose.py``
+    (crude model plus the discovered terms, when they need no hidden state); null
+    uses the XCell defaults."""
+    import json
+
     from ..dynamics import CrudeModel
 
     path = spec.get("params")
-    if path:
-        from ..dynamics.identify import load_params
+    if not path:
+        return CrudeModel(None, rotor=bool(spec.get("rotor", False)), dtype=dtype)
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise CommandError(f"model.params: {p} does not exist (expected a JSON of crude-model parameters)")
+    try:
+        kind = json.loads(p.read_text()).get("kind")
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise CommandError(f"model.params: {p} is not a JSON object ({e})") from None
+    if kind == "heli_torch.augmented_model":
+        from ..discrepancy.augmented import load_augmented
 
-        p = Path(path).expanduser()
-        if not p.exists():
-            raise CommandError(f"model.params: {p} does not exist (expected a JSON of crude-model parameters)")
-        params = load_params(p)
-    else:
-        params = None
-    return CrudeModel(params, rotor=bool(spec.get("rotor", False)), dtype=dtype)
+        model = load_augmented(p, dtype)
+        if model.state_dim != 13:
+            raise CommandError(
+                f"model.params: {p} adds hidden states (state size {model.state_dim}); trajectory learning "
+                "needs a 13-D model: rerun diagnose.py restricted to terms without hidden states"
+            )
+        return model
+    from ..dynamics.identify import load_params
+
+    return CrudeModel(load_params(p), rotor=bool(spec.get("rotor", False)), dtype=dtype)
 
 
 def resolve_priors(spec, tasks: list[str], library: dict) -> list:
@@ -164,6 +180,11 @@ def run_train(cfg: dict) -> dict:
     )
     local = None
     lm_cfg = cfg.get("local_models")
+    from ..dynamics import CrudeModel
+
+    if lm_cfg and not isinstance(model, CrudeModel):
+        print(f"train: local models are fitted in the crude model's form; skipped for {type(model).__name__}")
+        lm_cfg = None
     if lm_cfg is not None and lm_cfg is not False:
         from ..models.local import LocalModelConfig, fit_local_models, save_local_models
 
@@ -205,7 +226,8 @@ def run_train(cfg: dict) -> dict:
         "history": learned.history,
         "timings_s": {"load": t_load, "learn": t_learn, **learned.timings, **({"local_models": t_local} if local is not None else {})},
         "local_models": None if local is None else {"sigma_s": local.sigma_s, "ridge": local.ridge, "steps": int(local.theta.shape[0])},
-        "model": {"params": (cfg.get("model") or {}).get("params"), "names": list(model.param_names)},
+        "model": {"params": (cfg.get("model") or {}).get("params"), "kind": type(model).__name__,
+                  "names": list(getattr(model, "param_names", ()))},
         "priors": priors,
         "device": str(device),
         "dtype": str(dtype),
