@@ -196,6 +196,27 @@ def _integrand_rate(x: Tensor, u: Tensor, xdot: Tensor, rotor: bool, omega0: flo
     return (_integrand(x + eps * xdot, u, rotor, omega0) - _integrand(x - eps * xdot, u, rotor, omega0)) / (2 * eps)
 
 
+def _increments(x: Tensor, h: float) -> Tensor:
+    """Interval-average accelerations ``(K, N-1, 6|7)``: ``(v_{t+1} - v_t)/h - g e_down``
+    (NED) and ``(w, Omega)`` increments over h."""
+    g_down = x.new_tensor([0.0, 0.0, GRAVITY])
+    return torch.cat((x[:, 1:, 3:6] - x[:, :-1, 3:6] - g_down * h, x[:, 1:, 10:] - x[:, :-1, 10:]), -1) / h
+
+
+def _interval_features(x: Tensor, u: Tensor, h: float, rotor: bool, omega0: float, model: DynamicsModel | None = None) -> Tensor:
+    """Interval-average features ``(K, N-1, F)``: the trapezoid of the integrand over each
+    held-control interval, with the Euler-Maclaurin end correction when ``model``
+    supplies ``xdot`` (module doc)."""
+    x0, x1, uu = x[:, :-1], x[:, 1:], u[:, :-1]
+    trap = 0.5 * h * (_integrand(x0, uu, rotor, omega0) + _integrand(x1, uu, rotor, omega0))
+    if model is not None:
+        trap = trap + (h * h / 12.0) * (
+            _integrand_rate(x0, uu, model.derivative(x0, uu), rotor, omega0)
+            - _integrand_rate(x1, uu, model.derivative(x1, uu), rotor, omega0)
+        )
+    return trap / h
+
+
 def _integral_blocks(Y: Tensor, Phi: Tensor, rotor: bool) -> dict:
     """Regression blocks of ``rk4_consistent`` from targets ``Y (K, M, 6|7)`` and
     filtered integrals ``Phi (K, M, F)`` (any leading ``(K, M)``, e.g. per interval)."""
@@ -320,9 +341,8 @@ def identify(
     lag = k + 5 if hac_lag is None else int(hac_lag)
 
     w = kernel_weights(kernel, k, _D, dev)
-    x0, x1, uu = x[:, :-1], x[:, 1:], u[:, :-1]
-    g_down = x.new_tensor([0.0, 0.0, GRAVITY])
-    y1 = torch.cat((x1[..., 3:6] - x0[..., 3:6] - g_down * h, x1[..., 10:] - x0[..., 10:]), -1) / h
+    uu = u[:, :-1]
+    y1 = _increments(x, h)
     Y = window_filter(y1, w)  # (K, M, 6|7) window-average accelerations (linear ones in NED)
     idx = {n: i for i, n in enumerate(names)}
 
@@ -336,17 +356,13 @@ def identify(
 
     noise = {}
     if method == "rk4_consistent":
-        trap = 0.5 * h * (_integrand(x0, uu, rotor, omega0) + _integrand(x1, uu, rotor, omega0))
-        X1 = trap / h  # (K, N-1, F) interval-average features
+        X1 = _interval_features(x, u, h, rotor, omega0)  # (K, N-1, F) interval-average features
         for it in range(iterations + 1):
             blocks = _integral_blocks(Y, window_filter(X1, w), rotor)
             theta, sols = solve(blocks)
             if it < iterations:  # Euler-Maclaurin end correction, xdot from the current theta
                 mdl = CrudeModel(dict(zip(names, theta.tolist())), rotor=rotor, omega0=omega0).to(dev)
-                X1 = (trap + (h * h / 12.0) * (
-                    _integrand_rate(x0, uu, mdl.derivative(x0, uu), rotor, omega0)
-                    - _integrand_rate(x1, uu, mdl.derivative(x1, uu), rotor, omega0)
-                )) / h  # fmt: skip
+                X1 = _interval_features(x, u, h, rotor, omega0, mdl)
         centre = x[:, k // 2 : k // 2 + M]  # frame at (or just before) each window's centre
         acc_res = list(quat_rotate_inv(centre[..., QUAT], sols["lin"].residual).unbind(-1))
         vi = torch.arange(N - 1, device=dev)[None, :] <= lengths[:, None] - 2
@@ -437,17 +453,8 @@ def regression_system(
     dev = x.device
     valid = torch.arange(max(M, 0), device=dev)[None, :] + k <= lengths[:, None] - 1
     w = kernel_weights(kernel, k, _D, dev)
-    x0, x1, uu = x[:, :-1], x[:, 1:], u[:, :-1]
-    g_down = x.new_tensor([0.0, 0.0, GRAVITY])
-    y1 = torch.cat((x1[..., 3:6] - x0[..., 3:6] - g_down * h, x1[..., 10:] - x0[..., 10:]), -1) / h
-    Y = window_filter(y1, w)
-    trap = 0.5 * h * (_integrand(x0, uu, rotor, omega0) + _integrand(x1, uu, rotor, omega0))
-    if correction_model is not None:
-        trap = trap + (h * h / 12.0) * (
-            _integrand_rate(x0, uu, correction_model.derivative(x0, uu), rotor, omega0)
-            - _integrand_rate(x1, uu, correction_model.derivative(x1, uu), rotor, omega0)
-        )
-    blocks = _integral_blocks(Y, window_filter(trap / h, w), rotor)
+    Y = window_filter(_increments(x, h), w)
+    blocks = _integral_blocks(Y, window_filter(_interval_features(x, u, h, rotor, omega0, correction_model), w), rotor)
     centre = torch.arange(max(M, 0), device=dev)[None, :].expand(K, -1) + k // 2
     return RegressionSystem(blocks, valid, centre, k, CrudeModel.param_names_for(rotor))
 
