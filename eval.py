@@ -26,15 +26,14 @@ def main(cfg: DictConfig) -> None:
 
     from heli_torch.workflows.common import run_cli
     from heli_torch.workflows.evaluate import run_eval
+    from heli_torch.workflows.train import load_prior_sets
 
     logging.getLogger("matplotlib").setLevel(logging.WARNING)
     d = OmegaConf.to_container(cfg, resolve=True)
     if d.get("out_dir") is None:
         d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / "run")
     if d.get("train") is not None:
-        d["train"]["priors_library"] = {
-            p.stem: OmegaConf.to_container(OmegaConf.load(p)) for p in sorted((HERE / "conf" / "prior_sets").glob("*.yaml"))
-        }
+        d["train"]["priors_library"] = load_prior_sets(HERE / "conf" / "prior_sets")
     rc = run_cli(lambda: run_eval(d))
     if rc:
         sys.exit(rc)

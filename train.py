@@ -18,16 +18,12 @@ HERE = Path(__file__).resolve().parent
 os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
 
 
-def _priors_library() -> dict:
-    return {p.stem: OmegaConf.to_container(OmegaConf.load(p)) for p in sorted((HERE / "conf" / "prior_sets").glob("*.yaml"))}
-
-
 @hydra.main(config_path="conf", config_name="train", version_base=None)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     from heli_torch.workflows.common import run_cli, set_threads
-    from heli_torch.workflows.train import run_train
+    from heli_torch.workflows.train import load_prior_sets, run_train
 
     import logging
 
@@ -35,7 +31,7 @@ def main(cfg: DictConfig) -> None:
     d = OmegaConf.to_container(cfg, resolve=True)
     if d.get("out_dir") is None:
         d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / "run")
-    d["priors_library"] = _priors_library()
+    d["priors_library"] = load_prior_sets(HERE / "conf" / "prior_sets")
     set_threads(d.get("threads"))
     rc = run_cli(lambda: run_train(d))
     if rc:

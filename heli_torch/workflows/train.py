@@ -25,7 +25,7 @@ from ..inference.priors import prior_from_dict
 from ..inference.trajectory import TrajectoryLearningConfig
 from .common import CommandError, prepare_out_dir, write_json
 
-__all__ = ["run_train", "load_dynamics", "learning_config"]
+__all__ = ["run_train", "load_dynamics", "learning_config", "load_prior_sets", "resolve_priors"]
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -76,6 +76,13 @@ def load_dynamics(spec: dict, dtype: torch.dtype):
     from ..dynamics.identify import load_params
 
     return CrudeModel(load_params(p), rotor=bool(spec.get("rotor", False)), dtype=dtype)
+
+
+def load_prior_sets(directory: str | Path) -> dict:
+    """The named prior sets of ``conf/prior_sets/*.yaml``: ``{name: [prior dicts]}``."""
+    import yaml
+
+    return {p.stem: (yaml.safe_load(p.read_text()) or []) for p in sorted(Path(directory).glob("*.yaml"))}
 
 
 def resolve_priors(spec, tasks: list[str], library: dict) -> list:
