@@ -35,6 +35,7 @@ from .trajectory import (
     Layout,
     LearnedTrajectory,
     TrajectoryLearningConfig,
+    _blocks,
     _observation_second_moment,
     _process_second_moment,
     _tie,
@@ -174,6 +175,25 @@ def learn_trajectory(
     band = None if cfg.band is None else max(int(round(cfg.band * T)), 2 * S)
     occupancy = None
     sm = None
+    def e_step(z: HiddenTrajectory, slots):
+        """One smoother pass linearised at ``z``: ``(F, c, obs, smoothed, loglik correction)``
+        (Q and Sigma_y are read from the enclosing loop's current values)."""
+        t0 = time.perf_counter()
+        F, c = linearize_transitions(model, z, layout, dt_h)
+        timings["linearize"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
+        yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
+        ssm = LinearGaussianSSM(
+            F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
+            R=torch.eye(n, dtype=dtype, device=dev)[None], m0=_prior_mean(z_init0, z, layout), P0=P0,
+        )  # fmt: skip
+        timings["observations"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sm = kalman_smoother(ssm, yc, mc)
+        timings["smoother"] += time.perf_counter() - t0
+        return F, c, obs, sm, corr
+
     for it in range(start_it, cfg.max_iters):
         # ---------------- E-step at fixed alignment (iterated linearisation)
         slots = (
@@ -183,21 +203,7 @@ def learn_trajectory(
         )
         passes = 1 + (cfg.relinearize_first if it == 0 else 0)
         for p in range(passes):
-            t0 = time.perf_counter()
-            F, c = linearize_transitions(model, z, layout, dt_h)
-            timings["linearize"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
-            yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
-            m0 = _prior_mean(z_init0, z, layout)
-            ssm = LinearGaussianSSM(
-                F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
-                R=torch.eye(n, dtype=dtype, device=dev)[None], m0=m0, P0=P0,
-            )  # fmt: skip
-            timings["observations"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            sm = kalman_smoother(ssm, yc, mc)
-            timings["smoother"] += time.perf_counter() - t0
+            F, c, obs, sm, corr = e_step(z, slots)
             if p < passes - 1:
                 z = z.boxplus(sm.mean, layout)
         loglik = (sm.log_likelihood + corr - 0.5 * obs.logdet_R).item()
@@ -256,30 +262,16 @@ def learn_trajectory(
         if converged:
             break
     if sm is None:  # resumed from a finished run: one smoother pass for the posterior
-        slots = slots_from_tau(state, action, gamma, tau, T)
-        F, c = linearize_transitions(model, z, layout, dt_h)
-        obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
-        yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
-        ssm = LinearGaussianSSM(
-            F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
-            R=torch.eye(n, dtype=dtype, device=dev)[None], m0=_prior_mean(z_init0, z, layout), P0=P0,
-        )  # fmt: skip
-        sm = kalman_smoother(ssm, yc, mc)
+        sm = e_step(z, slots_from_tau(state, action, gamma, tau, T))[3]
 
     std = torch.diagonal(sm.cov, dim1=-2, dim2=-1).clamp(min=0).sqrt()
-    noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in _noise_blocks(layout)}
+    noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in _blocks(layout)}
     noise["observation"] = torch.diagonal(Sigma_y).sqrt()
     timings["total"] = time.perf_counter() - t_start
     return LearnedTrajectory(
         state=z.state, action=z.action, bias=z.bias, drift=z.drift, state_std=std[:, layout.S], dt=dt_h,
         tau=tau, log_d=log_d, noise=noise, objective=objective, history=history, observed_bias=gamma, timings=timings,
     )  # fmt: skip
-
-
-def _noise_blocks(layout: Layout):
-    from .trajectory import _blocks
-
-    return _blocks(layout)
 
 
 def _prior_mean(z0: HiddenTrajectory, z: HiddenTrajectory, layout: Layout) -> Tensor:
