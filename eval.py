@@ -2,7 +2,7 @@
 """Fly a learned trajectory with receding-horizon DDP in the simulator (paper section 5).
 
     python eval.py                                  # learns a flip first, then flies it
-    python eval.py learned=DIR out_dir=DIR [model=crude] [env.id=ID env.entry_point=MOD:CLS]
+    python eval.py learned=DIR out_dir=DIR [compare=[crude,local]] [refits=2] [env.id=ID env.entry_point=MOD:CLS]
 
 Configuration: conf/eval.yaml (Hydra). Outputs: see heli_torch/workflows/evaluate.py.
 """

@@ -4,18 +4,21 @@ One control step = one re-solve over a 40-step (2 s at 20 Hz) horizon with one
 iLQR/DDP iteration, warm-started from the previous step. Real-time factor = control
 period (0.05 s) / time per step.
 
-- heli_torch: RecedingHorizonController on the crude model (13-D state, quaternion
-  tangent 12-D, box-constrained controls), flying a climbing turn in closed loop on the
-  exact model with small process noise. Linearisation "fd" (default) and "autodiff".
+- heli_torch: RecedingHorizonController (defaults: fd linearisation, the crude model's
+  fast kernel of heli_torch.dynamics.fast with its native forward pass and the native
+  LQ backward pass) on the crude model and on time-varying local models
+  (TimeVaryingCrudeModel, as eval.py flies them), 13-D state (quaternion tangent 12-D),
+  box-constrained controls, flying a climbing turn in closed loop on the exact model
+  with small process noise. Also: 2 intra-op threads, 8 flights batched, float32, the
+  14-D rotor-speed model, and ``fast=False`` (every op in torch, the model's generic
+  ``step``: the controller before the fast paths).
 - mpc.pytorch (pip ``mpc``): MPC(lqr_iter=1, AUTO_DIFF) on the same crude-model step
   (it treats the 13 values as Euclidean), quadratic tracking cost, box bounds.
 - crocoddyl (pip ``crocoddyl``): FDDP, maxiter=1, on a 13-D free-flyer (pinocchio free
   flyer, 5 kg, the crude model's inertia) with 4 thrusters, RK4, the same horizon.
 
-Also: heli_torch with 2 intra-op threads, 8 flights batched, "autodiff", and a
-benchmark-only lean crude-model derivative (same equations, fewer ops); the floor rows
-time the model's own 41 sequential steps. Methods run round robin, so that a busy
-machine slows each alike; medians and minima are printed.
+The floor rows time 41 sequential model steps (torch ``CrudeModel.step``). Methods run
+round robin, so that a busy machine slows each alike; medians and minima are printed.
 
 Run: ``.venv/bin/python benchmarks/bench_control.py [--steps 30] [--slow-steps 4] [--skip-peers]``
 Missing peers are reported and skipped.
@@ -24,7 +27,9 @@ Missing peers are reported and skipped.
 from __future__ import annotations
 
 import argparse
+import gc
 import math
+import os
 import statistics
 import time
 import warnings
@@ -32,7 +37,8 @@ import warnings
 import torch
 
 from heli_torch.control import RecedingHorizonController
-from heli_torch.dynamics import CrudeModel
+from heli_torch.dynamics import NOMINAL_ROTOR_SPEED, CrudeModel, TimeVaryingCrudeModel
+from heli_torch.dynamics.fast import native_available
 from heli_torch.state import boxplus, hover_state
 
 DT, H = 0.05, 40
@@ -44,85 +50,50 @@ def _bump(t, t0, t1):
     return 0.5 - 0.5 * torch.cos(2 * math.pi * s)
 
 
-class LeanCrudeModel(CrudeModel):
-    """Benchmark-only prototype, not library code: the crude model's derivative (same
-    equations, no rotor) in ~25 tensor ops instead of ~450, to show how much of a control
-    step is the model's op count. Checked against :class:`CrudeModel` before timing.
-
-    ``R(q)`` and ``q * (0, w)`` are quadratic/bilinear in their inputs, so each is one
-    product with a constant tensor; the accelerations are one product of the features
-    ``(v_body, w, u, 1, qr, pr, pq)`` with a (14, 6) matrix built from theta."""
-
-    def __init__(self, **kw):
-        super().__init__(**kw)
-        from heli_torch.geometry import quat_mul, skew
-
-        def rot(q):  # R(q) - I = 2 w [v]x + 2 [v]x^2, as geometry.quat_rotate (any |q|)
-            w, v = q[:1], q[1:]
-            return 2 * w * skew(v) + 2 * (torch.outer(v, v) - (v @ v) * torch.eye(3, dtype=q.dtype))
-
-        q0 = torch.randn(4, dtype=torch.float64)
-        C = 0.5 * torch.func.hessian(rot)(q0)  # (3, 3, 4, 4), exact (quadratic)
-        self.register_buffer("_Cr", C.permute(2, 3, 0, 1).reshape(16, 9))
-        self.register_buffer("_I3", torch.eye(3, dtype=torch.float64))
-        pure = lambda q, w: 0.5 * quat_mul(q, torch.cat((w.new_zeros(1), w)))  # noqa: E731
-        T = torch.func.jacrev(lambda q: torch.func.jacrev(pure, argnums=1)(q, torch.zeros(3, dtype=torch.float64)))(q0)
-        self.register_buffer("_Tq", T.permute(2, 1, 0).reshape(12, 4))  # qdot = (q x w) @ Tq
-        th = dict(zip(self.param_names, self.theta.tolist()))
-        M = torch.zeros(14, 6, dtype=torch.float64)  # rows: ub vb wb p q r u1 u2 u3 u4 1 qr pr pq
-        M[0, 0], M[1, 1], M[2, 2] = th["A_x"], th["A_y"], th["A_z"]
-        M[3, 3], M[4, 4], M[5, 5] = th["B_x"], th["B_y"], th["B_z"]
-        M[6, 3], M[7, 4], M[8, 5], M[9, 2] = th["C_1"], th["C_2"], th["C_3"], th["C_4"]
-        M[10] = torch.tensor([0.0, th["D_0"], th["D_4"], th["D_1"], th["D_2"], th["D_3"]], dtype=torch.float64)
-        M[11, 3], M[12, 4], M[13, 5] = th["E_x"], th["E_y"], th["E_z"]
-        self.register_buffer("_M", M)
-        self.register_buffer("_g", torch.tensor([0.0, 0.0, 9.80665], dtype=torch.float64))
-
-    def derivative(self, x, u, t=None, bias=None):
-        q, w, v = x[..., 6:10], x[..., 10:13], x[..., 3:6]
-        R = ((q[..., :, None] * q[..., None, :]).flatten(-2) @ self._Cr).unflatten(-1, (3, 3)) + self._I3
-        vb = (v[..., None, :] @ R)[..., 0, :]  # R^T v
-        prods = w[..., [1, 0, 0]] * w[..., [2, 2, 1]]
-        phi = torch.cat((vb, w, u, torch.ones_like(w[..., :1]), prods), -1)
-        a = phi @ self._M
-        if bias is not None:
-            a = a + bias
-        vdot = (R @ a[..., :3, None])[..., 0] + self._g
-        qdot = (q[..., :, None] * w[..., None, :]).flatten(-2) @ self._Tq
-        return torch.cat((v, vdot, qdot, a[..., 3:6]), -1)
-
-
-def reference(model: CrudeModel, T: int):
-    """A climbing turn of T steps from hover (feasible for the crude model)."""
+def reference(model, T: int, x0=None):
+    """A climbing turn of T steps from hover (feasible for the model: its own rollout)."""
     t = torch.arange(T, dtype=torch.float64) * DT
     u = torch.zeros(T, 4, dtype=torch.float64)
-    u[:, 3] = model.hover_collective() + 0.08 * _bump(t, 0.0, T * DT)
+    u[:, 3] = CrudeModel().hover_collective() + 0.08 * _bump(t, 0.0, T * DT)
     u[:, 0] = 0.03 * _bump(t, 0.2, T * DT * 0.8)
     u[:, 1] = -0.02 * _bump(t, 0.1, T * DT * 0.5)
     u[:, 2] = 0.06 * _bump(t, 0.3, T * DT)
-    x = model.rollout(hover_state(), u[:-1], DT)
+    x = model.rollout(hover_state() if x0 is None else x0, u[:-1], DT)
     return x, u
+
+
+def local_models(T: int) -> TimeVaryingCrudeModel:
+    """Local models along the trajectory: the crude parameters varying smoothly in time
+    (+-10 % control authority and damping, a drifting vertical force), one set per step."""
+    base = CrudeModel().theta
+    s = torch.sin(torch.arange(T, dtype=torch.float64) * 0.15)[:, None]
+    theta = base * (1.0 + 0.1 * s * torch.linspace(-1.0, 1.0, base.shape[0], dtype=torch.float64))
+    theta[:, 14] = 0.3 * s[:, 0]  # D_4
+    return TimeVaryingCrudeModel(theta.contiguous())
 
 
 SIGMA = torch.tensor([1e-3] * 3 + [1e-2] * 3 + [1e-3] * 3 + [1e-2] * 3, dtype=torch.float64)
 
 
-def make_ours(model, xr, ur, batch, linearization, threads):
+def make_ours(model, xr, ur, batch, threads, dtype=torch.float64, **options):
     """One closed-loop control step per call (process noise on the exact model);
     returns the seconds of the re-solve."""
-    mpc = RecedingHorizonController(model, xr, ur, Q=Q, R=0.1, S=1.0, horizon=H, iters_per_step=1,
-                                    linearization=linearization)  # fmt: skip
+    xr, ur = xr.to(dtype), ur.to(dtype)
+    n = xr.shape[-1]
+    mpc = RecedingHorizonController(model, xr, ur, Q=torch.ones(n - 1, dtype=dtype) if n == 14 else Q.to(dtype),
+                                    R=0.1, S=1.0, horizon=H, iters_per_step=1, **options)  # fmt: skip
     mpc.full_horizon_solve()
     gen = torch.Generator().manual_seed(0)
     state = {"x": xr[0].expand(batch, -1).clone()}
+    sigma = torch.cat((SIGMA, torch.full((n - 13,), 1e-2, dtype=torch.float64))).to(dtype)
 
     def step(t):
         torch.set_num_threads(threads)
         t0 = time.perf_counter()
         u = mpc.act(state["x"], t)
         dt = time.perf_counter() - t0
-        noise = torch.randn(batch, 12, generator=gen, dtype=torch.float64) * SIGMA
-        state["x"] = boxplus(model.step(state["x"], u, DT), noise)
+        noise = torch.randn(batch, n - 1, generator=gen, dtype=torch.float64).to(dtype) * sigma
+        state["x"] = boxplus(model.step(state["x"], u, DT, torch.full((batch,), t)), noise)
         return dt
 
     return step
@@ -226,7 +197,7 @@ def _row(name, times, base=None):
     machine), real-time factors, and the ratio to ours (median)."""
     med, best = statistics.median(times), min(times)
     ratio = "" if base is None else f"{med / base:.2f}x"
-    print(f"{name:56s} {1e3 * med:9.2f} {1e3 * best:9.2f} {DT / med:8.2f}x {DT / best:8.2f}x {ratio:>9s}")
+    print(f"{name:58s} {1e3 * med:9.2f} {1e3 * best:9.2f} {DT / med:8.2f}x {DT / best:8.2f}x {ratio:>9s}")
     return med
 
 
@@ -237,24 +208,28 @@ def main():
     ap.add_argument("--skip-peers", action="store_true")
     args = ap.parse_args()
 
-    model, lean = CrudeModel(), LeanCrudeModel()
-    xs, us = torch.randn(16, 13, dtype=torch.float64), torch.randn(16, 4, dtype=torch.float64)
-    gap = (lean.step(xs, us, DT) - model.step(xs, us, DT)).abs().max().item()
+    model = CrudeModel()
     T = args.steps + H + 10
     xr, ur = reference(model, T)
+    local = local_models(T)
+    xl, ul = reference(local, T)
+    rotor = CrudeModel(rotor=True)
+    xo, uo = reference(rotor, T, torch.cat((hover_state(), torch.tensor([NOMINAL_ROTOR_SPEED], dtype=torch.float64))))
     t0 = time.perf_counter()
     RecedingHorizonController(model, xr, ur, Q=Q, R=0.1, S=1.0, horizon=H).full_horizon_solve()
     t_full = time.perf_counter() - t0
 
     runners = {}  # name -> (step function, number of timed steps)
-    for th in (1, 2):
-        runners[f"heli_torch ilqr fd, 1 flight, {th} thread(s)"] = (make_ours(model, xr, ur, 1, "fd", th), args.steps)
-    runners["heli_torch ilqr fd, 8 flights, 1 thread"] = (make_ours(model, xr, ur, 8, "fd", 1), args.steps)
-    runners["heli_torch ilqr autodiff, 1 flight, 1 thread"] = (make_ours(model, xr, ur, 1, "autodiff", 1), args.steps)
-    runners["heli_torch ilqr fd, 1 flight, lean model step*"] = (make_ours(lean, xr, ur, 1, "fd", 1), args.steps)
-    runners["heli_torch ilqr fd, 8 flights, lean model step*"] = (make_ours(lean, xr, ur, 8, "fd", 1), args.steps)
-    runners[f"  floor: {H + 1} sequential crude-model steps"] = (make_floor(model, xr, ur), args.steps)
-    runners[f"  floor: {H + 1} sequential lean* model steps"] = (make_floor(lean, xr, ur), args.steps)
+    runners["heli_torch crude model, 1 flight, 1 thread"] = (make_ours(model, xr, ur, 1, 1), args.steps)
+    runners["heli_torch local models (time-varying), 1 flight"] = (make_ours(local, xl, ul, 1, 1), args.steps)
+    runners["heli_torch crude model, 1 flight, 2 threads"] = (make_ours(model, xr, ur, 1, 2), args.steps)
+    runners["heli_torch crude model, 8 flights batched"] = (make_ours(model, xr, ur, 8, 1), args.steps)
+    runners["heli_torch local models, 8 flights batched"] = (make_ours(local, xl, ul, 8, 1), args.steps)
+    runners["heli_torch crude model, float32"] = (make_ours(model, xr, ur, 1, 1, torch.float32), args.steps)
+    runners["heli_torch rotor-speed model (14-D)"] = (make_ours(rotor, xo, uo, 1, 1), args.steps)
+    runners["heli_torch crude model, fast=False (all torch)"] = (make_ours(model, xr, ur, 1, 1, fast=False), args.steps)
+    runners["heli_torch local models, fast=False (all torch)"] = (make_ours(local, xl, ul, 1, 1, fast=False), args.steps)
+    runners[f"  floor: {H + 1} sequential CrudeModel.step (torch)"] = (make_floor(model, xr, ur), args.steps)
     if not args.skip_peers:
         try:
             name = "mpc.pytorch MPC lqr_iter=1 AUTO_DIFF, 13 states"
@@ -271,20 +246,21 @@ def main():
     for t in range(args.steps + 2):
         for name, (step, n) in runners.items():
             if t < n + 2:
+                gc.collect()  # no collector pause of another method's garbage inside a timing
                 dt = step(t)
                 if t >= 2:
                     times[name].append(dt)
     torch.set_num_threads(1)
 
-    print(f"horizon {H} steps x {DT} s, 1 iteration per step, crude model (13-D state); torch {torch.__version__}; "
-          f"{args.steps} timed steps, round robin")  # fmt: skip
-    print(f"full-horizon solve over {T - 1} steps (crude model, fd): {t_full:.2f} s")
-    print(f"{'method':56s} {'ms med':>9s} {'ms min':>9s} {'RT med':>9s} {'RT min':>9s} {'vs ours':>9s}")
+    print(f"horizon {H} steps x {DT} s, 1 iteration per step, 13-D state, float64 unless noted; torch {torch.__version__}; "
+          f"{args.steps} timed steps, round robin; native code: {native_available()}")  # fmt: skip
+    print(f"full-horizon solve over {T - 1} steps (crude model, fd): {t_full:.2f} s; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")  # fmt: skip
+    print(f"{'method':58s} {'ms med':>9s} {'ms min':>9s} {'RT med':>9s} {'RT min':>9s} {'vs ours':>9s}")
     base = None
     for name, v in times.items():
         med = _row(name, v, base)
         base = med if base is None else base
-    print(f"* benchmark-only prototype of the crude-model derivative in ~25 ops; max |step difference| {gap:.1e}")
     print("RT = real-time factor, control period 0.05 s / time per step; 'vs ours' = median / first row")
 
 

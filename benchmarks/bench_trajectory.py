@@ -1,7 +1,14 @@
 """Trajectory learning scored against ground truth, with the peers, side by side.
 
     .venv/bin/python benchmarks/bench_trajectory.py [--maneuvers flip,loop,tictoc,airshow]
-        [--n-demos 5] [--seed 0] [--data DIR] [--iters 10] [--json OUT.json]
+        [--n-demos 5] [--seed 0] [--data DIR] [--iters 10] [--json OUT.json] [--set KEY=VALUE ...]
+    .venv/bin/python benchmarks/bench_trajectory.py --alignment-step --maneuvers airshow
+
+``--alignment-step`` times one EM alignment step (cost + DP) on the maneuver's demos at
+the initial hidden trajectory, side by side in one process: the dense ``K x N x T``
+cost with the DP restricted to the band (the previous implementation), the banded
+cost on the same band, and the banded cost on the narrow band the adaptive schedule
+uses from the second step on; it checks that all three return the same alignment.
 
 For each maneuver: 5 human-like demos are flown in the full-effects simulator (or read
 from ``DIR/<maneuver>`` if present), the intended trajectory is read from the
@@ -16,6 +23,12 @@ after the best time alignment to the intended trajectory (heli_torch.metrics):
 * the alignment error |tau_hat - tau_true| in hidden steps (median), where tau_true
   maps each frame's true nominal maneuver time to a hidden step through the learned
   trajectory's own time axis (DP alignment of the intended trajectory onto it);
+  "consensus" (frames of equal nominal time should share a hidden step, whatever the
+  learned time axis), the same with each demo's constant offset removed ("- offset":
+  a per-demo lag would show as the difference), and the floor of the truth-based
+  error: the median |j_state - j_nominal| (in hidden steps) of each demo's *true*
+  states aligned directly onto the intended trajectory by the same DP, i.e. how well
+  nominal time can be read off the states at all (pilot timing errors, hovers);
 * the wall time of learning (EM + alignment, after the data are loaded).
 """
 
@@ -91,10 +104,30 @@ def _alignment_error(learned, demos, tens, fps_demo) -> float:
     return float(np.median(np.concatenate(errs)))
 
 
-def _consensus_alignment_error(learned, demos, tens, fps_demo) -> float:
+def _state_timing_floor(demos, tens, fps_demo, factor: int = 2) -> float:
+    """median over demos and intended frames i of |j_state(i) - j_nominal(i)| x factor
+    (hidden steps): j_state is the demo frame matched to intended frame i by aligning the
+    demo's true states onto the intended trajectory (the DP of ``aligned_error``, as for
+    tau_true), j_nominal the frame at which the demo flew nominal time i / fps. No
+    learned alignment can be scored below this by ``_alignment_error``."""
+    intended = tens["intended_state"].double()
+    Ti = intended.shape[0]
+    out = []
+    for k in range(len(demos)):
+        n = int(demos.lengths[k])
+        s = tens["time_warp"][k, :n].double().numpy()
+        al = aligned_error(tens["true_state"][k, :n].double(), intended, attitude_weight_m_per_rad=20.0)
+        j_state = al["tau"].double().numpy() * (n - 1) / (2 * (Ti - 1))
+        j_nom = np.interp(np.arange(Ti) / fps_demo, s, np.arange(n))
+        out.append(np.abs(j_state - j_nom) * factor)
+    return float(np.median(np.concatenate(out)))
+
+
+def _consensus_alignment_error(learned, demos, tens, fps_demo, remove_offset: bool = False) -> float:
     """median over demos and nominal times s of |tau_k(s) - mean_l tau_l(s)| (hidden
     steps): frames flown at the same true maneuver time should map to one hidden step,
-    whatever the hidden trajectory's own time axis."""
+    whatever the hidden trajectory's own time axis. ``remove_offset``: minus each demo's
+    median deviation first (what is left once a constant per-demo lag is allowed)."""
     ends = [float(tens["time_warp"][k, int(demos.lengths[k]) - 1]) for k in range(len(demos))]
     grid = np.linspace(0.0, min(ends), 400)
     taus = []
@@ -103,7 +136,22 @@ def _consensus_alignment_error(learned, demos, tens, fps_demo) -> float:
         s = tens["time_warp"][k, :n].double().numpy()
         taus.append(np.interp(grid, s, learned.tau[k, :n].double().numpy()))
     taus = np.stack(taus)
-    return float(np.median(np.abs(taus - taus.mean(0, keepdims=True))))
+    dev = taus - taus.mean(0, keepdims=True)
+    if remove_offset:
+        dev = dev - np.median(dev, 1, keepdims=True)
+    return float(np.median(np.abs(dev)))
+
+
+def _overrides(items: list[str]) -> dict:
+    """``--set key=value`` pairs for :class:`TrajectoryLearningConfig` (values parsed as YAML)."""
+    out = {}
+    names = set(TrajectoryLearningConfig.__dataclass_fields__) - {"priors", "dtype"}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep or key not in names:
+            raise SystemExit(f"--set {item!r}: expected key=value with key one of {sorted(names)}")
+        out[key] = OmegaConf.to_container(OmegaConf.create({"v": OmegaConf.create(f"v: {val}").v}))["v"]
+    return out
 
 
 def run(maneuver: str, args) -> dict:
@@ -119,7 +167,7 @@ def run(maneuver: str, args) -> dict:
     for label, pri in (("learned (with prior)", priors), ("learned (no prior)", [])):
         if label == "learned (with prior)" and not priors:
             continue
-        cfg = TrajectoryLearningConfig(max_iters=args.iters, priors=[prior_from_dict(p) for p in pri])
+        cfg = TrajectoryLearningConfig(max_iters=args.iters, priors=[prior_from_dict(p) for p in pri], **_overrides(args.set))
         t0 = time.perf_counter()
         res = learn_trajectory(demos.state, demos.action, demos.lengths, demos.dt, model, cfg)
         dt_learn = time.perf_counter() - t0
@@ -127,7 +175,8 @@ def run(maneuver: str, args) -> dict:
         rows[label] = {"rms_pos": e["rms_pos"], "rms_att_deg": e["rms_att_deg"], "spread": position_spread(res.state),
                        "time_s": dt_learn, "iterations": len(res.objective),
                        "align_err_median": _alignment_error(res, demos, tens, demos.fps),
-                       "align_err_consensus": _consensus_alignment_error(res, demos, tens, demos.fps)}  # fmt: skip
+                       "align_err_consensus": _consensus_alignment_error(res, demos, tens, demos.fps),
+                       "align_err_consensus_offset": _consensus_alignment_error(res, demos, tens, demos.fps, remove_offset=True)}  # fmt: skip
         learned[label] = res
     demo_rows = []
     series = []
@@ -157,8 +206,53 @@ def run(maneuver: str, args) -> dict:
             rows[name] = {"rms_pos": e["rms_pos"], "rms_att_deg": e["rms_att_deg"], "spread": position_spread(b), "time_s": peers["_t_" + name]}
     mean_demo = float(np.mean([r["rms_pos"] for r in demo_rows]))
     best_demo = float(np.min([r["rms_pos"] for r in demo_rows]))
+    floor = _state_timing_floor(demos, tens, demos.fps, factor=round((T - 1) / (float(demos.lengths.double().mean()) - 1)))
     return {"maneuver": maneuver, "rows": rows, "demos": demo_rows, "mean_demo_rms_pos": mean_demo, "best_demo_rms_pos": best_demo,
+            "align_floor": floor,
             "intended_spread": position_spread(intended), "hidden_steps": T, "demo_frames": [int(v) for v in demos.lengths]}  # fmt: skip
+
+
+def alignment_step(maneuver: str, args) -> None:
+    """Time one alignment step three ways (module docstring) and check they agree."""
+    from heli_torch.inference.alignment import hard_align
+    from heli_torch.inference.em import _hard_alignment_step
+    from heli_torch.inference.trajectory import Layout, alignment_cost, initial_hidden, observed_bias
+
+    demos = load_demos(_demos(maneuver, args.n_demos, args.seed, Path(args.data)))
+    model = CrudeModel(load_params(ROOT / "conf" / "identified" / "sim_crude.json"))
+    K, N, _ = demos.state.shape
+    cfg = TrajectoryLearningConfig()
+    T = int(round(cfg.factor * (demos.lengths.double().mean().item() - 1))) + 1
+    layout = Layout(K)
+    mask = torch.arange(N)[None] < demos.lengths[:, None]
+    gam = observed_bias(model, demos.state, demos.action, demos.dt, mask)
+    tau0 = initial_alignment(demos.lengths, T, N)
+    z = initial_hidden(demos.state, demos.action, gam, tau0, demos.lengths, T, layout)
+    var = torch.cat([torch.as_tensor(v, dtype=torch.float64).reshape(-1) ** 2 for v in
+                     (cfg.sigma_obs_state, [cfg.sigma_obs_control] * 4, cfg.sigma_obs_bias)])  # fmt: skip
+    log_d = torch.log(torch.full((K, 3), 1 / 3, dtype=torch.float64))
+    band = max(int(round(cfg.band * T)), 6)
+    band_min = max(int(round(cfg.band_min * T)), 24)
+    print(f"== {maneuver}: K={K}, N_max={N}, T={T}; band +-{band} (first step), +-{band_min} (adaptive floor)")
+
+    def dense():
+        C = alignment_cost(z, demos.state, demos.action, gam, var, layout)
+        return hard_align(C, log_d, demos.lengths, start="fixed", end="fixed", band=band, band_center=tau0.clamp(min=0))
+
+    t0 = time.perf_counter()
+    ref = dense()
+    t_dense = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    wide = _hard_alignment_step(z, demos.state, demos.action, gam, var, layout, tau0, log_d, demos.lengths, band)
+    t_wide = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    narrow = _hard_alignment_step(z, demos.state, demos.action, gam, var, layout, ref.tau, log_d, demos.lengths, band_min)
+    t_narrow = time.perf_counter() - t0
+    # the narrow band is centred on the answer, as from the second EM step on; it must find it again
+    gb = lambda w: K * N * w * 9 / 1e9  # noqa: E731  cost (float64) + int8 choices
+    print(f"  dense cost + banded DP   {t_dense:7.2f} s  cost+choices {gb(T):6.2f} GB   (1.00x)")
+    print(f"  banded cost, same band   {t_wide:7.2f} s  cost+choices {gb(2 * band + 1):6.2f} GB   ({t_wide / t_dense:.2f}x)  same tau: {torch.equal(wide.tau, ref.tau)}")
+    print(f"  banded cost, narrow band {t_narrow:7.2f} s  cost+choices {gb(2 * band_min + 1):6.2f} GB   ({t_narrow / t_dense:.2f}x)  same tau: {torch.equal(narrow.tau, ref.tau)}")
 
 
 def main() -> None:
@@ -171,19 +265,27 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--no-tslearn", action="store_true")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TrajectoryLearningConfig override, e.g. --set sigma_drift=0.02 (repeatable)")
+    ap.add_argument("--alignment-step", action="store_true", help="time one alignment step: dense vs banded cost (see the module docstring)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.alignment_step:
+        for m in args.maneuvers.split(","):
+            alignment_step(m, args)
+        return
     results = []
     for m in args.maneuvers.split(","):
         print(f"== {m}")
         r = run(m, args)
         results.append(r)
         print(f"  demos: {len(r['demo_frames'])} x {r['demo_frames']} frames; hidden steps {r['hidden_steps']}; intended spread {r['intended_spread']:.2f} m")
-        print(f"  {'':34s} {'RMS pos (m)':>11s} {'RMS att (deg)':>13s} {'spread (m)':>10s} {'time (s)':>9s} {'align med':>9s} {'consensus':>9s}")
+        print(f"  {'':34s} {'RMS pos (m)':>11s} {'RMS att (deg)':>13s} {'spread (m)':>10s} {'time (s)':>9s} {'align med':>9s} {'consensus':>9s} {'- offset':>9s}")
         for name, row in r["rows"].items():
             print(f"  {name:34s} {row['rms_pos']:11.2f} {row['rms_att_deg']:13.1f} {row['spread']:10.2f} "
-                  f"{row.get('time_s', float('nan')):9.1f} {row.get('align_err_median', float('nan')):9.2f} {row.get('align_err_consensus', float('nan')):9.2f}")  # fmt: skip
+                  f"{row.get('time_s', float('nan')):9.1f} {row.get('align_err_median', float('nan')):9.2f} {row.get('align_err_consensus', float('nan')):9.2f} "
+                  f"{row.get('align_err_consensus_offset', float('nan')):9.2f}")  # fmt: skip
+        print(f"  floor of 'align med' (true demo states aligned onto the intended trajectory vs nominal time): {r['align_floor']:.2f} hidden steps")
         for k, row in enumerate(r["demos"]):
             print(f"  {'demo ' + str(k):34s} {row['rms_pos']:11.2f} {row['rms_att_deg']:13.1f} {row['spread']:10.2f}")
         for name, row in r["rows"].items():

@@ -2,7 +2,12 @@
 learned: null         # a train.py output dir; null = learn a flip first (or reuse out_dir/learned)
 out_dir: null         # null = the Hydra run dir
 overwrite: false
-model: local          # local (the local models of section 4) | crude
+# rows of the paper's comparison, flown in this order with the same seed (see
+# heli_torch/workflows/evaluate.py): demos (a, scored from the sidecar), hand (b: the
+# maneuver program + crude model), crude (c: learned + crude), local (d: learned + local
+# models), refit (e: local models refitted with the controller's own flights, `refits` rounds)
+compare: [demos, hand, crude, local, refit]
+refits: 1
 seed: 0
 threads: 1            # control loops are per-op-overhead bound: 1 thread is fastest
 env:
@@ -22,7 +27,7 @@ train:                # used when learned is null (see conf/train.yaml)
   priors: auto
   priors_library: null
   learning: {max_iters: 10}
-  local_models: {sigma_s: 1.0, ridge: 20.0}
+  local_models: {sigma_s: 1.0, ridge: 300.0}
   progress: false
 hydra:
   run:

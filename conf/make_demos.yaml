@@ -12,3 +12,5 @@ root: null            # required: the dataset directory
 seed: 0               # simulator seed (wind, sensor noise); pilot k uses seed 1000 * seed + k
 fps: 50               # recording rate (Hz); physics runs at sim.physics_hz
 overwrite: false      # replace an existing dataset (and its sidecar)
+pilot:               # HumanPilot overrides (null: its default)
+  stick_noise: null   # e.g. [0.05,0.05,0.03,0.15]: identification flights with an excited collective

@@ -5,6 +5,7 @@ defaults:
 dataset:
   root: null          # a LeRobot demo dataset in the heli_torch schema; null = fly demos first
   repo_id: null       # default: the name of the root folder
+  episodes: null      # episode indices to learn from (e.g. [0,2,4]: leave out crashed demos); null = all
   maneuver: flip      # for the built-in default dataset (root: null)
   n_demos: 5
   seed: 0
@@ -34,7 +35,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
 
 local_models:         # paper section 4; null to skip
   sigma_s: 1.0        # time bandwidth of the weights exp(-(t - t')^2 / sigma^2), s
-  ridge: 20.0         # pull toward the crude model, in samples
+  ridge: 300.0        # pull toward the crude model, in samples (see heli_torch/models/local.py); "cv" = per-axis cross-validation
 
 dtype: float64
 device: cpu

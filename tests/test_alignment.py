@@ -17,6 +17,7 @@ import torch
 
 from heli_torch.inference import _align_kernels
 from heli_torch.inference.alignment import (
+    BandedCost,
     estimate_step_probs,
     gaussian_nll_cost,
     hard_align,
@@ -164,6 +165,63 @@ def test_hard_padding_ignores_padded_frames_and_matches_single_demos(backend):
         one = hard_align(C[k : k + 1, :n], log_step[k], backend=backend)
         assert torch.equal(res.tau[k, :n], one.tau[0]) and (res.tau[k, n:] == -1).all()
         assert res.cost[k].item() == pytest.approx(one.cost[0].item(), abs=1e-12)
+
+
+def _banded(C, start, W):
+    """BandedCost of the dense C, written independently of the library (a loop)."""
+    K, N, T = C.shape
+    V = torch.empty(K, N, W, dtype=C.dtype)
+    for k in range(K):
+        for j in range(N):
+            V[k, j] = C[k, j, int(start[k, j]) : int(start[k, j]) + W]
+    return BandedCost(V, start, T)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("seed", range(4))
+def test_banded_storage_equals_the_full_dp_when_the_optimum_lies_in_the_band(backend, seed):
+    """Ground truth: the full DP (itself checked against brute force above). With the
+    band around the full optimum the banded DP must return the same path and cost; with
+    the band shifted so that the optimum may leave it, it must equal the full DP on the
+    cost with +inf off the band (every stored cell counts, no other does)."""
+    K, N, T = 4, 14, 30
+    C, log_step, lengths = _random_problem(K, N, T, seed=seed)
+    full = hard_align(C, log_step, lengths, end="fixed", backend="torch")
+    g = torch.Generator().manual_seed(seed)
+    band = 2 + seed
+    W = 2 * band + 1
+    center = full.tau.cummax(1).values
+    start = (center - band + torch.randint(-1, 2, (K, N), generator=g)).clamp(0, T - W)
+    inside = ((full.tau - start >= 0) & (full.tau - start < W)) | (full.tau < 0)
+    Bc = _banded(C, start, W)
+    res = hard_align(Bc, log_step, lengths, end="fixed", backend=backend)
+    ok = inside.all(-1)
+    assert ok.any()
+    assert torch.equal(res.tau[ok], full.tau[ok]) and torch.allclose(res.cost[ok], full.cost[ok], atol=1e-12)
+    assert (res.cost >= full.cost - 1e-12).all()  # a subset of the paths
+    off = torch.full_like(C, math.inf)
+    for k in range(K):
+        for j in range(N):
+            off[k, j, int(start[k, j]) : int(start[k, j]) + W] = C[k, j, int(start[k, j]) : int(start[k, j]) + W]
+    ref = hard_align(off, log_step, lengths, end="fixed", backend="torch")
+    assert torch.equal(res.tau, ref.tau) and torch.allclose(res.cost, ref.cost, atol=1e-12)
+    shifted = (start + torch.randint(-3, 4, (K, N), generator=g)).clamp(0, T - W)
+    try:
+        dense = hard_align(_banded(C, shifted, W).dense(), log_step, lengths, end="fixed", backend="torch")
+    except ValueError:  # no admissible path in that band: banded must say so too
+        with pytest.raises(ValueError, match="no admissible alignment"):
+            hard_align(_banded(C, shifted, W), log_step, lengths, end="fixed", backend=backend)
+    else:
+        got = hard_align(_banded(C, shifted, W), log_step, lengths, end="fixed", backend=backend)
+        assert torch.equal(got.tau, dense.tau) and torch.allclose(got.cost, dense.cost, atol=1e-12)
+
+
+def test_banded_cost_rejects_bad_storage():
+    C, log_step, lengths = _random_problem(2, 5, 10)
+    with pytest.raises(ValueError, match="BandedCost.start"):
+        hard_align(BandedCost(C[..., :4], torch.full((2, 5), 7), 10), log_step, lengths)
+    with pytest.raises(ValueError, match="BandedCost.start"):
+        hard_align(BandedCost(C[..., :4], torch.zeros(2, 4, dtype=torch.long), 10), log_step, lengths)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

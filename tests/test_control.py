@@ -557,3 +557,178 @@ def test_receding_horizon_tracks_climbing_turn_and_flip_under_noise():
     # the open-loop replay of the same controls under the same noise drifts away
     pos_open = err_open[..., 0:3].norm(dim=-1)
     assert (pos_open[:, -10:].mean(-1) > 4 * pos[:, -10:].mean(-1)).all()
+
+
+# --------------------------------------------------------------------------- fast paths
+
+
+def _fast_models():
+    from heli_torch.dynamics.crude import NOMINAL_ROTOR_SPEED
+
+    T = 30
+    theta = CrudeModel().theta.expand(T, -1).clone()
+    s = torch.sin(torch.arange(T, dtype=D64) * 0.3)[:, None]
+    theta = theta * (1.0 + 0.1 * s * torch.linspace(-1.0, 1.0, theta.shape[-1], dtype=D64))
+    theta[:, 14] = 0.5 * s[:, 0]  # D_4 drifts
+    return {
+        "crude": (CrudeModel(), None),
+        "rotor": (CrudeModel(rotor=True), NOMINAL_ROTOR_SPEED),
+        "local": (TimeVaryingCrudeModel(theta), None),
+    }
+
+
+def _fast_states(n, gen, omega=None):
+    x = _random_states(n, gen)
+    if omega is not None:
+        x = torch.cat((x, omega + 5.0 * torch.randn(n, 1, generator=gen, dtype=D64)), -1)
+    return x
+
+
+@pytest.mark.parametrize("kind", ["crude", "rotor", "local"])
+def test_fast_kernel_step_and_linearization_match_the_model(kind):
+    """The crude model's fast kernel (native where a C compiler is, and its torch
+    form) computes the model's own step; its native central differences match the
+    torch ones and forward-mode AD."""
+    from heli_torch.dynamics.fast import fast_kernel, native_available
+
+    model, omega = _fast_models()[kind]
+    g = torch.Generator().manual_seed(11)
+    x = _fast_states(7, g, omega)
+    u = 0.5 * torch.randn(7, 4, generator=g, dtype=D64)
+    t = torch.tensor([-2, 0, 3, 9, 17, 29, 40])  # clamped like the model
+    ref = model.step(x, u, DT, t)
+    kern = fast_kernel(model)
+    assert torch.allclose(kern.step(x, u, DT, t), ref, atol=1e-13, rtol=0)
+    assert torch.allclose(kern.torch_step(x, u, DT, t), ref, atol=1e-13, rtol=0)
+    for f in (kern.step, kern.torch_step):  # broadcasting like the model's step
+        assert torch.allclose(f(x[:1].expand(3, -1), u[:1], DT, t[:1]), ref[:1].expand(3, -1), atol=1e-13)
+    k32 = fast_kernel(model, torch.float32)
+    scale = ref.abs().amax(0) + 1.0
+    assert (((k32.step(x.float(), u.float(), DT, t) - ref) / scale).abs() < 1e-5).all()
+    assert (((k32.torch_step(x.float(), u.float(), DT, t) - ref) / scale).abs() < 1e-5).all()
+    lin = kern.linearize_fd(x, u, DT, t)
+    assert (lin is not None) == native_available()
+    if lin is not None:
+        xn, A, B = lin
+        xn2, A2, B2 = linearize_fd(model, x, u, DT, t, HeliStateSpace())
+        assert torch.allclose(xn, ref, atol=1e-13) and torch.allclose(A, A2, atol=1e-8) and torch.allclose(B, B2, atol=1e-8)
+        _, A3, B3 = model.linearize(x, u, DT, t)
+        tol = 1e-6 if kind == "rotor" else 1e-7  # O(h^2) truncation, larger with rotor speed ~170 rad/s
+        assert torch.allclose(A, A3, atol=tol) and torch.allclose(B, B3, atol=tol)
+    # a model that overrides the equations gets no kernel
+    class Other(CrudeModel):
+        def accel(self, x, u, t=None):
+            return 2 * super().accel(x, u, t)
+
+    assert fast_kernel(Other()) is None and fast_kernel(LinearModel(None, None, None)) is None
+
+
+def test_fast_boxminus_matches_boxminus():
+    from heli_torch.control.cost import fast_boxminus
+
+    g = torch.Generator().manual_seed(12)
+    x0, x1 = _random_states(200, g), _random_states(200, g)
+    x1[:100, 6:10] = quat_normalize(x0[:100, 6:10] + 1e-7 * torch.randn(100, 4, generator=g, dtype=D64))  # Taylor branch
+    x1[100:150, 6:10] *= -1.0  # the sign of q is ignored
+    assert torch.allclose(fast_boxminus(x1, x0), boxminus(x1, x0), atol=1e-14, rtol=0)
+    assert (fast_boxminus(x0, x0).abs() < 1e-15).all()  # (the product rounds, with FMA, to ~1e-17)
+    assert torch.allclose(fast_boxminus(x1.float(), x0.float()), boxminus(x1, x0).float(), atol=1e-5)
+
+
+def test_native_backward_equals_torch_backward():
+    """The native LQ recursion (with its box QPs and Cholesky failures) equals the torch one."""
+    from heli_torch.control.ilqr import _backward
+
+    g = torch.Generator().manual_seed(13)
+    Bsz, H, d, m = 3, 6, 5, 3
+    D, D1 = d + m, d + m + 1
+    Fh = torch.zeros(Bsz, H, D1, D1 + m, dtype=D64)
+    Fh[..., :d, :d] = torch.eye(d, dtype=D64) + 0.3 * torch.randn(Bsz, H, d, d, generator=g, dtype=D64)
+    Fh[..., :d, D1:] = torch.randn(Bsz, H, d, m, generator=g, dtype=D64)
+    Fh[..., d:D, D1:] = torch.eye(m, dtype=D64)
+    Fh[..., D, D] = 1.0
+    L = torch.randn(Bsz, H, D1 + m, D1 + m, generator=g, dtype=D64)
+    Lh = L @ L.mT / (D1 + m) + 0.1 * torch.eye(D1 + m, dtype=D64)
+    Lh[..., D, D1:] *= 5.0  # larger gradients Q_u: steps that leave the box
+    Lh[..., D1:, D] *= 5.0
+    Lh[2, 3, D1:, D1:] = -10.0 * torch.eye(m, dtype=D64)  # Q_uu not positive definite here
+    LT = torch.randn(Bsz, D1, D1, generator=g, dtype=D64)
+    VhT = LT @ LT.mT / D1
+    mu = torch.tensor([0.0, 0.5, 0.0], dtype=D64)
+    lo = torch.full((Bsz, H, m), -0.2, dtype=D64)
+    hi = torch.full((Bsz, H, m), 0.3, dtype=D64)
+    hi[0, :, 1] = INF
+    args = (Fh, Lh, VhT, mu, lo, hi, torch.zeros(Bsz, H, m, dtype=D64), True, "enumerate")
+    a, b = _backward(*args, native=True), _backward(*args, native=False)
+    assert a.ok.tolist() == b.ok.tolist() == [True, True, False]
+    ok = a.ok
+    assert ((a.k[ok] == lo[ok]) | (a.k[ok] == hi[ok])).sum() >= 5  # the box QP ran
+    for f in ("K", "k", "V_x", "V_xx", "dV1", "dV2"):
+        assert torch.allclose(getattr(a, f)[ok], getattr(b, f)[ok], atol=1e-10, rtol=1e-10), f
+
+
+@pytest.mark.parametrize("kind", ["crude", "rotor", "local"])
+def test_fast_ilqr_equals_all_torch_ilqr_with_active_bounds(kind, monkeypatch):
+    """The fast paths (native forward pass, native backward pass with box QPs, native
+    central differences) give the iterates of the all-torch solver, and so does the
+    torch fallback where no native code can run."""
+    from heli_torch.dynamics import fast
+
+    model, omega = _fast_models()[kind]
+    H = 12
+    x0 = hover_state((2,))
+    if omega is not None:
+        x0 = torch.cat((x0, torch.full((2, 1), omega, dtype=D64)), -1)
+    u = torch.zeros(2, H, 4, dtype=D64)
+    u[..., 3] = CrudeModel().hover_collective()
+    xr = model.rollout(x0, u, DT, 3)
+    n = x0.shape[-1]
+    cost = TrackingCost(xr, torch.cat((u, u[:, -1:]), 1), torch.ones(n - 1, dtype=D64), 0.01, 0.1)
+    xs = x0.clone()
+    xs[0, 2] += 2.0  # 2 m low: wants more collective than allowed
+    xs[1, 3:6] += torch.tensor([1.0, -0.5, 0.5], dtype=D64)
+    u_max = torch.tensor([0.1, 0.1, 0.1, 0.3], dtype=D64)
+    kw = dict(t0=torch.tensor([3, 5]), u_min=-u_max, u_max=u_max, max_iter=4, linearization="fd", u_prev=u[:, 0])
+    res = ilqr(model, xs, u, cost, DT, **kw)
+    ref = ilqr(model, xs, u, cost, DT, fast=False, **kw)
+    assert (res.u[0, :, 3] == u_max[3]).sum() >= 2  # bounds active
+    for f in ("x", "u", "K", "k", "V_xx", "cost"):
+        # to the rounding of the central differences (eps / h ~ 1e-11 relative in A, B)
+        a, b = getattr(res, f), getattr(ref, f)
+        assert torch.allclose(a, b, atol=1e-7 * max(1.0, float(b.abs().max())), rtol=0), f
+    assert (res.status == ref.status).all() and (res.iterations == ref.iterations).all()
+    monkeypatch.setattr(fast, "_LIBS", {"crude": None, "lqr": None})  # no compiler
+    res2 = ilqr(model, xs, u, cost, DT, **kw)
+    assert torch.allclose(res2.u, res.u, atol=1e-10) and torch.allclose(res2.K, res.K, atol=1e-8)
+
+
+def test_a_failed_re_solve_falls_back_to_the_full_solution_policy():
+    """A model that turns non-finite after the full solve (a diverging rollout): the
+    re-solve of that flight is replaced by the full solution's LQ policy, finite, and
+    the other flight's re-solve is untouched."""
+
+    class Poisoned(CrudeModel):
+        poison = False
+
+        def accel(self, x, u, t=None):
+            a = super().accel(x, u, t)
+            if self.poison:  # flight 1 only
+                a = a.clone()
+                a[1] = float("nan")
+            return a
+
+    model = Poisoned()
+    T = 20
+    xr, ur = _references(model, T)
+    mpc = RecedingHorizonController(model, xr, ur, Q=W_Q, R=0.1, S=1.0, horizon=10, fast=False)
+    clean = RecedingHorizonController(CrudeModel(), xr, ur, Q=W_Q, R=0.1, S=1.0, horizon=10, fast=False)
+    mpc.full_horizon_solve()
+    clean.full_horizon_solve()
+    x = boxplus(xr[:, 0], 0.05 * torch.ones(2, 12, dtype=D64))
+    model.poison = True
+    u = mpc.act(x, 0)
+    assert torch.isfinite(u).all() and mpc.fallbacks == 1
+    f = mpc.full
+    want = (f.u[1, 0] + f.K[1, 0] @ boxminus(x[1], f.x[1, 0])).clamp(-1, 1)
+    assert torch.allclose(u[1], want, atol=1e-12)
+    assert torch.allclose(u[0], clean.act(x, 0)[0], atol=1e-12)

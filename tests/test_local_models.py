@@ -110,3 +110,24 @@ def test_bad_inputs():
         fit_local_models(X, u, L, torch.zeros(2, X.shape[1], dtype=torch.long), dt, dt / 2, 10, crude, LocalModelConfig(sigma_s=0))
     with pytest.raises(ValueError, match="tau must be"):
         fit_local_models(X, u, L, torch.zeros(2, 3, dtype=torch.long), dt, dt / 2, 10, crude)
+
+
+def test_pooled_recordings_equal_one_fit_on_all_of_them():
+    """Own flights pooled through ``extra`` (paper section 6: refit with the controller's
+    flights) give exactly the fit of one dataset holding all flights."""
+    from heli_torch.models.local import AlignedRecording
+
+    crude = CrudeModel()
+    X, u, L, dt = _flights(crude, K=4, duration=2.0, seed=3, noise=0.01)
+    tau = (2 * torch.arange(X.shape[1]))[None].expand(4, -1).contiguous()
+    cfg = LocalModelConfig(sigma_s=0.5, ridge=5.0)
+    whole = fit_local_models(X, u, L, tau, dt, dt / 2, 200, crude, cfg)
+    extra = [AlignedRecording(X[2:3], u[2:3], L[2:3], tau[2:3], dt), AlignedRecording(X[3:], u[3:], L[3:], tau[3:], dt)]
+    pooled = fit_local_models(X[:2], u[:2], L[:2], tau[:2], dt, dt / 2, 200, crude, cfg, extra=extra)
+    assert torch.allclose(pooled.theta, whole.theta, rtol=1e-9, atol=1e-10)
+    assert torch.allclose(pooled.n_eff, whole.n_eff)
+    alone = fit_local_models(X[:2], u[:2], L[:2], tau[:2], dt, dt / 2, 200, crude, cfg)
+    assert not torch.allclose(alone.theta, whole.theta, atol=1e-6)  # the extra data did count
+    with pytest.raises(ValueError, match=r"extra\[0\]\.tau"):
+        fit_local_models(X[:2], u[:2], L[:2], tau[:2], dt, dt / 2, 200, crude, cfg,
+                         extra=[AlignedRecording(X[2:3], u[2:3], L[2:3], tau[2:3, :5], dt)])

@@ -11,7 +11,12 @@ from heli_torch.inference.em import learn_trajectory
 from heli_torch.inference.kalman import LinearGaussianSSM, kalman_smoother
 from heli_torch.inference.priors import Prior, prior_from_dict
 from heli_torch.inference.trajectory import (
+    Layout,
     TrajectoryLearningConfig,
+    alignment_cost,
+    alignment_cost_banded,
+    initial_hidden,
+    observed_bias,
     compress_observations,
     initial_alignment,
     interpolate_demos_on_grid,
@@ -90,6 +95,68 @@ def test_em_beats_the_demos_and_the_naive_mean(synthetic, learned):
     assert err < min(demo_err), (err, demo_err)
     assert err <= 0.5 * sum(demo_err) / len(demo_err), (err, demo_err)
     assert err < naive, (err, naive)
+
+
+def test_banded_alignment_cost_equals_the_dense_one(synthetic):
+    """Every stored cell of the banded cost equals the dense matrix's (ground truth: the
+    dense batched squared distance), for row blocks that straddle a non-monotone start."""
+    s = synthetic
+    K, N = s.state.shape[:2]
+    layout = Layout(K)
+    T = 2 * N
+    tau = initial_alignment(s.lengths, T, N)
+    mask = torch.arange(N)[None] < s.lengths[:, None]
+    gam = observed_bias(CrudeModel(), s.state, s.action, 1 / s.fps, mask)
+    z = initial_hidden(s.state, s.action, gam, tau, s.lengths, T, layout)
+    z.drift = 0.1 * torch.randn(z.drift.shape, generator=torch.Generator().manual_seed(0), dtype=D)
+    var = torch.rand(22, generator=torch.Generator().manual_seed(1), dtype=D) + 0.1
+    dense = alignment_cost(z, s.state, s.action, gam, var, layout)
+    W = 37
+    start = (tau.cummax(1).values - W // 2 + torch.randint(-5, 6, (K, N))).clamp(0, T - W)
+    band = alignment_cost_banded(z, s.state, s.action, gam, var, layout, start, W, rows=16)
+    ref = dense.gather(-1, start[..., None] + torch.arange(W))
+    assert torch.allclose(band.values, ref, rtol=1e-10, atol=1e-8)
+    assert torch.equal(band.dense().isfinite(), torch.zeros_like(dense, dtype=torch.bool).scatter_(-1, start[..., None] + torch.arange(W), True))
+
+
+def test_alignment_step_widens_a_band_the_optimum_leaves(synthetic):
+    """With a band far too narrow around a wrong previous alignment, the step must
+    widen it (the best path touches its edge) until it returns the full DP's answer."""
+    from heli_torch.inference.alignment import hard_align
+    from heli_torch.inference.em import _hard_alignment_step
+
+    s = synthetic
+    K, N = s.state.shape[:2]
+    layout = Layout(K)
+    T = 2 * N
+    mask = torch.arange(N)[None] < s.lengths[:, None]
+    gam = observed_bias(CrudeModel(), s.state, s.action, 1 / s.fps, mask)
+    z = initial_hidden(s.state, s.action, gam, initial_alignment(s.lengths, T, N), s.lengths, T, layout)
+    var = torch.ones(22, dtype=D)
+    log_d = torch.log(torch.full((K, 3), 1 / 3, dtype=D))
+    full = hard_align(alignment_cost(z, s.state, s.action, gam, var, layout), log_d, s.lengths, start="fixed", end="fixed")
+    j = torch.arange(N, dtype=D)[None]
+    n = s.lengths[:, None].to(D)
+    prev = torch.where(j < n, ((T - 1) * (j / (n - 1)) ** 1.5).round(), -1.0).long()  # a wrong previous alignment
+    assert (full.tau - prev).abs().max() > 20  # the narrow band below cannot hold the optimum
+    got = _hard_alignment_step(z, s.state, s.action, gam, var, layout, prev, log_d, s.lengths, 3)
+    assert torch.equal(got.tau, full.tau) and torch.allclose(got.cost, full.cost)
+
+
+def test_adaptive_banded_alignment_equals_the_full_dp(synthetic):
+    """EM with the banded, adaptive alignment step returns the same trajectory and
+    alignment as EM with the full DP (band=None) at every iteration."""
+    s = make_synthetic(duration=2.0, n_demos=3, seed=11)
+    runs = {}
+    for name, band in (("full", None), ("banded", 0.15)):
+        taus = []
+        cfg = TrajectoryLearningConfig(max_iters=4, min_iters=4, band=band, band_min=0.0)
+        res = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg,
+                               callback=lambda it, rec: taus.append(rec["tau"].clone()))  # fmt: skip
+        runs[name] = (res, taus)
+    (a, ta), (b, tb) = runs["full"], runs["banded"]
+    assert all(torch.equal(x, y) for x, y in zip(ta, tb)) and len(ta) == len(tb)
+    assert torch.allclose(a.state, b.state, atol=1e-10)
 
 
 def test_em_objective_increases(learned):

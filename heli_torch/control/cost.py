@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import skew
-from ..state import T_ROT, boxminus, boxplus
+from ..state import T_ROT, boxplus
 
 __all__ = [
     "StateSpace",
@@ -85,15 +85,55 @@ class StateSpace:
         raise NotImplementedError
 
 
+def _conj_mul_base() -> Tensor:
+    """``C (16, 4)`` with ``conj(q0) * q1 = vec(q0 q1^T) @ C`` (Hamilton product, bilinear)."""
+    from ..geometry import quat_conj, quat_mul
+
+    e = torch.eye(4, dtype=torch.float64)
+    return torch.stack([torch.stack([quat_mul(quat_conj(e[i]), e[j]) for j in range(4)]) for i in range(4)]).reshape(16, 4)
+
+
+# built at import: a constant first made inside a torch.func transform would be cached as
+# that transform's wrapped tensor
+_CONJ_MUL: dict = {(torch.float64, torch.device("cpu")): _conj_mul_base()}
+
+
+def _conj_mul_tensor(dtype, device) -> Tensor:
+    key = (dtype, torch.device(device))
+    if key not in _CONJ_MUL:
+        _CONJ_MUL[key] = _CONJ_MUL[(torch.float64, torch.device("cpu"))].to(dtype=dtype, device=device)
+    return _CONJ_MUL[key]
+
+
+def fast_boxminus(x1: Tensor, x0: Tensor) -> Tensor:
+    """:func:`~heli_torch.state.boxminus` in fewer tensor ops (the same values to
+    rounding): ``q_e = conj(q0) * q1`` as one product with a constant tensor, then
+    ``log(q_e) = 2 atan2(|v|, w) v / |v|`` on the representative with ``w >= 0``, with
+    the Taylor series ``2 v / w (1 - |v|^2 / 3w^2)`` where ``|v|^2 < 1e-10``, as
+    :func:`~heli_torch.geometry.quat_log` (smooth, so its derivatives through autograd
+    are right at zero error too)."""
+    q0, q1 = x0[..., 6:10], x1[..., 6:10]
+    qe = (q0[..., :, None] * q1[..., None, :]).flatten(-2) @ _conj_mul_tensor(x1.dtype, x1.device)
+    w, v = qe[..., :1], qe[..., 1:]
+    sign = torch.where(w < 0, -1.0, 1.0).to(qe.dtype)
+    w = w * sign
+    n2 = (v * v).sum(-1, keepdim=True)
+    small = n2 < 1e-10
+    n = torch.sqrt(torch.where(small, torch.ones_like(n2), n2))
+    k = torch.where(small, 2.0 / w * (1 - n2 / (3 * w * w)), 2.0 * torch.atan2(n, w) / n)
+    d = x1 - x0
+    return torch.cat((d[..., :6], (k * sign) * v, d[..., 10:]), -1)
+
+
 class HeliStateSpace(StateSpace):
     """The heli_torch state (13-D, or 14-D with rotor speed): quaternion attitude,
-    errors by :func:`~heli_torch.state.boxminus`."""
+    errors by :func:`~heli_torch.state.boxminus` (computed as :func:`fast_boxminus`)."""
 
     def tangent_dim(self, n: int) -> int:
         return n - 1
 
     def minus(self, x1: Tensor, x0: Tensor) -> Tensor:
-        return boxminus(x1, x0)
+        return fast_boxminus(x1, x0)
 
     def plus(self, x: Tensor, dx: Tensor) -> Tensor:
         return boxplus(x, dx)

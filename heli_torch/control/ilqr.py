@@ -36,6 +36,14 @@ linearisation is about ``(x_init, u_init)`` although ``x_init[:, 0]`` may differ
 ``x0`` (the measured state); the first forward pass then also tries ``alpha = 0`` (the
 closed-loop shifted plan) and takes the cheapest candidate. This saves the rollout
 that would otherwise make the warm start a trajectory from ``x0``.
+
+Speed (``fast=True``, the default): the per-step loops are where the time goes (tiny
+tensors, microseconds of dispatch per op), so they run natively where they can: the
+backward pass for any model (:func:`._native.native_backward`, box QPs by enumeration)
+and, on the crude / local models, the forward pass and the central differences
+(:class:`heli_torch.dynamics.fast.CrudeKernel`). The same equations, the same results
+to rounding (tests compare them with the torch loops); CPU only, and without a C
+compiler, on another device or under autograd the torch loops run.
 """
 
 from __future__ import annotations
@@ -46,8 +54,10 @@ from typing import NamedTuple, Sequence
 import torch
 from torch import Tensor
 
+from ._native import native_backward
 from .boxqp import box_qp, masked_system
-from .cost import QuadraticValue, TrackingCost
+from ..dynamics.fast import fast_kernel
+from .cost import HeliStateSpace, QuadraticValue, TrackingCost
 
 __all__ = ["ILQRStatus", "ILQRResult", "ilqr", "linearize_fd", "DEFAULT_ALPHAS"]
 
@@ -102,14 +112,14 @@ class _Backward(NamedTuple):
     ok: Tensor  # (B,) Q_uu + mu I positive definite at every step
 
 
-def linearize_fd(dynamics, x: Tensor, u: Tensor, dt: float, t: Tensor, space) -> tuple[Tensor, Tensor, Tensor]:
+def linearize_fd(dynamics, x: Tensor, u: Tensor, dt: float, t: Tensor, space, step=None) -> tuple[Tensor, Tensor, Tensor]:
     """Tangent Jacobians by central differences, all steps and directions in one
     batched ``step`` call: ``A e_j ~ (f(x [+] h e_j) [-] f(x [-] h e_j)) / 2h``.
 
     ``x (N, n)``, ``u (N, m)``, ``t (N,)`` -> ``(x_next (N, n), A (N, d, d), B (N, d, m))``.
     Truncation ``O(h^2)`` with ``h = eps^(1/3)`` (~1e-10 relative in float64): a faster
     stand-in for :meth:`DynamicsModel.linearize` (forward-mode AD pays the vmap overhead
-    per op of the model).
+    per op of the model). ``step``: the step function to use (default ``dynamics.step``).
     """
     N, n = x.shape
     m = u.shape[-1]
@@ -123,7 +133,7 @@ def linearize_fd(dynamics, x: Tensor, u: Tensor, dt: float, t: Tensor, space) ->
     X = torch.cat((x, xr.reshape(-1, n)), 0)
     U = torch.cat((u, ur.reshape(-1, m)), 0)
     T = torch.cat((t, t[:, None].expand(N, 2 * D).reshape(-1)), 0)
-    Y = dynamics.step(X, U, dt, T)
+    Y = (dynamics.step if step is None else step)(X, U, dt, T)
     xn, Yp = Y[:N], Y[N:].reshape(N, 2 * D, n)
     dY = space.minus(Yp, xn[:, None])  # (N, 2D, d)
     J = ((dY[:, :D] - dY[:, D:]) / (2 * h)).mT  # (N, d, D)
@@ -143,60 +153,81 @@ def _decrease(mu: Tensor, delta: Tensor, mask: Tensor, factor: float, mu_min: fl
     return torch.where(mask, mu_new, mu), torch.where(mask, d_new, delta)
 
 
-def _backward(Fh, Lh, Vh_T, mu, lo, hi, k_warm, bounded: bool, qp: str) -> _Backward:
+def _backward(Fh, Lh, Vh_T, mu, lo, hi, k_warm, bounded: bool, qp: str, native: bool = False) -> _Backward:
     """LQ backward pass in homogeneous coordinates: the value is ``1/2 [dz;1]^T Vh [dz;1]``
-    with ``Vh = [[V_zz, V_z], [V_z^T, .]]``, so one product per step gives the whole
-    Q-function and one more the whole value update::
+    with ``Vh = [[V_zz, V_z], [V_z^T, .]]``, and the Q-function ``1/2 w^T Qh w`` in
+    ``w = (dz, 1, du)``, so one product per step gives the whole Q-function and one
+    more the whole value update::
 
-        Qh = Lh_t + Fh_t^T Vh' Fh_t,     Vh = Mh^T Qh Mh,   Mh = [[I, 0], [K, k], [0, 1]]
+        Qh = Lh_t + Fh_t^T Vh' Fh_t,     Vh = Mh^T Qh Mh,   Mh = [[I, 0], [0, 1], [K, k]]
 
-    ``Fh (B,H,D+1,D+m+1) = [[F, 0], [0, 1]]``, ``Lh (B,H,D+m+1,D+m+1) = [[H, g], [g^T, 0]]``
-    (stage quadratisation in ``w``), ``Vh_T (B,D+1,D+1)`` the terminal; bounds ``lo, hi
-    (B,H,m)`` on the control step ``k``."""
+    ``Fh (B,H,D+1,D+1+m) = [[F_z, 0, F_u], [0, 1, 0]]``, ``Lh (B,H,D+1+m,D+1+m)`` the
+    stage quadratisation in ``w`` (Hessian, gradient in row/column D), ``Vh_T
+    (B,D+1,D+1)`` the terminal; bounds ``lo, hi (B,H,m)`` on the control step ``k``.
+    ``[K | k] = -(Q_uu + mu I)^{-1} [Q_uz | Q_u]`` is the row block ``Qh[D+1:, :D+1]``
+    solved at once (the box QP of the module docstring where k leaves the box).
+    ``Vh`` is not symmetrised inside the recursion (``Q_uu`` is read from its lower
+    triangle by the Cholesky factorisation); the returned ``V`` are.
+
+    ``native``: the same recursion in one call of :func:`._native.native_backward`
+    where it can run (box QPs by enumeration: ``qp`` "auto" or "enumerate")."""
     Bsz, H, D1, Dm1 = Fh.shape
     D, m = D1 - 1, Dm1 - D1
-    eye_m = torch.eye(m, dtype=Fh.dtype, device=Fh.device)
-    mu_eye = mu[:, None, None] * eye_m
-    FhT = Fh.mT
-    cols = torch.cat((torch.arange(D), torch.tensor([D + m]))).to(Fh.device)  # [Q_uz | Q_u]
-    Mh = torch.zeros(Bsz, Dm1, D1, dtype=Fh.dtype, device=Fh.device)
-    Mh[:, :D, :D] = torch.eye(D, dtype=Fh.dtype, device=Fh.device)
-    Mh[:, -1, -1] = 1.0
+    if native and qp in ("auto", "enumerate"):
+        out = native_backward(Fh, Lh, Vh_T, mu, lo, hi, bounded)
+        if out is not None:
+            Kk, V, Qr, info = out
+            return _finish_backward(Kk, V, Qr, info == 0, D)
+    reg = bool((mu != 0).any())
+    mu_eye = mu[:, None, None] * torch.eye(m, dtype=Fh.dtype, device=Fh.device)
+    top = torch.eye(D1, dtype=Fh.dtype, device=Fh.device).expand(Bsz, D1, D1)  # Mh = [top; [K | k]]
+    # per-step views in one call each (fewer ops in the loop: the time here is per op)
+    Fs, FTs, Ls = Fh.unbind(1), Fh.mT.unbind(1), Lh.unbind(1)
+    los, his = (lo.unbind(1), hi.unbind(1)) if bounded else (None, None)
     Vh = Vh_T
     Ks, Vs, Qs, infos = [], [Vh], [], []
     for t in range(H - 1, -1, -1):
-        Qh = Lh[:, t] + FhT[:, t] @ Vh @ Fh[:, t]
-        Qu_rows = Qh[:, D : D + m]
-        Hreg = Qu_rows[:, :, D : D + m] + mu_eye
+        Qh = torch.baddbmm(Ls[t], FTs[t], Vh @ Fs[t])
+        Qu_rows = Qh[:, D1:]
+        Hreg = Qu_rows[:, :, D1:] + mu_eye if reg else Qu_rows[:, :, D1:]
         L, info = torch.linalg.cholesky_ex(Hreg)
-        sol = torch.cholesky_solve(-Qu_rows[:, :, cols], L)  # [K | k], unconstrained
+        sol = torch.cholesky_solve(-Qu_rows[:, :, :D1], L)  # [K | k], unconstrained
         if bounded:
             kk = sol[..., D]
-            out = ((kk < lo[:, t]) | (kk > hi[:, t])).any(-1)
+            out = ((kk < los[t]) | (kk > his[t])).any(-1)
             if bool(out.any()):  # the box QP only where the step leaves the box
-                Qu, Quz = Qu_rows[:, :, -1], Qu_rows[:, :, :D]
-                res = box_qp(Hreg, Qu, lo[:, t], hi[:, t], x0=k_warm[:, t], method=qp)
+                Qu, Quz = Qu_rows[:, :, D], Qu_rows[:, :, :D]
+                res = box_qp(Hreg, Qu, los[t], his[t], x0=k_warm[:, t], method=qp)
                 Kb = -torch.linalg.solve_ex(masked_system(Hreg, res.free), res.free[..., None].to(Quz.dtype) * Quz)[0]
                 sol = torch.where(out[:, None, None], torch.cat((Kb, res.x[..., None]), -1), sol)
-        Mh[:, D : D + m] = sol
+        Mh = torch.cat((top, sol), 1)
         Vh = Mh.mT @ Qh @ Mh
-        Vh = 0.5 * (Vh + Vh.mT)
         Ks.append(sol)
         Vs.append(Vh)
         Qs.append(Qu_rows)
         infos.append(info)
     Kk = torch.stack(Ks[::-1], 1)  # (B, H, m, D+1)
     V = torch.stack(Vs[::-1], 1)  # (B, H+1, D+1, D+1)
-    Qr = torch.stack(Qs[::-1], 1)  # (B, H, m, D+m+1)
+    Qr = torch.stack(Qs[::-1], 1)  # (B, H, m, D+1+m)
+    return _finish_backward(Kk, 0.5 * (V + V.mT), Qr, (torch.stack(infos, 1) == 0), D)
+
+
+def _finish_backward(Kk, V, Qr, ok_t, D) -> _Backward:
+    """Expected decrease terms ``sum k^T Q_u``, ``1/2 sum k^T Q_uu k`` and the fields."""
     k = Kk[..., D]
-    dV1 = (k * Qr[..., -1]).sum((-1, -2))
-    dV2 = 0.5 * (k * (Qr[..., D : D + m] @ k[..., None])[..., 0]).sum((-1, -2))
-    ok = (torch.stack(infos, 1) == 0).all(1)
-    return _Backward(Kk[..., :D], k, V[..., :D, D], V[..., :D, :D], dV1, dV2, ok)
+    dV1 = (k * Qr[..., D]).sum((-1, -2))
+    dV2 = 0.5 * (k * (Qr[..., D + 1 :] @ k[..., None])[..., 0]).sum((-1, -2))
+    return _Backward(Kk[..., :D], k, V[..., :D, D], V[..., :D, :D], dV1, dV2, ok_t.all(1))
 
 
-def _forward(dynamics, space, x0, xbar, ubar, K, k, alphas, lo, hi, dt, tau, u_prev0):
-    """Closed-loop rollouts for every alpha at once -> ``x (B, A, H+1, n)``, ``u (B, A, H, m)``."""
+def _forward(step, space, x0, xbar, ubar, K, k, alphas, lo, hi, dt, tau, u_prev0, kernel=None):
+    """Closed-loop rollouts for every alpha at once -> ``x (B, A, H+1, n)``, ``u (B, A, H, m)``;
+    in one native call where ``kernel`` (a :class:`~heli_torch.dynamics.fast.CrudeKernel`)
+    can (the same loop, see :meth:`~heli_torch.dynamics.fast.CrudeKernel.closed_loop_rollout`)."""
+    if kernel is not None and type(space) is HeliStateSpace:
+        out = kernel.closed_loop_rollout(x0, u_prev0, xbar, ubar, K, k, alphas, lo, hi, dt, tau[:, :-1])
+        if out is not None:
+            return out
     Bsz, H, m = ubar.shape
     n = x0.shape[-1]
     nA = alphas.shape[0]
@@ -210,18 +241,18 @@ def _forward(dynamics, space, x0, xbar, ubar, K, k, alphas, lo, hi, dt, tau, u_p
         dz = torch.cat((space.minus(x, xbar[:, None, t]), up - ubar_prev[:, None, t]), -1)
         u = ubar[:, None, t] + ak[:, :, t] + dz @ K[:, t].mT
         u = torch.minimum(torch.maximum(u, lo[:, None, t]), hi[:, None, t])
-        x = dynamics.step(x.reshape(-1, n), u.reshape(-1, m), dt, tau_rep[:, t]).reshape(Bsz, nA, n)
+        x = step(x.reshape(-1, n), u.reshape(-1, m), dt, tau_rep[:, t]).reshape(Bsz, nA, n)
         xs.append(x)
         us.append(u)
         up = u
     return torch.stack(xs, 2), torch.stack(us, 2)
 
 
-def _rollout(dynamics, x0: Tensor, u: Tensor, dt: float, tau: Tensor) -> Tensor:
+def _rollout(step, x0: Tensor, u: Tensor, dt: float, tau: Tensor) -> Tensor:
     """Open loop: ``x0 (B, n)``, ``u (B, H, m)`` -> ``(B, H+1, n)``."""
     xs = [x0]
     for t in range(u.shape[1]):
-        xs.append(dynamics.step(xs[-1], u[:, t], dt, tau[:, t]))
+        xs.append(step(xs[-1], u[:, t], dt, tau[:, t]))
     return torch.stack(xs, 1)
 
 
@@ -274,6 +305,7 @@ def ilqr(
     accept_ratio: float = 1e-4,
     linearization: str = "autodiff",
     qp: str = "auto",
+    fast: bool = True,
 ) -> ILQRResult:
     """Solve the tracking problem of the module docstring, batched over B.
 
@@ -299,6 +331,9 @@ def ilqr(
         accept_ratio: minimum actual / expected decrease.
         linearization: ``"autodiff"`` (``dynamics.linearize``) or ``"fd"`` (:func:`linearize_fd`).
         qp: box-QP method (see :func:`~.boxqp.box_qp`).
+        fast: use the crude model's fast kernel (:mod:`heli_torch.dynamics.fast`: the
+            same equations in fewer ops, a native closed-loop forward pass) where the
+            dynamics is a crude model; False runs ``dynamics.step`` throughout.
 
     Returns:
         :class:`ILQRResult`.
@@ -353,13 +388,15 @@ def ilqr(
     else:
         u_prev0 = u_prev.to(dtype)
 
+    kernel = fast_kernel(dynamics, dtype, device) if fast else None
+    step = dynamics.step if kernel is None else kernel.step
     u = torch.minimum(torch.maximum(u_init.to(dtype), lo), hi)
     gap = x_init is not None
     if gap:
         x = x_init.to(dtype)
         J = x.new_full((Bsz,), torch.inf)
     else:
-        x = _rollout(dynamics, x0, u, dt, tau)
+        x = _rollout(step, x0, u, dt, tau)
         J = _total_cost(cost, terminal, x[:, None], u[:, None], u_prev0, tau, rate_mask)[:, 0]
 
     mu = torch.full((Bsz,), float(reg_init), dtype=dtype, device=device)
@@ -381,26 +418,36 @@ def ilqr(
             if linearization == "autodiff":
                 _, A, Bm = dynamics.linearize(x[:, :-1], u, dt, tau[:, :-1])
             else:
-                _, A, Bm = linearize_fd(dynamics, x[:, :-1].reshape(-1, n), u.reshape(-1, m), dt,
-                                        tau[:, :-1].reshape(-1), space)
+                xf, uf, tf = x[:, :-1].reshape(-1, n), u.reshape(-1, m), tau[:, :-1].reshape(-1)
+                lin = None
+                if kernel is not None and type(space) is HeliStateSpace:
+                    lin = kernel.linearize_fd(xf, uf, dt, tf)  # the same differences, natively
+                _, A, Bm = linearize_fd(dynamics, xf, uf, dt, tf, space, step) if lin is None else lin
                 A, Bm = A.reshape(Bsz, H, d, d), Bm.reshape(Bsz, H, d, m)
-            Fh = torch.zeros(Bsz, H, D + 1, D + m + 1, dtype=dtype, device=device)
+            Fh = torch.zeros(Bsz, H, D + 1, D + 1 + m, dtype=dtype, device=device)  # w = (dz, 1, du)
             Fh[:, :, :d, :d] = A
-            Fh[:, :, :d, D : D + m] = Bm
-            Fh[:, :, d:D, D : D + m] = torch.eye(m, dtype=dtype, device=device)
-            Fh[:, :, D, D + m] = 1.0
+            Fh[:, :, :d, D + 1 :] = Bm
+            Fh[:, :, d:D, D + 1 :] = torch.eye(m, dtype=dtype, device=device)
+            Fh[:, :, D, D] = 1.0
             uprev_seq = torch.cat((u_prev0[:, None], u[:, :-1]), 1)
             _, gs, Hs = cost.quadratize(x[:, :-1], u, uprev_seq, tau[:, :-1], rate_mask)
             if terminal is None:
                 _, gT, HT = cost.quadratize_terminal(x[:, -1], tau[:, -1], m)
             else:
                 _, gT, HT = terminal.quadratize(x[:, -1], u[:, -1], space)
-            Lh = torch.cat((torch.cat((Hs, gs[..., None]), -1), torch.nn.functional.pad(gs, (0, 1))[..., None, :]), -2)
+            # stage in w = (dz, 1, du): the Hessian of (dz, du) with the gradient as row/column D
+            Lh = Hs.new_zeros(Bsz, H, D + 1 + m, D + 1 + m)
+            Lh[..., :D, :D] = Hs[..., :D, :D]
+            Lh[..., :D, D + 1 :] = Hs[..., :D, D:]
+            Lh[..., D + 1 :, :D] = Hs[..., D:, :D]
+            Lh[..., D + 1 :, D + 1 :] = Hs[..., D:, D:]
+            Lh[..., :D, D] = Lh[..., D, :D] = gs[..., :D]
+            Lh[..., D + 1 :, D] = Lh[..., D, D + 1 :] = gs[..., D:]
             VhT = torch.cat((torch.cat((HT, gT[..., None]), -1), torch.nn.functional.pad(gT, (0, 1))[:, None]), -2)
             need_quad = False
 
         def backward(mu_):
-            return _backward(Fh, Lh, VhT, mu_, lo - u, hi - u, k_warm, bounded, qp)
+            return _backward(Fh, Lh, VhT, mu_, lo - u, hi - u, k_warm, bounded, qp, fast)
 
         bw = backward(mu)
         fail = active & ~bw.ok
@@ -434,7 +481,7 @@ def ilqr(
         Kf = torch.where(ok3[..., None], bw.K, torch.zeros_like(bw.K))
         kf = torch.where(ok3, bw.k, torch.zeros_like(bw.k))
         a_try = torch.cat((al, al.new_zeros(1))) if first else al
-        xc, uc = _forward(dynamics, space, x0, x, u, Kf, kf, a_try, lo, hi, dt, tau, u_prev0)
+        xc, uc = _forward(step, space, x0, x, u, Kf, kf, a_try, lo, hi, dt, tau, u_prev0, kernel)
         Jc = _total_cost(cost, terminal, xc, uc, u_prev0, tau, rate_mask)
         Jc = torch.where(torch.isfinite(Jc), Jc, torch.full_like(Jc, torch.inf))
         if first:

@@ -21,8 +21,11 @@ problem; past the end (t >= T-1) it holds the last reference state with the fina
 
 Speed: every tensor here is tiny, so the time is per-op overhead; run control loops
 with ``torch.set_num_threads(1)`` (intra-op threads only add wake-up latency; on a busy
-2-core machine 2 threads measured 3-9x slower). The sequential rollout of the model
-over the horizon is the floor of one control step.
+2-core machine 2 threads measured 3-9x slower). On the crude and local models the
+sequential loops run natively (:mod:`heli_torch.dynamics.fast`: forward pass and
+central differences; :mod:`._native`: the LQ backward pass), which takes a re-solve
+from ~70 ms to ~4 ms on the 2-core machine (``benchmarks/bench_control.py``);
+``fast=False`` (passed to :func:`~.ilqr.ilqr`) runs everything in torch.
 
 Control rate vs. simulation rate: the model holds ``u_t`` for ``dt_control`` (zero-order
 hold). An environment stepping faster (e.g. 50 Hz under 20 Hz control) either holds
@@ -37,10 +40,16 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..dynamics.fast import fast_kernel
 from .cost import QuadraticValue, StateSpace, TrackingCost
 from .ilqr import ILQRResult, ilqr
 
 __all__ = ["RecedingHorizonController"]
+
+
+def _finite(a: Tensor) -> Tensor:
+    """``(B,)`` every value of batch element b is finite."""
+    return torch.isfinite(a).flatten(1).all(1)
 
 
 def _take(arr: Tensor, idx: Tensor) -> Tensor:
@@ -65,8 +74,8 @@ class RecedingHorizonController:
         full_max_iter: iterations of the full-horizon solve.
         space: state space of the cost (helicopter by default).
         linearization: ``"fd"`` by default here: central differences in one batched model
-            call, ~15x faster than forward-mode AD on the crude model and ~1e-10 relative
-            error in float64 (``"autodiff"`` for the exact Jacobians).
+            call (natively on the crude models), much faster than forward-mode AD and
+            ~1e-10 relative error in float64 (``"autodiff"`` for the exact Jacobians).
         alphas: line-search steps (few: each is one more rollout in the batch).
         **ilqr_options: passed to :func:`~.ilqr.ilqr` (``tol``, ``reg_init``, ``qp``, ...).
     """
@@ -108,6 +117,7 @@ class RecedingHorizonController:
         self.plan: ILQRResult | None = None
         self._t_prev: Tensor | None = None
         self._u_last: Tensor | None = None
+        self.fallbacks = 0  # re-solves replaced by the full solution's policy (see _fallback)
 
     def full_horizon_solve(self, x0: Tensor | None = None) -> ILQRResult:
         """iLQR over the whole reference (T-1 steps), linearised first about the
@@ -126,9 +136,15 @@ class RecedingHorizonController:
         """Forget the previous plan (the next :meth:`act` warm-starts from the full solution)."""
         self.plan, self._t_prev, self._u_last = None, None, None
 
-    def terminal_value(self, j: Tensor) -> QuadraticValue:
-        """The full solution's cost-to-go at time indices ``j (B,)`` (clamped to T-1)."""
+    def terminal_value(self, j: Tensor | int, batch: int | None = None) -> QuadraticValue:
+        """The full solution's cost-to-go at time indices ``j (B,)`` (clamped to T-1), or
+        at one int ``j`` for ``batch`` flights."""
         f = self.full
+        if isinstance(j, int):  # one index for every flight: views, no gathers
+            jc, B = min(max(j, 0), f.x.shape[1] - 1), f.x.shape[0] if batch is None else batch
+            ju = min(max(jc - 1, 0), f.u.shape[1] - 1)
+            return QuadraticValue(*(a[:, i].expand(B, *a.shape[2:]) for a, i in
+                                    ((f.x, jc), (f.u, ju), (f.V_x, jc), (f.V_xx, jc))))  # fmt: skip
         jj = j[:, None]
         return QuadraticValue(
             x=_take(f.x, jj)[:, 0],
@@ -158,11 +174,20 @@ class RecedingHorizonController:
         t = torch.as_tensor(t_index, device=dev, dtype=torch.long).expand(Bsz)
         T = self.cost.horizon
         H = max(1, min(self.horizon, T - 1 - int(t.max())))  # shrinks at the end
-        steps = t[:, None] + torch.arange(H + 1, device=dev)
         full = self.full
-        x_warm = _take(full.x, steps)
-        u_warm = _take(full.u, steps[:, :H])
-        u_before = _take(full.u, steps[:, :1] - 1)[:, 0]
+        t_int = int(t_index) if isinstance(t_index, int) or (isinstance(t_index, Tensor) and t_index.ndim == 0) else None
+        if t_int is not None and 0 <= t_int and t_int + H <= full.x.shape[1] - 1:
+            # one time index for all flights, inside the full solution: views, no gathers
+            x_warm = full.x[:, t_int : t_int + H + 1].expand(Bsz, H + 1, full.x.shape[-1])
+            u_warm = full.u[:, t_int : t_int + H].expand(Bsz, H, full.u.shape[-1])
+            u_before = full.u[:, max(t_int - 1, 0)].expand(Bsz, full.u.shape[-1])
+            terminal = self.terminal_value(t_int + H, Bsz)
+        else:
+            steps = t[:, None] + torch.arange(H + 1, device=dev)
+            x_warm = _take(full.x, steps)
+            u_warm = _take(full.u, steps[:, :H])
+            u_before = _take(full.u, steps[:, :1] - 1)[:, 0]
+            terminal = self.terminal_value(t + H)
         plan = self.plan
         if plan is not None and plan.x.shape[0] == Bsz:
             shift = t == self._t_prev + 1
@@ -170,7 +195,8 @@ class RecedingHorizonController:
                 xs, us = plan.x[:, 1 : H + 2], plan.u[:, 1 : H + 1]
                 if us.shape[1] < H:  # append one step: the full solution's control, a model step
                     u_app = u_warm[:, -1]
-                    x_app = self.dynamics.step(xs[:, -1], u_app, self.dt, t + H - 1)
+                    kern = fast_kernel(self.dynamics, xs.dtype, xs.device) if self.options.get("fast", True) else None
+                    x_app = (self.dynamics if kern is None else kern).step(xs[:, -1], u_app, self.dt, t + H - 1)
                     xs = torch.cat((xs, x_app[:, None]), 1)
                     us = torch.cat((us, u_app[:, None]), 1)
                 x_warm = torch.where(shift[:, None, None], xs, x_warm)
@@ -180,11 +206,36 @@ class RecedingHorizonController:
             u_prev = u_before  # else: a fresh start at t = 0 has no rate term, as the full solve
         res = ilqr(
             self.dynamics, x_measured, u_warm, self.cost, self.dt, t,
-            x_init=x_warm, u_prev=u_prev, terminal=self.terminal_value(t + H),
+            x_init=x_warm, u_prev=u_prev, terminal=terminal,
             u_min=self.u_min, u_max=self.u_max, max_iter=self.iters_per_step, **self.options,
         )  # fmt: skip
+        bad = ~(_finite(res.x) & _finite(res.u) & _finite(res.K) & _finite(res.K_prev))
+        if bool(bad.any()):
+            res = self._fallback(res, bad, x_measured, t[:, None] + torch.arange(H + 1, device=dev), H)
         self.plan, self._t_prev, self._u_last = res, t, res.u[:, 0]
         return res.u[:, 0]
+
+    def _fallback(self, res: ILQRResult, bad: Tensor, x_measured: Tensor, steps: Tensor, H: int) -> ILQRResult:
+        """Flights whose re-solve came back non-finite (a diverged model rollout, a
+        failed factorisation) fly the full-horizon solution's time-varying LQ policy
+        from this step instead, ``u = clamp(u*_t + K*_t (x [-] x*_t))``, always finite;
+        counted in :attr:`fallbacks`."""
+        f = self.full
+        sel = bad[:, None, None]
+        x = torch.where(sel, _take(f.x, steps), res.x)
+        u = torch.where(sel, _take(f.u, steps[:, :H]), res.u)
+        K = torch.where(sel[..., None], _take(f.K, steps[:, :H]), res.K)
+        Kp = torch.where(sel[..., None], _take(f.K_prev, steps[:, :H]), res.K_prev)
+        u0 = u[:, 0] + (K[:, 0] @ self.cost.space.minus(x_measured, x[:, 0])[..., None])[..., 0]
+        lo = torch.as_tensor(self.u_min, dtype=u.dtype, device=u.device)
+        hi = torch.as_tensor(self.u_max, dtype=u.dtype, device=u.device)
+        u0 = torch.minimum(torch.maximum(u0, lo), hi)
+        u = u.clone()
+        u[:, 0] = torch.where(bad[:, None], u0, u[:, 0])
+        x = x.clone()
+        x[:, 0] = torch.where(bad[:, None], x_measured, x[:, 0])
+        self.fallbacks += int(bad.sum())
+        return res._replace(x=x, u=u, K=K, K_prev=Kp)
 
     def feedback(self, x_measured: Tensor, elapsed: float) -> Tensor:
         """Control for a sub-step ``elapsed`` s (``0 <= elapsed < dt_control``) into the
@@ -195,7 +246,8 @@ class RecedingHorizonController:
         if elapsed <= 0.0:
             xbar = p.x[:, 0]
         else:
-            xbar = self.dynamics.step(p.x[:, 0], p.u[:, 0], float(elapsed), self._t_prev)
+            kern = fast_kernel(self.dynamics, p.x.dtype, p.x.device) if self.options.get("fast", True) else None
+            xbar = (self.dynamics if kern is None else kern).step(p.x[:, 0], p.u[:, 0], float(elapsed), self._t_prev)
         u = p.u[:, 0] + (p.K[:, 0] @ self.cost.space.minus(x_measured, xbar)[..., None])[..., 0]
         lo = torch.as_tensor(self.u_min, dtype=u.dtype, device=u.device)
         hi = torch.as_tensor(self.u_max, dtype=u.dtype, device=u.device)

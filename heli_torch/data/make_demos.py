@@ -35,6 +35,7 @@ def make_demos(
     fps: int = 50,
     overwrite: bool = False,
     sim: Mapping[str, Any] | None = None,
+    pilot: Mapping[str, Any] | None = None,
 ) -> dict:
     """Fly and write ``n_demos`` demos of ``maneuver`` into the dataset ``root``.
 
@@ -46,6 +47,9 @@ def make_demos(
         fps: recording rate (Hz).
         overwrite: replace an existing dataset and sidecar.
         sim: :meth:`SimConfig.from_dict` overrides (default: every effect on).
+        pilot: :class:`~heli_torch.sim.pilot.HumanPilot` keyword overrides, e.g.
+            ``{"stick_noise": [0.03, 0.03, 0.03, 0.12]}`` for identification flights
+            with an excited collective.
 
     Returns:
         a summary dict (root, lengths, crashed, rms_m per demo vs the intended trajectory).
@@ -71,7 +75,14 @@ def make_demos(
     root = Path(root)
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} already exists (pass overwrite=true to replace it)")
-    pilots = [HumanPilot(seed=_pilot_seed(seed, k)) for k in range(int(n_demos))]
+    import inspect
+
+    pkw = {k: v for k, v in dict(pilot or {}).items() if v is not None}
+    allowed = set(inspect.signature(HumanPilot).parameters) - {"seed"}
+    if set(pkw) - allowed:
+        raise ValueError(f"pilot: unknown key(s) {sorted(set(pkw) - allowed)}; expected among {sorted(allowed)}")
+    pkw = {k: tuple(v) if isinstance(v, list) else v for k, v in pkw.items()}
+    pilots = [HumanPilot(seed=_pilot_seed(seed, k), **pkw) for k in range(int(n_demos))]
     result = fly(m, pilots, cfg, fps=fps, seed=int(seed))
     intended = intended_trajectory(m, cfg, fps=fps)
     rms = position_rms(result, intended)
@@ -154,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             fps=int(cfg["fps"]),
             overwrite=bool(cfg["overwrite"]),
             sim=cfg.get("sim") or {},
+            pilot=cfg.get("pilot") or {},
         )
     except Exception as exc:  # noqa: BLE001 - the command prints one line, no traceback
         msg = str(exc).strip().splitlines()

@@ -11,7 +11,8 @@ pointers; ctypes releases the GIL, so demos run in parallel threads.
 :func:`load` returns ``None`` and the pure-torch path is used (the tests check the
 two paths agree).
 
-One kernel call handles one demo: cost rows ``C (n, T)`` with row stride ``ldc``,
+One kernel call handles one demo: cost rows ``C (n, T)`` with row stride ``ldc`` (the
+hard DP also takes banded rows, ``C[j, t]`` stored at ``j ldc + t - coff[j]``),
 negative log step probabilities ``nl (S,)`` (``nl[s-1] = -log d_s``), the cells of
 row ``j`` restricted to ``[lo[j], hi[j])`` (every other cell is +inf).
 """
@@ -40,11 +41,13 @@ _TEMPLATE = r"""
 /* hard_dp: R[j,t] = C[j,t] + min_s (R[j-1,t-s] + nl[s-1]), row 0: C[0,t] + b0[t];
    choice[j*T+t] = the minimising s (smallest on ties); end: argmin_t R[n-1,t] + bend[t]
    (first on ties); backtrack into tau. buf: 2*(S+T) reals. Returns the path cost
-   (+inf when no path exists; tau is then left as -1). */
-real hard_dp_SFX(const real* C, int64_t ldc, int64_t n, int64_t T, int64_t S,
+   (+inf when no path exists; tau is then left as -1).
+   Banded storage: with coff != NULL, row j of C and of choice holds t = coff[j] + w
+   (row strides ldc and ldch), i.e. C[j,t] = C[j*ldc + t - coff[j]]; dense: coff = NULL. */
+real hard_dp_SFX(const real* C, int64_t ldc, const int64_t* coff, int64_t n, int64_t T, int64_t S,
                  const real* nl, const real* b0, const real* bend,
                  const int64_t* lo, const int64_t* hi,
-                 real* buf, int8_t* choice, int64_t* tau)
+                 real* buf, int8_t* choice, int64_t ldch, int64_t* tau)
 {
     const real inf = (real)INFINITY;
     for (int64_t i = 0; i < 2 * (S + T); i++) buf[i] = inf;
@@ -52,14 +55,16 @@ real hard_dp_SFX(const real* C, int64_t ldc, int64_t n, int64_t T, int64_t S,
     real* cur = buf + (S + T) + S;
     int64_t plo = lo[0], phi = hi[0]; /* range written in prev */
     int64_t clo = 0, chi = 0;         /* range written in cur (stale, to reset) */
-    for (int64_t t = plo; t < phi; t++) prev[t] = C[t] + b0[t];
+    const real* C0 = C - (coff ? coff[0] : 0);
+    for (int64_t t = plo; t < phi; t++) prev[t] = C0[t] + b0[t];
     for (int64_t j = 1; j < n; j++) {
         for (int64_t t = clo; t < chi; t++) cur[t] = inf;
         const int64_t l = lo[j], h = hi[j];
-        const real* restrict Cj = C + j * ldc;
+        const int64_t oj = coff ? coff[j] : 0;
+        const real* restrict Cj = C + j * ldc - oj;
         const real* restrict pv = prev;
         real* restrict cu = cur;
-        int8_t* restrict ch = choice + j * T;
+        int8_t* restrict ch = choice + j * ldch - oj;
         const real nl0 = nl[0];
         for (int64_t t = l; t < h; t++) { cu[t] = pv[t - 1] + nl0; ch[t] = 1; }
         for (int64_t s = 2; s <= S; s++) {
@@ -85,7 +90,7 @@ real hard_dp_SFX(const real* C, int64_t ldc, int64_t n, int64_t T, int64_t S,
     for (int64_t j = 0; j < n; j++) tau[j] = -1;
     if (arg < 0) return inf;
     tau[n - 1] = arg;
-    for (int64_t j = n - 1; j > 0; j--) tau[j - 1] = tau[j] - choice[j * T + tau[j]];
+    for (int64_t j = n - 1; j > 0; j--) tau[j - 1] = tau[j] - choice[j * ldch + tau[j] - (coff ? coff[j] : 0)];
     return best;
 }
 
@@ -251,7 +256,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     P, I = ctypes.c_void_p, ctypes.c_int64
     for sfx, real in (("f64", ctypes.c_double), ("f32", ctypes.c_float)):
         f = getattr(lib, f"hard_dp_{sfx}")
-        f.argtypes = [P, I, I, I, I, P, P, P, P, P, P, P, P]
+        f.argtypes = [P, I, P, I, I, I, P, P, P, P, P, P, P, I, P]
         f.restype = real
         f = getattr(lib, f"soft_forward_{sfx}")
         f.argtypes = [P, I, I, I, I, P, P, real, P, P, P, I, P, P]

@@ -36,8 +36,12 @@ Every row ``R[j, :]`` depends on row ``j-1`` only, so each recursion is vectoris
 ``torch.get_num_threads()`` threads (see ``_align_kernels``); elsewhere, or with
 ``backend="torch"``, a pure-torch path computes the same numbers (the tests check
 both). Cells that no alignment can reach (from the start and end constraints, steps in
-``1..S``) and cells outside an optional band are skipped; the band limits the DP, not
-the cost matrix, which the caller builds in full.
+``1..S``) and cells outside an optional band are skipped. :func:`hard_align` also takes
+the cost in banded storage, :class:`BandedCost` (row ``j`` holds only
+``t in [start_j, start_j + W)``), so that a caller with a band never builds the
+``K x N x T`` matrix: memory ``K x N x W``. The banded DP equals the full DP whenever
+the optimal path lies inside the stored cells (it minimises over a subset of paths
+that contains it).
 
 Precision: the soft table stores each row shifted by its minimum, so float32 keeps the
 local precision of long demos; the hard DP accumulates costs in the dtype of ``C``
@@ -59,6 +63,7 @@ from . import _align_kernels
 
 __all__ = [
     "AlignResult",
+    "BandedCost",
     "SoftAlignPosterior",
     "hard_align",
     "soft_align",
@@ -98,8 +103,30 @@ class SoftAlignPosterior(NamedTuple):
     step_counts: Tensor
 
 
+class BandedCost(NamedTuple):
+    """A cost matrix ``C (K, N, T)`` stored on a band of ``W`` cells per row::
+
+        C[k, j, t] = values[k, j, t - start[k, j]]   for start[k, j] <= t < start[k, j] + W
+                   = +inf                            elsewhere
+
+    values: (K, N, W) float32/float64. start: (K, N) long, ``0 <= start <= T - W``.
+    T: the number of hidden steps.
+    """
+
+    values: Tensor
+    start: Tensor
+    T: int
+
+    def dense(self) -> Tensor:
+        """The full ``(K, N, T)`` matrix (+inf off the band)."""
+        K, N, W = self.values.shape
+        out = self.values.new_full((K, N, self.T), _INF)
+        idx = self.start[..., None] + torch.arange(W, device=self.values.device)
+        return out.scatter_(-1, idx, self.values)
+
+
 class _Problem(NamedTuple):
-    C: Tensor  # (K, N, T)
+    C: Tensor  # (K, N, T), or (K, N, W) banded values when coff is given
     log_step: Tensor  # (K, S)
     b0: Tensor  # (K, T) start cost
     bend: Tensor  # (K, T) end cost
@@ -107,13 +134,15 @@ class _Problem(NamedTuple):
     lo: Tensor  # (K, N) long, first admissible t of row j
     hi: Tensor  # (K, N) long, one past the last admissible t
     desc: str  # the constraints, for error messages
+    coff: Tensor | None = None  # (K, N) long: banded storage, C[k, j, t] = C[k, j, t - coff[k, j]]
+    T: int = 0  # hidden steps
 
 
 # ----------------------------------------------------------------------------- public
 
 
 def hard_align(
-    C: Tensor,
+    C: Tensor | BandedCost,
     log_step: Tensor,
     lengths: Tensor | None = None,
     *,
@@ -133,7 +162,9 @@ def hard_align(
 
     Args:
         C: (K, N_max, T) cost of frame j at hidden step t, e.g. ``-log N(y_j | z_t)``
-            (float32 or float64, any device). Frames ``j >= lengths[k]`` are ignored.
+            (float32 or float64, any device), or the same in banded storage,
+            :class:`BandedCost` (cells off the band are +inf; memory K x N_max x W).
+            Frames ``j >= lengths[k]`` are ignored.
         log_step: (K, S) or (S,) ``log d_s`` for steps ``s = 1..S`` (-inf forbids a step).
         lengths: (K,) frames per demo ``N_k`` in ``1..N_max``; default all ``N_max``.
         start: constraint on ``tau_0``: ``"fixed"`` (``tau_0 = 0``, eq. 4), ``"free"``,
@@ -194,6 +225,8 @@ def soft_align(
     Raises:
         ValueError: as :func:`hard_align`.
     """
+    if isinstance(C, BandedCost):  # the soft recursions keep dense tables anyway
+        C = C.dense()
     prob = _prepare(C, log_step, lengths, start, end, band, band_center, "soft_align")
     gamma = _check_gamma(gamma)
     use_kernel = _use_kernel(prob.C, backend)
@@ -224,6 +257,8 @@ def soft_alignment_posterior(
         :class:`SoftAlignPosterior` ``(value (K,), occupancy (K, N_max, T),
         tau_mean (K, N_max), step_counts (K, S))``.
     """
+    if isinstance(C, BandedCost):  # the soft recursions keep dense tables anyway
+        C = C.dense()
     prob = _prepare(C, log_step, lengths, start, end, band, band_center, "soft_alignment_posterior")
     gamma = _check_gamma(gamma)
     use_kernel = _use_kernel(prob.C, backend)
@@ -489,11 +524,26 @@ def _floor(x: Tensor) -> Tensor:
 
 
 def _prepare(C, log_step, lengths, start, end, band, band_center, name: str) -> _Problem:
-    if not isinstance(C, Tensor) or C.ndim != 3 or C.dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"{name}: C must be a float32/float64 tensor (K, N_max, T); got {_desc(C)}")
-    K, N, T = C.shape
-    if min(K, N, T) < 1:
-        raise ValueError(f"{name}: C must be non-empty; got shape {tuple(C.shape)}")
+    coff = None
+    if isinstance(C, BandedCost):
+        V, coff, T = C.values, C.start, int(C.T)
+        if not isinstance(V, Tensor) or V.ndim != 3 or V.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"{name}: BandedCost.values must be a float32/float64 tensor (K, N_max, W); got {_desc(V)}")
+        K, N, W = V.shape
+        if min(K, N, W) < 1 or W > T:
+            raise ValueError(f"{name}: BandedCost.values must be non-empty with W <= T = {T}; got shape {tuple(V.shape)}")
+        if not isinstance(coff, Tensor) or coff.shape != (K, N) or coff.is_floating_point():
+            raise ValueError(f"{name}: BandedCost.start must be an integer tensor ({K}, {N}); got {_desc(coff)}")
+        coff = coff.to(device=V.device, dtype=torch.long).contiguous()
+        if K and (int(coff.min()) < 0 or int(coff.max()) > T - W):
+            raise ValueError(f"{name}: BandedCost.start must lie in 0..T-W = {T - W}; got {int(coff.min())}..{int(coff.max())}")
+        C = V
+    else:
+        if not isinstance(C, Tensor) or C.ndim != 3 or C.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"{name}: C must be a float32/float64 tensor (K, N_max, T); got {_desc(C)}")
+        K, N, T = C.shape
+        if min(K, N, T) < 1:
+            raise ValueError(f"{name}: C must be non-empty; got shape {tuple(C.shape)}")
     log_step = torch.as_tensor(log_step, dtype=C.dtype, device=C.device)
     if log_step.ndim == 1:
         log_step = log_step.expand(K, -1)
@@ -527,12 +577,17 @@ def _prepare(C, log_step, lengths, start, end, band, band_center, name: str) -> 
         hi = torch.minimum(hi, _floor(center + band) + 1)
     elif band_center is not None:
         raise ValueError(f"{name}: band_center given without band")
+    if coff is not None:  # only the stored cells
+        lo = torch.maximum(lo, coff)
+        hi = torch.minimum(hi, coff + C.shape[-1])
     rows = j < n
     lo = torch.where(rows, lo.clamp(0, T), 0)
     hi = torch.where(rows, hi.clamp(0, T), 0)
     spec = lambda v: "tensor" if isinstance(v, Tensor) else repr(v)  # noqa: E731
     desc = f"T = {T} hidden steps, steps 1..{S}, start={spec(start)}, end={spec(end)}, band={band}"
-    prob = _Problem(C, log_step, b0, bend, lengths, lo.contiguous(), hi.contiguous(), desc)
+    if coff is not None:
+        desc += f", banded storage of {C.shape[-1]} cells per row"
+    prob = _Problem(C, log_step, b0, bend, lengths, lo.contiguous(), hi.contiguous(), desc, coff, T)
     empty = (rows & (hi <= lo)).any(-1)
     if empty.any():
         _raise_infeasible(empty, prob, name)
@@ -592,6 +647,8 @@ def _shifted(Rpad: Tensor, S: int, T: int, nl: Tensor) -> Tensor:
 
 
 def _hard_torch(prob: _Problem) -> tuple[Tensor, Tensor]:
+    if prob.coff is not None:
+        return _hard_torch_banded(prob)
     C = _masked_cost(prob)
     K, N, T = C.shape
     nl = -prob.log_step.detach()
@@ -610,7 +667,56 @@ def _hard_torch(prob: _Problem) -> tuple[Tensor, Tensor]:
         active = j < lengths
         tau[:, j] = torch.where(active, cur, -1)
         if j > 0:
-            step = choice[:, j].gather(1, cur[:, None]).squeeze(1).long()
+            step = choice[:, j].gather(1, cur[:, None].clamp(min=0)).squeeze(1).long()  # (no path: any index)
+            cur = torch.where(active, cur - step, cur)
+    tau = torch.where(torch.isfinite(cost)[:, None], tau, -1)
+    return tau, cost
+
+
+def _hard_torch_banded(prob: _Problem) -> tuple[Tensor, Tensor]:
+    """:func:`_hard_torch` on banded storage: row j holds ``t = coff[j] + w``, ``w < W``;
+    ``R[j-1, t-s]`` sits at ``w + coff[j] - coff[j-1] - s`` of the previous row.
+    Memory O(K N W) (the int8 choices) instead of O(K N T)."""
+    V = prob.C.detach()
+    K, N, W = V.shape
+    T = prob.T
+    nl = -prob.log_step.detach()
+    S = nl.shape[1]
+    lengths, coff = prob.lengths, prob.coff
+    w = torch.arange(W, device=V.device)[None]  # (1, W)
+    kk = torch.arange(K, device=V.device)[:, None]
+
+    def inside(j):
+        t = coff[:, j, None] + w
+        return (t >= prob.lo[:, j, None]) & (t < prob.hi[:, j, None])
+
+    inf = V.new_full((), _INF)
+    b0 = prob.b0.detach()[kk, coff[:, 0, None] + w]
+    R = torch.where(inside(0), V[:, 0] + b0, inf)
+    off = coff[:, 0].clone()  # offset of the row held in R (a finished demo keeps its last row)
+    choice = torch.zeros((K, N, W), dtype=torch.int8, device=V.device)
+    for j in range(1, N):
+        shift = (coff[:, j] - coff[:, j - 1])[:, None]
+        cands = []
+        for s in range(1, S + 1):
+            idx = w + shift - s
+            ok = (idx >= 0) & (idx < W)
+            cands.append(torch.where(ok, R.gather(1, idx.clamp(0, W - 1)), inf) + nl[:, s - 1, None])
+        m, arg = torch.stack(cands, 1).min(dim=1)  # first min: smallest s
+        choice[:, j] = (arg + 1).to(torch.int8)
+        active = (j < lengths)[:, None]
+        R = torch.where(active, torch.where(inside(j), V[:, j] + m, inf), R)
+        off = torch.where(active[:, 0], coff[:, j], off)
+    bend = prob.bend.detach()[kk, off[:, None] + w]
+    cost, cur = (R + bend).min(dim=-1)
+    cur = cur + off  # hidden step
+    tau = torch.full((K, N), -1, dtype=torch.long, device=V.device)
+    for j in range(N - 1, -1, -1):
+        active = j < lengths
+        tau[:, j] = torch.where(active, cur, -1)
+        if j > 0:
+            wi = (cur - coff[:, j]).clamp(0, W - 1)
+            step = choice[:, j].gather(1, wi[:, None]).squeeze(1).long()
             cur = torch.where(active, cur - step, cur)
     tau = torch.where(torch.isfinite(cost)[:, None], tau, -1)
     return tau, cost
@@ -703,17 +809,20 @@ def _kernel_inputs(prob: _Problem):
 def _hard_kernel(prob: _Problem) -> tuple[Tensor, Tensor]:
     lib, sfx, C, nl, ns = _kernel_inputs(prob)
     fn = getattr(lib, f"hard_dp_{sfx}")
-    K, N, T = C.shape
+    K, N, W = C.shape  # W = T for dense storage
+    T = prob.T
     S = nl.shape[1]
     b0, bend = prob.b0.detach().contiguous(), prob.bend.detach().contiguous()
     tau = torch.full((K, N), -1, dtype=torch.long, device=C.device)
-    choice = torch.empty((K, N, T), dtype=torch.int8, device=C.device)
+    choice = torch.empty((K, N, W), dtype=torch.int8, device=C.device)
     buf = C.new_empty((K, 2 * (S + T)))
     lo, hi = prob.lo, prob.hi
+    coff = prob.coff
 
     def run(k):
-        return fn(_ptr(C, k), C.stride(1), ns[k], T, S, _ptr(nl, k), _ptr(b0, k), _ptr(bend, k),
-                  _ptr(lo, k), _ptr(hi, k), _ptr(buf, k), _ptr(choice, k), _ptr(tau, k))  # fmt: skip
+        return fn(_ptr(C, k), C.stride(1), 0 if coff is None else _ptr(coff, k), ns[k], T, S, _ptr(nl, k),
+                  _ptr(b0, k), _ptr(bend, k), _ptr(lo, k), _ptr(hi, k), _ptr(buf, k), _ptr(choice, k), W,
+                  _ptr(tau, k))  # fmt: skip
 
     cost = torch.tensor(_per_demo(run, prob), dtype=C.dtype, device=C.device)
     return tau, cost

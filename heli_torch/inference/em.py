@@ -10,6 +10,10 @@ One iteration::
     3. alignment: tau^k = argmax_tau log P(y^k | z, tau) + log P(tau; d^k) by dynamic
        programming against the new mean (the paper's approximation: z fixed at its
        mean), or the soft-DTW posterior; d^k in closed form.
+       The hard step evaluates the cost only on a band around the previous tau
+       (memory K x N x W, not K x N x T): +- band x T on the first step, then 4x the
+       last step's largest move (at least band_min x T), doubled and redone whenever
+       the best path touches the band's edge (:func:`_hard_alignment_step`).
 
 The objective reported per iteration is ``log P(y, rho, gamma; tau, Sigma, d)`` of the
 linearised model (the smoother's marginal log-likelihood plus ``sum log d``), the
@@ -40,6 +44,7 @@ from .trajectory import (
     _process_second_moment,
     _tie,
     alignment_cost,
+    alignment_cost_banded,
     build_observations,
     compress_information,
     initial_alignment,
@@ -173,6 +178,8 @@ def learn_trajectory(
         objective, history = list(resume["objective"]), list(resume["history"])
         start_it = cfg.max_iters if resume.get("converged") else int(resume["iteration"]) + 1
     band = None if cfg.band is None else max(int(round(cfg.band * T)), 2 * S)
+    band_min = None if band is None else min(band, max(int(round(cfg.band_min * T)), 8 * S))
+    band_now = band
     occupancy = None
     sm = None
     def e_step(z: HiddenTrajectory, slots):
@@ -185,7 +192,7 @@ def learn_trajectory(
         obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
         yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
         ssm = LinearGaussianSSM(
-            F=F, c=c, Q=Q[None].expand(T - 1, n, n), H=Hc, e=yc.new_zeros(yc.shape),
+            F=F, c=c, Q=Q[None], H=Hc, e=yc.new_zeros(1, n),  # shared over time: no (T, n, n) copies
             R=torch.eye(n, dtype=dtype, device=dev)[None], m0=_prior_mean(z_init0, z, layout), P0=P0,
         )  # fmt: skip
         timings["observations"] += time.perf_counter() - t0
@@ -227,14 +234,18 @@ def learn_trajectory(
         # ---------------- alignment step and closed-form d
         t0 = time.perf_counter()
         log_d_term = _log_d_term(tau, lengths, log_d) if occupancy is None else float("nan")
-        C = alignment_cost(z, state, action, gamma, torch.diagonal(Sigma_y), layout)
-        center = tau.clamp(min=0)
         if cfg.alignment == "hard":
-            res = hard_align(C, log_d, lengths, start="fixed", end="fixed", band=band, band_center=center)
+            res = _hard_alignment_step(z, state, action, gamma, torch.diagonal(Sigma_y), layout, tau, log_d, lengths, band_now)
             changed = int((res.tau != tau).sum())
+            if band is not None and cfg.band_adapt:
+                # next band: a margin around this step's largest move (the touch test widens it if needed)
+                move = int((res.tau - tau).abs().max()) if changed else 0
+                band_now = min(band, max(band_min, 4 * move))
             tau = res.tau
             log_d = estimate_step_probs(tau, lengths, num_steps=S).to(dtype)
         elif cfg.alignment == "soft":
+            C = alignment_cost(z, state, action, gamma, torch.diagonal(Sigma_y), layout)
+            center = tau.clamp(min=0)
             post = soft_alignment_posterior(C, log_d, lengths, gamma=cfg.gamma, start="fixed", end="fixed", band=band, band_center=center)
             occupancy = post.occupancy
             new_tau = _monotone_round(post.tau_mean, lengths, T)
@@ -272,6 +283,39 @@ def learn_trajectory(
         state=z.state, action=z.action, bias=z.bias, drift=z.drift, state_std=std[:, layout.S], dt=dt_h,
         tau=tau, log_d=log_d, noise=noise, objective=objective, history=history, observed_bias=gamma, timings=timings,
     )  # fmt: skip
+
+
+def _hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, lengths, band):
+    """The hard alignment step ``tau = argmin_tau J(tau)`` against ``z`` with the cost
+    evaluated only on a band of ``W = 2 band + 1`` cells per frame around the previous
+    alignment (:func:`alignment_cost_banded`; memory ``K x N x W``, not ``K x N x T``).
+
+    The banded DP is the full DP restricted to paths inside the band, so it returns the
+    full DP's optimum whenever that lies in the band. When the best banded path touches
+    an edge of the band that is not an edge of the grid (where a better path might have
+    left it), or holds no path at all, the band is doubled and the step redone;
+    ``band=None`` is the full DP.
+    """
+    T = z.state.shape[0]
+    center = tau.cummax(1).values.clamp(min=0)  # padded frames keep their demo's last step
+    valid = tau >= 0
+    while True:
+        if band is None or 2 * band + 1 >= T:
+            C = alignment_cost(z, state, action, gamma, obs_var, layout)
+            return hard_align(C, log_d, lengths, start="fixed", end="fixed")
+        W = 2 * band + 1
+        start = (center - band).clamp(0, T - W)
+        C = alignment_cost_banded(z, state, action, gamma, obs_var, layout, start, W)
+        try:
+            res = hard_align(C, log_d, lengths, start="fixed", end="fixed")
+        except ValueError:  # no path inside the band (cannot happen around a previous alignment)
+            band *= 2
+            continue
+        off = res.tau - start
+        touch = valid & (((off == 0) & (start > 0)) | ((off == W - 1) & (start + W < T)))
+        if not bool(touch.any()):
+            return res
+        band *= 2
 
 
 def _prior_mean(z0: HiddenTrajectory, z: HiddenTrajectory, layout: Layout) -> Tensor:

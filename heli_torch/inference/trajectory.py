@@ -70,6 +70,11 @@ class TrajectoryLearningConfig:
     alignment: str = "hard"  # "hard" | "soft"
     gamma: float = 1.0  # soft-DTW temperature
     band: float | None = 0.15  # DP band: +- this fraction of T around the previous tau (None = full)
+    # After the first alignment step the band shrinks to 4x the largest move of tau in the
+    # previous step, at least band_min * T (and 8 max_step); a path touching its edge
+    # doubles it and redoes the step (em._hard_alignment_step). Hard alignment only.
+    band_adapt: bool = True
+    band_min: float = 0.01
     bias: bool = True
     drift: bool = True
     covariance: str = "diag"  # "diag" | "full" (process and observation noise)
@@ -547,17 +552,10 @@ def _tie(S: Tensor, count: float, layout: Layout, full: bool, floor: dict[str, T
 # --------------------------------------------------------------------------- alignment cost
 
 
-def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout) -> Tensor:
-    """``C[k, j, t] = 1/2 |r(y^k_j, z_t)|^2_{Sigma^(y)}``, the negative log-likelihood (up
-    to a constant per frame) of frame j of demo k at hidden step t, ``(K, N, T)``.
-
-    Every part of the residual is a difference of feature vectors, so C is a batched
-    squared distance (one matmul, like ``torch.cdist``): positions (with demo k's drift
-    ``delta^k_t``), velocities, rates, controls and observed bias, each over its std;
-    attitude by the chordal metric ``|q1 q1^T - q2 q2^T|_F^2 = 2 sin^2(theta/2) ~
-    theta^2/2`` of the rotation angle, scaled by the mean attitude variance (the exact
-    log map would not factor into a matmul).
-    """
+def _alignment_features(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout):
+    """Feature vectors ``fy (K, N, D)`` of the demo frames and ``fz (K, T, D)`` of the
+    hidden steps (per demo: with its drift) with ``C = 1/2 |fy_j - fz_t|^2``
+    (see :func:`alignment_cost`)."""
     sd = obs_var.sqrt()
     rows = OBS_DIM if layout.bias else 16
 
@@ -580,8 +578,66 @@ def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var:
     pos_z = z.state[None, :, 0:3] + (z.drift if layout.drift else 0.0)  # (K, T, 3)
     K = demo_state.shape[0]
     fz = feats(z.state[None].expand(K, -1, -1), z.action[None].expand(K, -1, -1), z.bias[None].expand(K, -1, -1), pos_z)
+    return fy, fz
+
+
+def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout) -> Tensor:
+    """``C[k, j, t] = 1/2 |r(y^k_j, z_t)|^2_{Sigma^(y)}``, the negative log-likelihood (up
+    to a constant per frame) of frame j of demo k at hidden step t, ``(K, N, T)``.
+
+    Every part of the residual is a difference of feature vectors, so C is a batched
+    squared distance (one matmul, like ``torch.cdist``): positions (with demo k's drift
+    ``delta^k_t``), velocities, rates, controls and observed bias, each over its std;
+    attitude by the chordal metric ``|q1 q1^T - q2 q2^T|_F^2 = 2 sin^2(theta/2) ~
+    theta^2/2`` of the rotation angle, scaled by the mean attitude variance (the exact
+    log map would not factor into a matmul). :func:`alignment_cost_banded` computes
+    the same numbers on a band only.
+    """
+    fy, fz = _alignment_features(z, demo_state, demo_action, gamma, obs_var, layout)
     d2 = (fy * fy).sum(-1, keepdim=True) + (fz * fz).sum(-1)[:, None, :] - 2 * fy @ fz.transpose(1, 2)
     return 0.5 * d2.clamp(min=0)
+
+
+def alignment_cost_banded(
+    z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout, start: Tensor, width: int, rows: int = 256
+):
+    """:func:`alignment_cost` on a band: ``values[k, j, w] = C[k, j, start[k, j] + w]``,
+    ``w < width``, returned as :class:`~heli_torch.inference.alignment.BandedCost`
+    (memory ``K x N x W`` instead of ``K x N x T``).
+
+    Computed ``rows`` frames at a time: one matmul ``fy[j0:j1] fz[a:b]^T`` over the union
+    ``[a, b)`` of their windows (``start`` is near-monotone in j, so ``b - a`` is about
+    ``W + 3 rows``), then the band is gathered out of it:
+    ``C = 1/2 (|fy_j|^2 + |fz_t|^2 - 2 fy_j . fz_t)``, clamped at 0.
+
+    Args:
+        start: (K, N) long first hidden step of each row's window, ``0 <= start <= T - width``.
+        width: W, cells per row.
+    """
+    from .alignment import BandedCost
+
+    fy, fz = _alignment_features(z, demo_state, demo_action, gamma, obs_var, layout)
+    K, N, _ = fy.shape
+    T = fz.shape[1]
+    if start.shape != (K, N) or not 1 <= width <= T or int(start.min()) < 0 or int(start.max()) > T - width:
+        raise ValueError(f"alignment_cost_banded: start must be ({K}, {N}) in 0..T-width with 1 <= width <= T = {T}; "
+                         f"got start {tuple(start.shape)}, width {width}")  # fmt: skip
+    ny = (fy * fy).sum(-1)  # (K, N)
+    nz = (fz * fz).sum(-1)  # (K, T)
+    out = fy.new_empty(K, N, width)
+    w = torch.arange(width, device=fy.device)
+    lo_all, hi_all = start.cpu(), (start + width).cpu()
+    for k in range(K):
+        for j0 in range(0, N, rows):
+            j1 = min(N, j0 + rows)
+            a, b = int(lo_all[k, j0:j1].min()), int(hi_all[k, j0:j1].max())
+            M = fy[k, j0:j1] @ fz[k, a:b].T  # (B, b-a)
+            idx = start[k, j0:j1, None] - a + w  # (B, W)
+            blk = out[k, j0:j1]
+            torch.gather(M, 1, idx, out=blk)
+            blk.mul_(-2.0).add_(ny[k, j0:j1, None]).add_(nz[k, a:b][idx])
+            blk.clamp_(min=0).mul_(0.5)
+    return BandedCost(out, start, T)
 
 
 def compress_information(J: Tensor, h: Tensor, rows: Tensor, yy: Tensor, rel_tol: float = 1e-12):

@@ -19,6 +19,18 @@ hidden step ``tau`` of its window's centre frame. ``lambda_i = ridge * mean_s X_
 makes ``ridge`` the number of (unit-weight) samples the prior is worth, whatever the
 units of regressor i. All T models come from one batched solve, so they are
 precomputed, as the paper's controller needs.
+
+Choosing ``ridge`` (measured, ``benchmarks/bench_paper.py`` maneuvers, RMS tracking of
+the learned trajectory in the full simulator): the demos are flown in closed loop, so
+the pilot's corrections correlate the controls with the state, and a weak prior lets
+the local control gains collapse (ridge 20: the roll's C_3 fell from 45 to 2.5 and the
+controller tracked the roll 3.4 m / 107 deg off). Leave-one-demo-out cross-validation of
+the acceleration residual (``ridge="cv"``) still picks 10-30: demo-like data predict
+demo-like data, the bias only shows when the controller flies. ridge 100 / 300 / 1000 /
+crude-only tracked flip 0.40 / 0.41 / 0.44 / 0.47 m, tic-toc 0.42 / 0.29 / 0.32 / 0.38,
+loop 0.31 / 0.32 / 0.34 / 0.42, roll (200) 1.41 vs 1.46; the default is 300. Refitting
+with the controller's own flights (paper section 6) adds data whose inputs do not
+follow the pilot's feedback.
 """
 
 from __future__ import annotations
@@ -33,13 +45,14 @@ from torch import Tensor
 from ..dynamics.crude import CrudeModel, TimeVaryingCrudeModel
 from ..dynamics.identify import regression_system
 
-__all__ = ["LocalModelConfig", "LocalModels", "fit_local_models", "save_local_models", "load_local_models"]
+__all__ = ["AlignedRecording", "LocalModelConfig", "LocalModels", "fit_local_models", "save_local_models", "load_local_models"]
 
 
 @dataclass
 class LocalModelConfig:
     sigma_s: float = 1.0  # time bandwidth sigma (s)
-    ridge: float = 20.0  # prior strength toward the crude model, in samples
+    ridge: float | str = 300.0  # prior strength toward the crude model, in samples; "cv": chosen per axis block
+    ridge_grid: tuple[float, ...] = (10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)  # candidates of ridge="cv"
     window: int | None = None  # regression window (frames), default identify's 0.5 s
     correct: bool = True  # Euler-Maclaurin end correction of the feature integrals (xdot from the crude model)
 
@@ -54,8 +67,24 @@ class LocalModels:
     n_eff: Tensor
     dt: float
     sigma_s: float
-    ridge: float
+    ridge: float | dict  # the prior strength used (by axis block when chosen by cross-validation)
     names: tuple[str, ...]
+
+
+@dataclass
+class AlignedRecording:
+    """Flights time-aligned to the trajectory: ``state (K, N, 13)``, ``action (K, N, 4)``,
+    ``lengths (K,)``, ``tau (K, N)`` the hidden step of every frame, ``dt`` the frame
+    period (s). The demos with the learned alignment are one; the controller's own
+    flights (paper section 6: the local models are refitted with them) are another,
+    aligned on the clock, ``tau = t / dt_hidden``, since the controller tracks the
+    trajectory in time."""
+
+    state: Tensor
+    action: Tensor
+    lengths: Tensor
+    tau: Tensor
+    dt: float
 
 
 def fit_local_models(
@@ -68,6 +97,7 @@ def fit_local_models(
     T: int,
     crude: CrudeModel,
     config: LocalModelConfig | None = None,
+    extra: "list[AlignedRecording] | tuple[AlignedRecording, ...]" = (),
 ) -> LocalModels:
     """Fit the T local models.
 
@@ -76,37 +106,86 @@ def fit_local_models(
         tau: ``(K, N)`` hidden step of every demo frame (the learned alignment).
         dt: demo frame period (s); dt_hidden: hidden step (s); T: hidden steps.
         crude: the crude model, the prior ``theta_0`` and the model form.
+        config: ``ridge = "cv"`` chooses the prior strength of every axis block (u, v,
+            w, p, q, r) from ``ridge_grid`` by leave-one-demo-out cross-validation: the
+            held-out demo's squared residual ``|Y_s - X_s theta_{t(s)}|^2`` summed over
+            its samples, the models fitted on the other demos (and ``extra``).
+        extra: more aligned recordings (any frame rate), pooled with the demos, every
+            sample weighted alike: ``X^T W_t X`` sums over all of them.
     """
     cfg = config or LocalModelConfig()
     if cfg.sigma_s <= 0:
         raise ValueError(f"sigma_s must be > 0 s, got {cfg.sigma_s}")
-    if tau.shape != state.shape[:2]:
-        raise ValueError(f"tau must be (K, N) = {tuple(state.shape[:2])}, got {tuple(tau.shape)}")
+    cv = isinstance(cfg.ridge, str)
+    if cv and cfg.ridge != "cv":
+        raise ValueError(f"ridge must be a number of samples >= 0 or 'cv', got {cfg.ridge!r}")
+    if cv and state.shape[0] < 2:
+        raise ValueError("ridge='cv' needs at least 2 demos (leave-one-demo-out)")
+    sources = [AlignedRecording(state, action, lengths, tau, dt), *extra]
     dtype = state.dtype
-    sysm = regression_system(state, action, dt, lengths, rotor=crude.rotor, window=cfg.window, omega0=crude.omega0,
-                             correction_model=crude if cfg.correct else None)
-    names = sysm.names
     theta0 = crude.theta.to(dtype)
+    pooled: dict = {}  # block key -> (terms, [Y], [X], [t_s], [demo id: k for the demos, -1 for extra])
+    names = None
+    for i, src in enumerate(sources):
+        what = "tau" if i == 0 else f"extra[{i - 1}].tau"
+        if src.tau.shape != src.state.shape[:2]:
+            raise ValueError(f"{what} must be (K, N) = {tuple(src.state.shape[:2])}, got {tuple(src.tau.shape)}")
+        sysm = regression_system(src.state.to(dtype), src.action.to(dtype), src.dt, src.lengths, rotor=crude.rotor,
+                                 window=cfg.window, omega0=crude.omega0, correction_model=crude if cfg.correct else None)  # fmt: skip
+        names = sysm.names
+        valid = sysm.valid
+        t_s = torch.gather(src.tau.to(dtype), 1, sysm.centre.clamp(max=src.tau.shape[1] - 1)) * dt_hidden  # (K, M) aligned time (s)
+        who = torch.arange(valid.shape[0], device=valid.device)[:, None].expand_as(valid) if i == 0 else torch.full_like(valid, -1, dtype=torch.long)
+        for key, (terms, Yb, Xb) in sysm.blocks.items():
+            ent = pooled.setdefault(key, (terms, [], [], [], []))
+            ent[1].append(Yb[valid])
+            ent[2].append(Xb[valid])
+            ent[3].append(t_s[valid])
+            ent[4].append(who[valid])
     idx = {n: i for i, n in enumerate(names)}
-    valid = sysm.valid
-    t_s = torch.gather(tau.to(dtype), 1, sysm.centre.clamp(max=tau.shape[1] - 1)) * dt_hidden  # (K, M) aligned time (s)
-    t_s = t_s[valid]  # (S,)
     th = torch.arange(T, dtype=dtype, device=state.device) * dt_hidden
-    W = torch.exp(-((th[:, None] - t_s[None, :]) ** 2) / cfg.sigma_s**2)  # (T, S)
     theta = theta0.expand(T, -1).clone()
-    for key, (terms, Yb, Xb) in sysm.blocks.items():
-        X = Xb[valid]  # (S, r, P_b)
-        Y = Yb[valid]  # (S, r)
+    n_eff = None
+    chosen: dict[str, float] = {}
+    for key, (terms, Ys, Xs, ts, ws) in pooled.items():
+        X = torch.cat(Xs)  # (S, r, P_b)
+        Y = torch.cat(Ys)  # (S, r)
+        t_all = torch.cat(ts)
+        who = torch.cat(ws)
+        W = torch.exp(-((th[:, None] - t_all[None, :]) ** 2) / cfg.sigma_s**2)  # (T, S)
+        n_eff = W.sum(1) if n_eff is None else n_eff
         ii = torch.tensor([idx[n] for n in terms], device=state.device)
         XtX = torch.einsum("sri,srj->sij", X, X)  # (S, P_b, P_b)
         XtY = torch.einsum("sri,sr->si", X, Y)
         scale = torch.diagonal(XtX, dim1=-2, dim2=-1).mean(0).clamp(min=1e-12)
-        lam = cfg.ridge * scale
-        G = torch.einsum("ts,sij->tij", W, XtX) + torch.diag(lam)
-        b = W @ XtY + lam * theta0[ii]
-        theta[:, ii] = torch.linalg.solve(G, b[..., None])[..., 0]
+
+        def solve(ridge: float, keep: Tensor | None = None) -> Tensor:
+            lam = ridge * scale
+            Wk = W if keep is None else W * keep.to(dtype)[None, :]
+            G = torch.einsum("ts,sij->tij", Wk, XtX) + torch.diag(lam)
+            rhs = Wk @ XtY + lam * theta0[ii]
+            return torch.linalg.solve(G, rhs[..., None])[..., 0]  # (T, P_b)
+
+        if cv:
+            step = (t_all / dt_hidden).round().long().clamp(0, T - 1)
+            scores = []
+            for ridge in cfg.ridge_grid:
+                sse = 0.0
+                for k in range(state.shape[0]):
+                    out = who == k
+                    if not bool(out.any()):
+                        continue
+                    th_k = solve(float(ridge), ~out)
+                    r = Y[out] - (X[out] @ th_k[step[out]][..., None])[..., 0]
+                    sse += float(r.pow(2).sum())
+                scores.append(sse)
+            best = float(cfg.ridge_grid[min(range(len(scores)), key=scores.__getitem__)])
+        else:
+            best = float(cfg.ridge)
+        chosen["+".join(terms)] = best
+        theta[:, ii] = solve(best)
     model = TimeVaryingCrudeModel(theta, rotor=crude.rotor, omega0=crude.omega0)
-    return LocalModels(theta, model, W.sum(1), dt_hidden, cfg.sigma_s, cfg.ridge, names)
+    return LocalModels(theta, model, n_eff, dt_hidden, cfg.sigma_s, chosen if cv else cfg.ridge, names)
 
 
 def save_local_models(path_stem: str | Path, lm: LocalModels) -> tuple[Path, Path]:

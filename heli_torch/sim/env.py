@@ -72,12 +72,13 @@ class HeliEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """``options``: ``state`` (13,) start state, ``rotor_speed`` (float, rad/s),
-        ``action`` (4,) the servo positions to start in equilibrium with (default trim)."""
+        ``action`` (4,) the servo positions to start in equilibrium with (default trim),
+        ``engine_on`` (bool, default the config's: ``False`` starts an autorotation)."""
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"state", "rotor_speed", "action"}
+        unknown = set(options) - {"state", "rotor_speed", "action", "engine_on"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; expected among ['action', 'rotor_speed', 'state']")
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; expected among ['action', 'engine_on', 'rotor_speed', 'state']")
         if self.sim is None or seed is not None:
             sim_seed = int(self.np_random.integers(0, 2**31 - 1))
             self.sim = HeliSim(self.config, batch_size=1, seed=sim_seed)
@@ -92,6 +93,7 @@ class HeliEnv(gym.Env):
             x0[0, 6] = 1.0
             tr = self.sim.trim(x0, rotor_speed=om)
             x0, act = tr.state, tr.action if act is None else act
+        self.sim.engine_on = bool(options.get("engine_on", self.config.rotor_speed.engine_on))
         self.sim.reset(x0, rotor_speed=om, action=act)
         self._p0 = x0[0, 0:3].clone()
         self._u_trim = self.sim.last_action[0]  # the servo positions it starts in equilibrium with

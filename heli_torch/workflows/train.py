@@ -136,7 +136,9 @@ def run_train(cfg: dict) -> dict:
             _make_default_demos(root, ds)
     root = Path(root).expanduser().resolve()
     t0 = time.perf_counter()
-    demos = load_demos(root, repo_id=ds.get("repo_id"), dtype=dtype, device=device)
+    episodes = ds.get("episodes")
+    demos = load_demos(root, repo_id=ds.get("repo_id"), episodes=None if episodes is None else [int(e) for e in episodes],
+                       dtype=dtype, device=device)  # fmt: skip
     t_load = time.perf_counter() - t0
     tasks = sorted(set(demos.tasks))
     model = load_dynamics(dict(cfg.get("model") or {}), dtype).to(device)
@@ -222,6 +224,7 @@ def run_train(cfg: dict) -> dict:
     write_json(out / "noise.json", {"std": learned.noise, "d": d, "step_sizes": list(range(1, lcfg.max_step + 1))})
     summary = {
         "dataset": str(root),
+        "episodes": demos.episode_index,
         "tasks": tasks,
         "n_demos": K,
         "demo_lengths": demos.lengths,

@@ -1,0 +1,258 @@
+"""Autorotation (survey section on autorotation; Abbeel et al. 2008): engine off, a glide
+with the rotor speed held up by the collective, a flare and a touchdown, flown by the
+receding-horizon DDP controller with the rotor-speed model.
+
+Pieces, all from recordings (the demos' ground truth is used for scoring only):
+
+* **The engine cut** in each demo, from its measured rotor speed: with the engine on,
+  the governor holds ``Omega`` at its set point within the tachometer noise; the cut is
+  the first frame where the rotor speed, averaged over ``smooth_s``, falls ``drop``
+  rad/s below its median over the first second.
+* **The rotor-speed model** (survey eq. 12 with the inflow term, :mod:`heli_torch.dynamics.crude`)::
+
+      Omegadot = D_5 + C_5 Omega + E_5 u_4 + F_5 sqrt(u^2 + v^2) + G_5 (u_1^2 + u_2^2) + H_5 w
+
+  identified by least squares on the engine-off frames of the demos (from the cut to
+  ``ground_m`` above the ground), the other 18 parameters from the crude model the
+  trajectory was learned with (identified with the engine on, at ``Omega_0``, where the
+  thrust scale ``s = (Omega / Omega_0)^2`` is 1).
+* **The rotor-speed reference** along the learned trajectory: at hidden step t, the mean
+  of the demos' measured rotor speeds over the frames the learned alignment maps to
+  ``t`` (linear interpolation across steps no frame maps to).
+* **The flight** starts at the engine cut of the learned trajectory (the median over
+  the demos of the hidden step of their cut) with the engine off, and tracks the
+  14-D reference (state and rotor speed) with the 14-D model; ``rotor_weight`` weighs
+  the rotor-speed error in the cost. Reported: crash, touchdown vertical speed (the
+  true sink rate at the first frame within ``touch_m`` of the ground), rotor speed at
+  touchdown, RMS errors.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..dynamics import CrudeModel
+from ..dynamics.crude import crude_accel
+from ..state import OMEGA
+
+__all__ = ["ThrustScaledRotorModel", "engine_cut_frames", "identify_rotor_model", "rotor_speed_reference", "touchdown", "crash_free_episodes"]
+
+
+class ThrustScaledRotorModel(CrudeModel):
+    """The 14-D crude model with the rotor-speed scale ``s = (Omega / Omega_0)^2``
+    on the thrust row only (``a_w = A_z w + (C_4 u_4 + D_4) s``); the cyclic and
+    tail-rotor authority keep their ``Omega_0`` values. Deviation from the survey's
+    eq. (12) model, which scales every control term: on the simulator the cyclic
+    authority falls far less than ``Omega^2`` (hub stiffness), and the controller,
+    believing it weaker, over-drives the cyclic into a pitch oscillation (measured:
+    a crash 12 s into the glide with the full scaling)."""
+
+    def accel(self, x: Tensor, u: Tensor, t=None) -> Tensor:
+        th = self.theta.to(x.dtype)
+        full = crude_accel(x, u, th, True, self.omega0)
+        x0 = torch.cat((x[..., :OMEGA], torch.full_like(x[..., OMEGA : OMEGA + 1], self.omega0)), -1)
+        nominal = crude_accel(x0, u, th, True, self.omega0)
+        return torch.cat((nominal[..., 0:2], full[..., 2:3], nominal[..., 3:6], full[..., 6:]), -1)
+
+
+def engine_cut_frames(rotor_speed: Tensor, lengths: Tensor, fps: float, drop: float = 5.0, smooth_s: float = 0.2) -> Tensor:
+    """``(K,)`` frame of the engine cut in each recording (``-1``: none found)."""
+    K, N = rotor_speed.shape
+    w = max(1, int(round(smooth_s * fps)))
+    kernel = torch.ones(1, 1, w, dtype=rotor_speed.dtype) / w
+    sm = torch.nn.functional.conv1d(rotor_speed[:, None], kernel)[:, 0]  # (K, N - w + 1), value at the window's end
+    out = torch.full((K,), -1, dtype=torch.long)
+    n1 = max(1, int(fps))
+    for k in range(K):
+        n = int(lengths[k])
+        base = rotor_speed[k, : min(n1, n)].median()
+        below = (sm[k, : max(0, n - w + 1)] < base - drop).nonzero()
+        if below.numel():
+            out[k] = int(below[0, 0]) + w - 1
+    return out
+
+
+def crash_free_episodes(state: Tensor, lengths: Tensor, max_sink: float = 1.0, max_tilt_deg: float = 25.0,
+                        ground_m: float = 1.0) -> list[int]:  # fmt: skip
+    """Indices of the recordings that do not end in a hard ground contact: the last
+    frame is not within ``ground_m`` of the ground (NED, ground at 0) sinking faster
+    than ``max_sink`` m/s or tilted more than ``max_tilt_deg`` (``cos tilt = 1 - 2
+    (q_x^2 + q_y^2)``). Crashed demos end where the helicopter broke."""
+    import math
+
+    keep = []
+    for k in range(state.shape[0]):
+        x = state[k, int(lengths[k]) - 1]
+        cos_tilt = 1 - 2 * float(x[7] ** 2 + x[8] ** 2)
+        hard = float(x[5]) > max_sink or cos_tilt < math.cos(math.radians(max_tilt_deg))
+        if not (float(-x[2]) < ground_m and hard):
+            keep.append(k)
+    return keep
+
+
+def identify_rotor_model(state: Tensor, action: Tensor, rotor_speed: Tensor, lengths: Tensor, fps: float, crude,
+                         ground_m: float = 0.5, drop: float = 5.0, scale: str = "all"):  # fmt: skip
+    """The 14-D crude model: the rotor-speed equation fitted on the engine-off frames,
+    the rest from ``crude``. ``scale``: ``"all"`` (survey eq. 12: ``s`` scales every
+    control term) or ``"thrust"`` (:func:`ThrustScaledRotorModel`: the thrust row only).
+    Returns ``(model, IdentificationResult, cut frames)``."""
+    from ..dynamics import identify
+
+    cut = engine_cut_frames(rotor_speed, lengths, fps, drop)
+    segs = []
+    for k in range(state.shape[0]):
+        n = int(lengths[k])
+        if cut[k] < 0:
+            continue
+        x = torch.cat((state[k, :n], rotor_speed[k, :n, None]), -1)[int(cut[k]) :]
+        airborne = (-x[:, 2] > ground_m).nonzero()
+        end = int(airborne[-1, 0]) + 1 if airborne.numel() else 0
+        if end > int(fps):  # at least 1 s of engine-off flight
+            segs.append((x[:end], action[k, int(cut[k]) : int(cut[k]) + end]))
+    if not segs:
+        raise ValueError("no recording has an engine cut (a rotor-speed drop) followed by >= 1 s of flight")
+    N = max(s[0].shape[0] for s in segs)
+    X = torch.zeros(len(segs), N, 14, dtype=state.dtype)
+    U = torch.zeros(len(segs), N, 4, dtype=state.dtype)
+    L = torch.tensor([s[0].shape[0] for s in segs])
+    for i, (x, u) in enumerate(segs):
+        X[i, : x.shape[0]], U[i, : x.shape[0]] = x, u
+        X[i, x.shape[0] :], U[i, x.shape[0] :] = x[-1], u[-1]
+    res = identify(X, U, 1.0 / fps, L, rotor=True, omega0=crude.omega0)
+    params = dict(zip(crude.param_names, (float(v) for v in crude.theta)))
+    params.update({n: float(res.params[n]) for n in CrudeModel.param_names_for(True) if n not in params})
+    if scale not in ("all", "thrust"):
+        raise ValueError(f"scale must be 'all' or 'thrust', got {scale!r}")
+    cls = ThrustScaledRotorModel if scale == "thrust" else CrudeModel
+    return cls(params, rotor=True, omega0=crude.omega0, dtype=state.dtype), res, cut
+
+
+def rotor_speed_reference(rotor_speed: Tensor, lengths: Tensor, tau: Tensor, T: int) -> Tensor:
+    """``(T,)`` mean measured rotor speed of the demo frames aligned to each hidden step."""
+    acc = torch.zeros(T, dtype=rotor_speed.dtype)
+    cnt = torch.zeros(T, dtype=rotor_speed.dtype)
+    for k in range(rotor_speed.shape[0]):
+        n = int(lengths[k])
+        t = tau[k, :n].long().clamp(0, T - 1)
+        acc.index_add_(0, t, rotor_speed[k, :n])
+        cnt.index_add_(0, t, torch.ones(n, dtype=rotor_speed.dtype))
+    have = (cnt > 0).nonzero()[:, 0]
+    if have.numel() == 0:
+        raise ValueError("no demo frame is aligned to the trajectory")
+    vals = acc[have] / cnt[have]
+    grid = torch.arange(T, dtype=rotor_speed.dtype)
+    # linear interpolation between steps with frames (held at the ends)
+    j = torch.searchsorted(have.to(grid.dtype), grid).clamp(1, max(1, have.numel() - 1))
+    if have.numel() == 1:
+        return vals.expand(T).clone()
+    x0, x1 = have[j - 1].to(grid.dtype), have[j].to(grid.dtype)
+    w = ((grid - x0) / (x1 - x0)).clamp(0, 1)
+    return vals[j - 1] + w * (vals[j] - vals[j - 1])
+
+
+def touchdown(true_state: Tensor, rotor_speed: Tensor, touch_m: float = 0.3) -> dict:
+    """Sink rate (m/s, positive down) and rotor speed at the first frame within
+    ``touch_m`` of the ground; ``None`` when it never got there."""
+    near = (-true_state[:, 2] < touch_m).nonzero()
+    if not near.numel():
+        return {"touched_down": False, "vertical_speed_m_s": None, "rotor_speed_rad_s": None, "time_index": None}
+    i = int(near[0, 0])
+    return {"touched_down": True, "vertical_speed_m_s": float(true_state[i, 5]), "rotor_speed_rad_s": float(rotor_speed[i]),
+            "horizontal_speed_m_s": float(true_state[i, 3:5].norm()), "time_index": i}  # fmt: skip
+
+
+def run_autorotation(cfg: dict) -> dict:
+    """Fly a learned autorotation (a train.py output learned from autorotation demos
+    that record the rotor speed) from the engine cut with the 14-D model; also fly it
+    with the 13-D crude model (no rotor speed), and score the demos' touchdowns.
+
+    ``cfg``: ``learned`` (dir), ``out_dir``, ``overwrite``, ``seed``, ``control`` (as
+    eval.py's), ``rotor_weight`` (cost per (rad/s)^2 of rotor-speed error), ``env``,
+    ``identification`` (recordings with rotor speed to identify the rotor model on,
+    default the demos: engine-off flights with an excited collective identify it far
+    better than demos, whose pilot moves the collective *because of* the rotor speed)."""
+    import math
+
+    from ..control import RecedingHorizonController
+    from ..data import load_demos, read_ground_truth, truth_paths
+    from .common import CommandError, prepare_out_dir, write_json
+    from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
+
+    dtype = torch.float64
+    torch.set_num_threads(int(cfg.get("threads") or 1))
+    out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
+    dt_c = float((cfg.get("control") or {}).get("dt", 0.05))
+    L = load_learned(Path(cfg["learned"]).expanduser().resolve(), dt_c, dtype)
+    al = json.loads((L.root / "alignment.json").read_text())["demos"]
+    root = L.demos_root()
+    demos = load_demos(root, episodes=[int(a["episode_index"]) for a in al], dtype=dtype)
+    if demos.rotor_speed is None:
+        raise CommandError(f"{root}: the demos record no observation.rotor_speed; the rotor-speed model needs it")
+    tau = torch.zeros(demos.state.shape[:2], dtype=dtype)
+    for k, a in enumerate(al):
+        t = torch.as_tensor(a["tau"], dtype=dtype)
+        tau[k, : t.shape[0]], tau[k, t.shape[0] :] = t, t[-1]
+    crude = L.crude_model(dtype)
+    ident_root = cfg.get("identification")
+    sysid = demos if ident_root is None else load_demos(Path(ident_root).expanduser(), dtype=dtype)
+    if sysid.rotor_speed is None:
+        raise CommandError(f"identification={ident_root}: the recordings hold no observation.rotor_speed")
+    model14, ident, _ = identify_rotor_model(sysid.state, sysid.action, sysid.rotor_speed.double(), sysid.lengths, sysid.fps, crude,
+                                             scale=str(cfg.get("rotor_scale", "thrust")))  # fmt: skip
+    cut = engine_cut_frames(demos.rotor_speed.double(), demos.lengths, demos.fps)
+    T = L.x.shape[0]
+    om_ref = rotor_speed_reference(demos.rotor_speed.double(), demos.lengths, tau, T)
+    cut_steps = torch.stack([tau[k, int(c)] for k, c in enumerate(cut) if c >= 0])
+    t_cut = int(math.ceil(float(cut_steps.median()) / L.stride))  # control step of the cut
+    x14 = torch.cat((L.x, om_ref[:, None]), -1)[:: L.stride][t_cut:]
+    xr13, ur = L.xr[t_cut:], L.ur[t_cut:]
+    env = make_env(dict(cfg.get("env") or {}))
+    seed = int(cfg.get("seed", 0))
+    intended = None
+    if truth_paths(root)[0].exists():
+        truth, meta = read_ground_truth(root)
+        intended = truth["intended_state"].double()
+        # the intended trajectory from its engine cut on (its rotor speed is in the sidecar too)
+        ci = engine_cut_frames(truth["intended_rotor_speed"].double()[None], torch.tensor([intended.shape[0]]), demos.fps)[0]
+        intended = intended[max(0, int(ci)) :]
+    rows = {}
+    w = _weights(cfg, dtype)
+    rw = float(cfg.get("rotor_weight", 0.02))
+    Q14 = torch.block_diag(w["Q"], torch.tensor([[rw]], dtype=dtype))
+    ctl = dict(cfg.get("control") or {})
+    rhc14 = RecedingHorizonController(model14, x14, ur, Q=Q14, R=w["R"], S=w["S"], Q_terminal=10 * Q14, dt_control=dt_c,
+                                      horizon=int(ctl.get("horizon", 40)), iters_per_step=int(ctl.get("iters_per_step", 1)))  # fmt: skip
+    dur = (x14.shape[0] - 1) * dt_c
+    for name, rhc, x0, rotor_state in (("rotor_model", rhc14, x14[0], True), ("crude_13d", make_controller(crude, xr13, ur, cfg), x14[0], False)):
+        f = fly(env, rhc, x0 if rotor_state else x0[:13], dur, seed,
+                reset_options={"engine_on": False, "rotor_speed": float(x14[0, 13])}, rotor_state=rotor_state)  # fmt: skip
+        r = score_flight(f, x14 if rotor_state else xr13, dt_c, intended)
+        r["touchdown"] = touchdown(f.true, f.rotor_speed)
+        r["min_rotor_speed_rad_s"] = float(f.rotor_speed.min())
+        rows[name] = r
+        torch.save({"true": f.true, "measured": f.measured, "actions": f.actions, "rotor_speed": f.rotor_speed, "target": x14}, out / f"flight_{name}.pt")
+        td = r["touchdown"]
+        print(f"autorotation: {name}: crashed={r['crashed']}, touchdown sink {td['vertical_speed_m_s']} m/s at rotor speed "
+              f"{td['rotor_speed_rad_s']} rad/s, RMS pos vs target {r['vs_target']['rms_pos_m']:.2f} m")  # fmt: skip
+    if intended is not None:
+        touch = []
+        for k in range(truth["true_state"].shape[0]):
+            n = int(truth["lengths"][k])
+            touch.append(touchdown(truth["true_state"][k, :n].double(), truth["true_rotor_speed"][k, :n].double()))
+        rows["demos"] = {"touchdowns": touch, "crashed": [bool(c) for c in meta.get("crashed", [])]}
+    result = {
+        "learned": str(L.root),
+        "engine_cut_control_step": t_cut,
+        "engine_cut_frames": cut,
+        "identification": str(ident_root) if ident_root else str(root),
+        "rotor_params": {n: float(ident.params[n]) for n in ("D_5", "C_5", "E_5", "F_5", "G_5", "H_5")},
+        "rotor_stderr": {n: float(ident.stderr[n]) for n in ("D_5", "C_5", "E_5", "F_5", "G_5", "H_5")},
+        "rotor_weight": rw,
+        "rows": rows,
+    }
+    write_json(out / "autorotation.json", result)
+    return result
