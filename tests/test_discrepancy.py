@@ -23,9 +23,9 @@ DT = 0.02
 
 # coefficient values used to generate data (physical sizes)
 TRUE = {
-    "translational_lift": [0.3], "ground_effect": [1.0], "rotor_speed_droop": [0.05],
+    "translational_lift": [3.0], "ground_effect": [1.0], "rotor_speed_droop": [0.004],
     "quadratic_drag": [0.05, 0.1, 0.1], "wind": [2.0, -1.5], "actuator_lag": [1.0],
-    "collective_yaw_coupling": [0.5, -2.0, 1.0], "cyclic_cross_coupling": [4.0, -4.0],
+    "collective_yaw_coupling": [-0.1, -2.0, 1.0], "cyclic_cross_coupling": [4.0, -4.0],
     "mass_change": [-0.01], "cg_offset": [0.1, -0.08],
 }  # fmt: skip
 
@@ -87,12 +87,14 @@ def test_hidden_path_is_exact_under_zoh(name):
     term, eta = TERMS[name], _eta(name)
     gen = torch.Generator().manual_seed(1)
     u = (0.3 * torch.rand(2, 30, 4, generator=gen, dtype=torch.float64) - 0.15) + torch.tensor([0, 0, 0, 0.25])
-    z, zm = hidden_path(term, u, DT, CONSTS, eta)
-    zz = term.hidden_init(u[:, 0], CONSTS)
+    x = hover_state((2, 30)).clone()
+    x[..., 3:6] = torch.randn(2, 30, 3, generator=gen, dtype=torch.float64)  # the droop's load reads the velocity
+    z, zm = hidden_path(term, u, DT, CONSTS, eta, x)
+    zz = term.hidden_init(x[:, 0], u[:, 0], CONSTS, eta)
     n = 40
     for t in range(29):
         for i in range(n):
-            f = lambda s: term.hidden_rate(s, u[:, t], CONSTS, eta)  # noqa: E731
+            f = lambda s: term.hidden_rate(s, x[:, t], u[:, t], CONSTS, eta)  # noqa: E731
             h = DT / n
             k1 = f(zz)
             k2 = f(zz + 0.5 * h * k1)
@@ -102,6 +104,23 @@ def test_hidden_path_is_exact_under_zoh(name):
             if i == n // 2 - 1:
                 assert torch.allclose(zz, zm[:, t], atol=1e-9)
         assert torch.allclose(zz, z[:, t + 1], atol=1e-9)
+
+
+def test_induced_velocity_is_momentum_theory():
+    """Glauert's v_i: hover v_h; axial climb -V_c/2 + sqrt(V_c^2/4 + v_h^2); fast forward
+    flight v_h^2 / V; the equation holds everywhere it is solved."""
+    from heli_torch.discrepancy.terms import induced_velocity
+    from heli_torch.state import GRAVITY
+
+    T = torch.tensor([GRAVITY, 4 * GRAVITY, GRAVITY, GRAVITY, 1.3 * GRAVITY, 0.7 * GRAVITY], dtype=torch.float64)
+    V = torch.tensor([0.0, 0.0, 0.0, 30.0, 4.0, 2.0], dtype=torch.float64)
+    Vc = torch.tensor([0.0, 0.0, 2.0, 0.0, -1.5, 1.0], dtype=torch.float64)
+    v = induced_velocity(T, V, Vc, 3.0)
+    vh2 = 9.0 * T / GRAVITY
+    assert torch.allclose(v[:2], torch.tensor([3.0, 6.0], dtype=torch.float64), atol=1e-6)
+    assert abs(float(v[2]) - (-1.0 + (1.0 + 9.0) ** 0.5)) < 1e-6
+    assert abs(float(v[3]) - 9.0 / 30.0) < 0.01 * 9.0 / 30.0
+    assert torch.allclose(v * torch.sqrt(V**2 + (Vc + v) ** 2), vh2, rtol=1e-6)
 
 
 def test_no_terms_is_the_crude_model_and_roundtrips(tmp_path):

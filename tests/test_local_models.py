@@ -131,3 +131,21 @@ def test_pooled_recordings_equal_one_fit_on_all_of_them():
     with pytest.raises(ValueError, match=r"extra\[0\]\.tau"):
         fit_local_models(X[:2], u[:2], L[:2], tau[:2], dt, dt / 2, 200, crude, cfg,
                          extra=[AlignedRecording(X[2:3], u[2:3], L[2:3], tau[2:3, :5], dt)])
+
+
+def test_gaussian_sums_on_the_grid_equal_the_dense_sum():
+    """The binned FFT convolution (samples on the hidden grid) equals the dense
+    ``sum_s exp(-(t - t_s)^2 / sigma^2) Z_s``; off the grid the dense sum is used."""
+    from heli_torch.models.local import _gaussian_sums
+
+    g = torch.Generator().manual_seed(0)
+    T, dth, sigma = 700, 0.01, 0.8
+    steps = torch.randint(0, T, (900,), generator=g)
+    Z = torch.randn(900, 7, generator=g, dtype=D)
+    t_s = steps.to(D) * dth
+    th = torch.arange(T, dtype=D) * dth
+    dense = torch.exp(-((th[:, None] - t_s[None]) ** 2) / sigma**2) @ Z
+    assert torch.allclose(_gaussian_sums(Z, t_s, T, dth, sigma), dense, rtol=1e-9, atol=1e-9)
+    off = t_s + 0.3 * dth  # off the grid: the dense path, exactly
+    dense_off = torch.exp(-((th[:, None] - off[None]) ** 2) / sigma**2) @ Z
+    assert torch.equal(_gaussian_sums(Z, off, T, dth, sigma), dense_off)

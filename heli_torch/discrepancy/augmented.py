@@ -1,7 +1,7 @@
 r"""The augmented model: the crude model plus the selected physical terms.
 
     a(x, u, z) = crude(x, u; theta) + sum_terms Phi_term(x, u, z; eta) c_term
-    zdot       = (v_term(u) - z) / tau          (hidden states, :mod:`.terms`)
+    zdot       = A z + B v_term(x, u)           (hidden states, :mod:`.terms`)
 
 The state is the 13-D rigid-body state with the hidden states appended,
 ``x = (x_13, z)``, ``state_dim = 13 + hidden_dim``; :meth:`accel` returns the six body
@@ -93,13 +93,14 @@ class AugmentedModel(DynamicsModel):
             c = getattr(self, e["buffer"]).to(x.dtype)
             a = a + term.phi(x13, u, z, None, self.consts, eta) @ c
             if term.hidden:
-                rates.append(term.hidden_rate(z, u, self.consts, eta))
+                rates.append(term.hidden_rate(z, x13, u, self.consts, eta))
         return torch.cat((a, *rates), -1)
 
     def hidden_from_recording(self, states: Tensor, actions: Tensor, dt: float) -> Tensor:
         """Hidden states along recorded episodes ``(K, N, hidden_dim)`` by filtering the
         controls ``actions (K, N, 4)`` (from equilibrium at frame 0)."""
-        parts = [hidden_path(e["term"], actions.to(self.theta.dtype), dt, self.consts, e["eta"])[0]
+        dt_ = self.theta.dtype
+        parts = [hidden_path(e["term"], actions.to(dt_), dt, self.consts, e["eta"], states[..., :STATE_DIM].to(dt_))[0]
                  for e in self.terms if e["term"].hidden]  # fmt: skip
         if not parts:
             return actions.new_zeros(*actions.shape[:-1], 0)
@@ -107,13 +108,14 @@ class AugmentedModel(DynamicsModel):
 
     def extend_state(self, x: Tensor, u: Tensor | None = None, hidden: Tensor | None = None) -> Tensor:
         """``x (..., 13)`` -> ``(..., state_dim)``: append ``hidden`` or the equilibrium
-        hidden states for the held control ``u (..., 4)`` (clock at 0)."""
+        hidden states for ``x`` and the held control ``u (..., 4)`` (clock at 0)."""
         if hidden is None:
             if self.hidden_dim == 0:
                 return x[..., :STATE_DIM]
             if u is None:
                 raise ValueError("extend_state needs u (the held control) or hidden")
-            hidden = torch.cat([e["term"].hidden_init(u.to(x), self.consts) for e in self.terms if e["term"].hidden], -1)
+            hidden = torch.cat([e["term"].hidden_init(x[..., :STATE_DIM], u.to(x), self.consts, e["eta"])
+                                for e in self.terms if e["term"].hidden], -1)
         return torch.cat((x[..., :STATE_DIM], hidden.to(x)), -1)
 
     # ---- files -----------------------------------------------------------------

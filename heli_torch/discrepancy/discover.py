@@ -121,7 +121,7 @@ def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt
     """``(K, N, 6)`` body acceleration the ``i``-th term of ``model`` adds along recordings."""
     e = model.terms[i]
     term = e["term"]
-    z = hidden_path(term, u, dt, model.consts, e["eta"])[0] if term.hidden else None
+    z = hidden_path(term, u, dt, model.consts, e["eta"], x[..., :13])[0] if term.hidden else None
     c = getattr(model, e["buffer"]).to(x.dtype)
     return term.phi(x[..., :13], u, z, None, model.consts, e["eta"]) @ c
 
@@ -196,14 +196,14 @@ def discover(
             "wald_chi2": round(sel.wald[name], 2), "affected_axis": affected,
         })  # fmt: skip
     for row in sel.unexplained:
-        ratio = sel.structured_ratio[row]
+        ratio, frac = sel.structured_ratio[row], sel.unexplained_fraction[row]
         r = sel.residual_final[..., ROW_NAMES.index(row)] / design.sigma[ROW_NAMES.index(row)]
         findings.append({
             "effect": "unexplained", "axes": [{"vel_n": "acc_u", "vel_e": "acc_v", "vel_d": "acc_w"}.get(row, "acc_" + row[-1])],
-            "explanation": f"A structured residual on {row} remains ({ratio:.1f}x the white-noise variance) that no "
-                           "candidate effect explains.",
+            "explanation": f"A structured residual on {row} remains ({ratio:.1f}x the white-noise variance, "
+                           f"{frac:.0%} of the baseline residual) that no candidate effect explains.",
             "where": _where(design, r.abs()), "coefficients": {}, "hyper": {},
-            "variance_explained": round(1.0 - 1.0 / ratio, 5), "cv_gain": 0.0, "wald_chi2": 0.0,
+            "variance_explained": round(frac, 5), "cv_gain": 0.0, "wald_chi2": 0.0,
             "affected_axis": None,
         })  # fmt: skip
     findings.sort(key=lambda f: -f["variance_explained"])

@@ -30,8 +30,11 @@ noise). Held-out scoring is what makes closed-loop data safe: a term that only f
 pilot's correlation of inputs with the state does not predict held-out blocks.
 (Deviation from instrumental variables: not used; the block CV plays their role.)
 
-**Unexplained.** After selection, a row whose residual still has structured variance
-above ``unexplained_ratio`` times its white-noise level is reported as ``unexplained``.
+**Unexplained.** After selection, a row whose residual is still structured, significantly
+(total variance above ``unexplained_ratio`` times its white-noise level) *and* materially
+(the structured part ``tot_final^2 - sigma_n^2`` at least ``min_gain`` of the baseline
+residual variance ``tot_base^2`` on that row: the size every accepted term must explain),
+is reported as ``unexplained``, its ``variance_explained`` that fraction (the terms' scale).
 """
 
 from __future__ import annotations
@@ -75,7 +78,8 @@ class Selection:
         gain: ``{name: relative CV gain when accepted}``.
         variance_explained: ``{name: fraction of the baseline residual (on its rows) the
             term removes, drop-one in the final model}``.
-        unexplained: rows (names) with structured residual left.
+        unexplained: rows (names) with structured residual left; unexplained_fraction:
+            ``{row: structured final variance / baseline variance}``.
         residual_baseline, residual_final: ``(K, M, 6)`` residuals (row units).
         history: per step, the best candidates' scores (for the report).
     """
@@ -93,6 +97,7 @@ class Selection:
     residual_final: Tensor
     structured_ratio: dict
     history: list = field(default_factory=list)
+    unexplained_fraction: dict = field(default_factory=dict)
 
 
 def _solve(G: Tensor, b: Tensor, ridge: float) -> Tensor:
@@ -298,13 +303,15 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
         ss = lambda rr: float(((rr * w)[..., rows] ** 2).sum())  # noqa: E731
         ve[key[0]] = max(0.0, (ss(r_drop) - ss(r_fin)) / max(ss(r_base), 1e-300))
     sig_n, tot = noise_level(design, r_fin)
+    _, tot_b = noise_level(design, r_base)
     ratio = {ROW_NAMES[i]: float(tot[i] ** 2 / sig_n[i] ** 2) for i in range(6)}
-    unexplained = [n for n, v in ratio.items() if v > opts.unexplained_ratio]
+    frac = {ROW_NAMES[i]: float((tot[i] ** 2 - sig_n[i] ** 2).clamp(min=0) / tot_b[i].clamp(min=1e-300) ** 2) for i in range(6)}
+    unexplained = [n for n, v in ratio.items() if v > opts.unexplained_ratio and frac[n] >= opts.min_gain]
     return Selection(
         terms=chosen, theta=th[: design.n_crude], coefs=coefs, stderr=stderr, wald=wald,
         cv={"baseline": cv_base, "final": cv_cur}, gain=gain, variance_explained=ve,
         unexplained=unexplained, residual_baseline=r_base, residual_final=r_fin,
-        structured_ratio=ratio, history=history,
+        structured_ratio=ratio, history=history, unexplained_fraction=frac,
     )  # fmt: skip
 
 

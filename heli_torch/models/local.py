@@ -36,6 +36,7 @@ follow the pilot's feedback.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,20 +153,22 @@ def fit_local_models(
         Y = torch.cat(Ys)  # (S, r)
         t_all = torch.cat(ts)
         who = torch.cat(ws)
-        W = torch.exp(-((th[:, None] - t_all[None, :]) ** 2) / cfg.sigma_s**2)  # (T, S)
-        n_eff = W.sum(1) if n_eff is None else n_eff
         ii = torch.tensor([idx[n] for n in terms], device=state.device)
         XtX = torch.einsum("sri,srj->sij", X, X)  # (S, P_b, P_b)
         XtY = torch.einsum("sri,sr->si", X, Y)
         scale = torch.diagonal(XtX, dim1=-2, dim2=-1).mean(0).clamp(min=1e-12)
+        Pb = XtX.shape[-1]
+        Z = torch.cat((XtX.flatten(1), XtY, torch.ones_like(XtY[:, :1])), 1)  # (S, P_b^2 + P_b + 1)
 
         def solve(ridge: float, keep: Tensor | None = None) -> Tensor:
+            sums = _gaussian_sums(Z if keep is None else Z * keep.to(dtype)[:, None], t_all, T, dt_hidden, cfg.sigma_s)
             lam = ridge * scale
-            Wk = W if keep is None else W * keep.to(dtype)[None, :]
-            G = torch.einsum("ts,sij->tij", Wk, XtX) + torch.diag(lam)
-            rhs = Wk @ XtY + lam * theta0[ii]
+            G = sums[:, : Pb * Pb].unflatten(1, (Pb, Pb)) + torch.diag(lam)
+            rhs = sums[:, Pb * Pb : Pb * Pb + Pb] + lam * theta0[ii]
             return torch.linalg.solve(G, rhs[..., None])[..., 0]  # (T, P_b)
 
+        if n_eff is None:
+            n_eff = _gaussian_sums(Z[:, -1:], t_all, T, dt_hidden, cfg.sigma_s)[:, 0]
         if cv:
             step = (t_all / dt_hidden).round().long().clamp(0, T - 1)
             scores = []
@@ -186,6 +189,31 @@ def fit_local_models(
         theta[:, ii] = solve(best)
     model = TimeVaryingCrudeModel(theta, rotor=crude.rotor, omega0=crude.omega0)
     return LocalModels(theta, model, n_eff, dt_hidden, cfg.sigma_s, chosen if cv else cfg.ridge, names)
+
+
+def _gaussian_sums(Z: Tensor, t_s: Tensor, T: int, dt_hidden: float, sigma: float) -> Tensor:
+    """``(T, F)``: ``sum_s exp(-(t - t_s)^2 / sigma^2) Z_s`` at ``t = 0, dt_hidden, ...``.
+
+    When every ``t_s`` is on the hidden grid (the learned alignment maps frames to
+    hidden steps, so demo samples always are), the samples are binned per step and the
+    bins convolved with the Gaussian by FFT (kernel cut at ``6 sigma``, where it is
+    ``e^-36``): ``O(T log T)`` instead of the dense ``(T, S)`` weight matrix (the airshow:
+    11773 x 30000). Otherwise the dense sum."""
+    step = t_s / dt_hidden
+    j = step.round()
+    if bool(((step - j).abs() < 1e-6).all()) and bool(((j >= 0) & (j < T)).all()):
+        A = torch.zeros(T, Z.shape[1], dtype=Z.dtype, device=Z.device).index_add_(0, j.long(), Z)
+        J = min(T - 1, int(math.ceil(6.0 * sigma / dt_hidden)))
+        lag = torch.arange(-J, J + 1, dtype=Z.dtype, device=Z.device) * dt_hidden
+        k = torch.exp(-(lag**2) / sigma**2)
+        n = 1 << int(math.ceil(math.log2(T + 2 * J + 1)))
+        fa = torch.fft.rfft(A, n=n, dim=0)
+        fk = torch.fft.rfft(k, n=n)
+        full = torch.fft.irfft(fa * fk[:, None], n=n, dim=0)  # full[m] = sum_j A[j] k[m - j]
+        return full[J : J + T]
+    th = torch.arange(T, dtype=Z.dtype, device=Z.device) * dt_hidden
+    W = torch.exp(-((th[:, None] - t_s[None, :]) ** 2) / sigma**2)  # (T, S)
+    return W @ Z
 
 
 def save_local_models(path_stem: str | Path, lm: LocalModels) -> tuple[Path, Path]:
