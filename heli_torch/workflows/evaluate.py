@@ -403,8 +403,12 @@ def _maneuver(task: str):
 
 
 def _in_place(task: str) -> bool:
+    """The maneuver is flown in place (stay-in-place windows cover 90 % of it): its
+    position spread is reported."""
     man = _maneuver(task)
-    return bool(man is not None and man.stay_in_place)
+    if man is None or not man.stay_in_place:
+        return False
+    return sum(b - a for a, b in man.stay_in_place) >= 0.9 * man.duration
 
 
 def _score_demos(truth: dict, meta: dict, demos_root: Path, in_place: bool) -> dict:
@@ -450,18 +454,19 @@ def format_table(by_task: dict[str, dict]) -> str:
     lines = ["| maneuver | controller | RMS pos vs intended (m) | RMS att vs intended (deg) | RMS pos vs target (m) | spread (m) | rms u | rms du/dt (1/s) | crashed | real time |",
              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for task, res in by_task.items():
+        spread = _in_place(task)
         for name, r in res.items():
             if name == "demos":
                 m, b = r["mean"], r["best"]
                 lines.append(f"| {task} | {ROW_LABELS['demos']} | {m['rms_pos_m']:.2f} / {b['rms_pos_m']:.2f} | {m['rms_att_deg']:.1f} / {b['rms_att_deg']:.1f} | - | "
-                             f"{_fmt(m.get('position_spread_m'))} | {m['rms_u']:.2f} | {m['rms_du_per_s']:.1f} | {r['crashed']}/{r['n']} | - |")  # fmt: skip
+                             f"{_fmt(m.get('position_spread_m') if spread else None)} | {m['rms_u']:.2f} | {m['rms_du_per_s']:.1f} | {r['crashed']}/{r['n']} | - |")  # fmt: skip
                 continue
             label = ROW_LABELS.get(name) or f"(e) learned + local, refit {name[5:]}x on own flights"
             vi = r.get("vs_intended") or {}
             ce = r["control_effort"]
             tm = r.get("timing_s") or {}
             lines.append(f"| {task} | {label} | {_fmt(vi.get('rms_pos_m'))} | {_fmt(vi.get('rms_att_deg'), '{:.1f}')} | {r['vs_target']['rms_pos_m']:.2f} | "
-                         f"{_fmt(r.get('position_spread_m'))} | {ce['rms_u']:.2f} | {ce['rms_du_per_s']:.1f} | {'yes' if r['crashed'] else 'no'} | "
+                         f"{_fmt(r.get('position_spread_m') if spread else None)} | {ce['rms_u']:.2f} | {ce['rms_du_per_s']:.1f} | {'yes' if r['crashed'] else 'no'} | "
                          f"{_fmt(tm.get('real_time_factor'), '{:.2f}x')} |")  # fmt: skip
     return "\n".join(lines)
 
