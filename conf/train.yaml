@@ -32,6 +32,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   bias: true
   drift: true
   covariance: diag
+  smoother: auto      # E-step smoother: auto (information on CPU, parallel-in-time elsewhere) | information | parallel
 
 local_models:         # paper section 4; null to skip
   sigma_s: 1.0        # time bandwidth of the weights exp(-(t - t')^2 / sigma^2), s

@@ -9,7 +9,7 @@ import torch
 
 from heli_torch.geometry import quat_exp, quat_mul, quat_normalize, quat_rotate_inv
 from heli_torch.inference.extended import extended_smoother, linearize
-from heli_torch.inference.kalman import LinearGaussianSSM, kalman_smoother, rts_smoother
+from heli_torch.inference.kalman import LinearGaussianSSM, information_smoother, kalman_smoother, rts_smoother
 from heli_torch.inference.mstep import (
     expected_log_likelihood,
     noise_statistics,
@@ -144,6 +144,43 @@ def test_linear_smoother_equals_dense_posterior(method, B, masked):
             mu_t, covs_t, *_ = dense_posterior(model, y, cut_mask, b)
             torch.testing.assert_close(res.filtered_mean[b, t], mu_t[t], rtol=0, atol=1e-8)
             torch.testing.assert_close(res.filtered_cov[b, t], covs_t[t], rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("T", [1, 2, 9])
+def test_information_smoother_equals_dense_posterior(T):
+    """Observations given only as J = H'^T H', h = H'^T y' of the whitened rows
+    (y' = L^-1 (y - e), H' = L^-1 H, R = L L^T), fewer rows than states (J singular)
+    and a step with none: the same posterior, filtered moments and log p(y) as the
+    dense joint solve (log p(y) up to the whitening's -1/2 sum log det R)."""
+    n, K = 4, 2
+    model, y = random_model(1, T, n, K, seed=20 + T)
+    mask = _random_mask(1, T, K, seed=4)
+    if T > 2:
+        mask[:, 1] = False
+    F, c, Q, H, e, R = (x[0] for x in (model.F, model.c, model.Q, model.H, model.e, model.R))
+    J, h, yy, logdet = torch.zeros(T, n, n, dtype=D), torch.zeros(T, n, dtype=D), 0.0, 0.0
+    for t in range(T):
+        rows = mask[0, t]
+        if not rows.any():
+            continue
+        L = torch.linalg.cholesky(R[t][rows][:, rows])
+        Hw = torch.linalg.solve_triangular(L, H[t][rows], upper=False)
+        yw = torch.linalg.solve_triangular(L, (y[0, t] - e[t])[rows, None], upper=False)[:, 0]
+        J[t], h[t] = Hw.T @ Hw, Hw.T @ yw
+        yy += float(yw @ yw)
+        logdet += 2 * float(torch.log(torch.diagonal(L)).sum())
+    res = information_smoother(F, c, Q, J, h, model.m0[0], model.P0[0], yy, int(mask.sum()))
+    assert res.ok
+    mu, covs, cross, ll, _ = dense_posterior(model, y, mask, 0)
+    torch.testing.assert_close(res.mean, mu, rtol=0, atol=1e-8)
+    torch.testing.assert_close(res.cov, covs, rtol=0, atol=1e-8)
+    torch.testing.assert_close(res.cross_cov, cross, rtol=0, atol=1e-8)
+    torch.testing.assert_close(res.log_likelihood - 0.5 * logdet, ll, rtol=0, atol=1e-8)
+    ref = rts_smoother(model, torch.where(mask, y, torch.nan), mask)
+    torch.testing.assert_close(res.filtered_mean, ref.filtered_mean[0], rtol=0, atol=1e-8)
+    torch.testing.assert_close(res.filtered_cov, ref.filtered_cov[0], rtol=0, atol=1e-8)
+    with pytest.raises(ValueError, match="J, h"):
+        information_smoother(F, c, Q, J, h[:, :-1], model.m0[0], model.P0[0])
 
 
 @pytest.mark.parametrize("block", [None, 3, 4])

@@ -217,6 +217,23 @@ def test_soft_alignment_runs_and_learns(synthetic):
     assert aligned_error(res.state, s.truth_state)["rms_pos"] < min(demo_err)
 
 
+def test_information_and_parallel_smoothers_learn_the_same_trajectory():
+    """The E-step fed the information form directly (CPU default) and the compressed
+    rows through the parallel smoother: the same EM path (posteriors to rounding)."""
+    s = make_synthetic(duration=2.0, n_demos=3, seed=5)
+    runs = [
+        learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(max_iters=3, smoother=m))
+        for m in ("information", "parallel")
+    ]  # fmt: skip
+    assert torch.equal(runs[0].tau, runs[1].tau)
+    for k in ("state", "action", "bias", "drift", "state_std"):
+        torch.testing.assert_close(getattr(runs[0], k), getattr(runs[1], k), rtol=0, atol=1e-8)
+    for a, b in zip(runs[0].objective, runs[1].objective):
+        assert abs(a - b) < 1e-6 * abs(b)
+    with pytest.raises(ValueError, match="smoother must be"):
+        learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(smoother="magic"))
+
+
 def test_float32_path_runs(synthetic):
     s = make_synthetic(duration=2.0, n_demos=2, seed=7)
     cfg = TrajectoryLearningConfig(max_iters=3, dtype=torch.float32)

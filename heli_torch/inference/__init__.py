@@ -2,7 +2,8 @@
 M-step. Import from here or from the modules:
 
 - :mod:`.kalman`: :class:`LinearGaussianSSM`, :class:`SmootherResult`,
-  :func:`kalman_smoother` (parallel by default), :func:`rts_smoother` (sequential).
+  :func:`kalman_smoother` (parallel by default), :func:`rts_smoother` (sequential),
+  :func:`information_smoother` (sequential, observations as J_t = H^T H, h_t = H^T y).
 - :mod:`.parallel_kalman`: :func:`parallel_smoother`, :func:`associative_scan`.
 - :mod:`.extended`: :func:`extended_smoother` (iterated EKS on a manifold),
   :func:`linearize`, :class:`ExtendedSmootherResult`.
@@ -18,6 +19,7 @@ from .extended import (
 from .kalman import (
     LinearGaussianSSM as LinearGaussianSSM,
     SmootherResult as SmootherResult,
+    information_smoother as information_smoother,
     kalman_smoother as kalman_smoother,
     rts_smoother as rts_smoother,
 )

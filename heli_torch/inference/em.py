@@ -4,7 +4,11 @@ One iteration::
 
     1. E-step (tau fixed): linearise the dynamics and observations around the current
        trajectory estimate zbar and smooth:  p(dz | y, rho, gamma; tau, Sigma)  (Kalman
-       smoother; on the first iteration relinearise a few times: iterated EKS);
+       smoother; on the first iteration relinearise a few times: iterated EKS). On a CPU
+       the observations go into the smoother in information form (J_t, h_t:
+       kalman.information_smoother); elsewhere J_t is compressed to rows by an
+       eigendecomposition (trajectory.compress_information) for the parallel smoother
+       (config ``smoother``);
     2. M-step: closed-form Sigma^(z), Sigma^(u), Sigma^(beta), Sigma^(delta), Sigma^(y)
        from the smoothed moments; zbar <- zbar [+] E[dz];
     3. alignment: tau^k = argmax_tau log P(y^k | z, tau) + log P(tau; d^k) by dynamic
@@ -32,7 +36,7 @@ from torch import Tensor
 from ..dynamics.base import DynamicsModel
 from ..state import boxminus
 from .alignment import estimate_step_probs, hard_align, soft_alignment_posterior
-from .kalman import LinearGaussianSSM, kalman_smoother
+from .kalman import LinearGaussianSSM, information_smoother, kalman_smoother
 from .trajectory import (
     OBS_DIM,
     HiddenTrajectory,
@@ -182,6 +186,9 @@ def learn_trajectory(
     band_now = band
     occupancy = None
     sm = None
+    if cfg.smoother not in ("auto", "information", "parallel"):
+        raise ValueError(f"smoother must be 'auto', 'information' or 'parallel', got {cfg.smoother!r}")
+    use_info = cfg.smoother == "information" or (cfg.smoother == "auto" and dev.type == "cpu")
     def e_step(z: HiddenTrajectory, slots):
         """One smoother pass linearised at ``z``: ``(F, c, obs, smoothed, loglik correction)``
         (Q and Sigma_y are read from the enclosing loop's current values)."""
@@ -190,14 +197,23 @@ def learn_trajectory(
         timings["linearize"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
-        yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
-        ssm = LinearGaussianSSM(
-            F=F, c=c, Q=Q[None], H=Hc, e=yc.new_zeros(1, n),  # shared over time: no (T, n, n) copies
-            R=torch.eye(n, dtype=dtype, device=dev)[None], m0=_prior_mean(z_init0, z, layout), P0=P0,
-        )  # fmt: skip
-        timings["observations"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        sm = kalman_smoother(ssm, yc, mc)
+        m0 = _prior_mean(z_init0, z, layout)
+        if use_info:
+            # information form straight into the filter (no eigendecomposition of J_t):
+            # its log-likelihood is already that of all the whitened rows
+            timings["observations"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            sm = information_smoother(F, c, Q[None], obs.J, obs.h, m0, P0, obs.yy, obs.rows.sum())
+            corr = 0.0
+        else:
+            yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
+            ssm = LinearGaussianSSM(
+                F=F, c=c, Q=Q[None], H=Hc, e=yc.new_zeros(1, n),  # shared over time: no (T, n, n) copies
+                R=torch.eye(n, dtype=dtype, device=dev)[None], m0=m0, P0=P0,
+            )  # fmt: skip
+            timings["observations"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            sm = kalman_smoother(ssm, yc, mc)
         timings["smoother"] += time.perf_counter() - t0
         return F, c, obs, sm, corr
 
@@ -217,7 +233,7 @@ def learn_trajectory(
         # ---------------- M-step
         t0 = time.perf_counter()
         if cfg.learn_noise:
-            Sq = _process_second_moment(F, c, sm.mean, sm.cov, sm.cross_cov)
+            Sq = _process_second_moment(F, c, sm.mean, sm.cov, sm.cross_cov, dyn_rows=layout.S.stop)
             Q_new = _tie(Sq, T - 1, layout, cfg.covariance == "full", floors)
             if layout.drift and not cfg.learn_drift_noise:
                 for k in range(K):

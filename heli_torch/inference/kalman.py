@@ -22,7 +22,11 @@ Two implementations compute the same posterior (the tests hold them to 1e-8):
 - :func:`heli_torch.inference.parallel_kalman.parallel_smoother`: Särkkä &
   García-Fernández (2021), all T steps as batched matrix ops in O(log T) levels.
 
-:func:`kalman_smoother` picks one (parallel by default).
+:func:`kalman_smoother` picks one (parallel by default). :func:`information_smoother`
+is the sequential filter for whitened observations given only in information form
+(``J_t = H_t^T H_t``, ``h_t = H_t^T y_t``), what trajectory learning assembles; on a CPU
+it is the fastest of the three for long T (a few small ops per step; the parallel
+scans do ~3x the flops, which the 2-core CPU does not hide).
 
 Shapes are batch first. Model tensors broadcast against the leading batch dims
 ``*B`` and have a time dim (size T-1 for the dynamics, T for the observations, or 1
@@ -39,7 +43,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["LinearGaussianSSM", "SmootherResult", "kalman_smoother", "rts_smoother"]
+__all__ = ["LinearGaussianSSM", "SmootherResult", "information_smoother", "kalman_smoother", "rts_smoother"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -302,3 +306,103 @@ def kalman_smoother(
 
         return parallel_smoother(model, y, mask)
     raise ValueError(f"method: expected 'parallel' or 'sequential', got {method!r}")
+
+
+def information_smoother(
+    F: Tensor, c: Tensor, Q: Tensor, J: Tensor, h: Tensor, m0: Tensor, P0: Tensor,
+    yy: Tensor | float = 0.0, rows: Tensor | int = 0,
+) -> SmootherResult:
+    """Sequential Kalman filter + RTS smoother with the observations in information form.
+
+    Model: ``dx_0 ~ N(m0, P0)``, ``dx_{t+1} = F_t dx_t + c_t + w_t``, ``w_t ~ N(0, Q_t)``, and
+    at every t whitened observations ``y_t = H_t dx_t + v_t``, ``v_t ~ N(0, I)``, given only
+    through ``J_t = H_t^T H_t``, ``h_t = H_t^T y_t``, their total ``yy = sum_t |y_t|^2`` and
+    number of rows ``rows = sum_t m_t`` (no H, no eigendecomposition of J). The
+    posterior equals :func:`rts_smoother`'s on ``(H_t, y_t)``. Filter, t = 0..T-1, from
+    ``m_{0|-1} = m0``, ``P_{0|-1} = P0``:
+
+        m_{t|t-1} = F m_{t-1} + c,  P_{t|t-1} = F P_{t-1} F^T + Q = Lp Lp^T
+        S_t = I + Lp^T J_t Lp = Ls Ls^T,   X = Lp Ls^{-T}
+        P_t = (P_{t|t-1}^{-1} + J_t)^{-1} = X X^T       (PSD by construction)
+        v_t = h_t - J_t m_{t|t-1},   m_t = m_{t|t-1} + P_t v_t
+
+    and log p(y) by the prediction-error decomposition with Woodbury and Sylvester,
+    ``(I + H P H^T)^{-1} = I - H (P^{-1} + J)^{-1} H^T``, ``det(I + H P H^T) = det S``:
+
+        log p(y) = -1/2 [ yy + sum_t (-2 h_t^T m_{t|t-1} + m_{t|t-1}^T J_t m_{t|t-1}
+                          - |X^T v_t|^2 + log det S_t) + rows log 2 pi ]
+
+    Smoother: the RTS recursion of :func:`rts_smoother` (gains batched over t).
+
+    Args:
+        F: (T-1, n, n); c: (T-1, n); Q: (T-1|1, n, n) positive definite.
+        J: (T, n, n) positive semi-definite; h: (T, n).
+        m0: (n,); P0: (n, n) positive definite.
+        yy: scalar ``sum |y|^2``; rows: total number of observed rows.
+
+    Returns:
+        :class:`SmootherResult` (no batch dims; ``log_likelihood`` a 0-d tensor).
+    """
+    if J.ndim != 3 or J.shape[-1] != J.shape[-2] or h.shape != J.shape[:2]:
+        raise ValueError(f"J, h: expected (T, n, n) and (T, n), got {tuple(J.shape)}, {tuple(h.shape)}")
+    T, n = h.shape
+    if F.shape != (T - 1, n, n) or c.shape != (T - 1, n) or Q.ndim != 3 or Q.shape[0] not in (1, T - 1):
+        raise ValueError(f"F, c, Q: expected ({T - 1}, {n}, {n}), ({T - 1}, {n}), ({T - 1}|1, {n}, {n}); "
+                         f"got {tuple(F.shape)}, {tuple(c.shape)}, {tuple(Q.shape)}")  # fmt: skip
+    if m0.shape != (n,) or P0.shape != (n, n):
+        raise ValueError(f"m0, P0: expected ({n},), ({n}, {n}); got {tuple(m0.shape)}, {tuple(P0.shape)}")
+    dtype, dev = h.dtype, h.device
+    eye = torch.eye(n, dtype=dtype, device=dev)
+    Qs = Q.expand(T - 1, n, n)
+    hc = h.unsqueeze(-1)
+    mpl, Ppl, Lpl, Lsl, vl, mfl, Pfl, ipl, isl = ([] for _ in range(9))
+    m, P = m0.unsqueeze(-1), P0
+    # per-step views made once (indexing in the loop costs as much as the small matmuls)
+    Fl, cl, Ql, Jl, hl = F.unbind(0), c.unsqueeze(-1).unbind(0), Qs.unbind(0), J.unbind(0), hc.unbind(0)
+    for t in range(T):
+        if t > 0:
+            Ft = Fl[t - 1]
+            m = torch.addmm(cl[t - 1], Ft, m)
+            # only the lower triangle is read (Cholesky); the smoother symmetrises
+            P = torch.addmm(Ql[t - 1], Ft @ P, Ft.mT)
+        Lp, ip = torch.linalg.cholesky_ex(P)
+        Jt = Jl[t]
+        Ls, is_ = torch.linalg.cholesky_ex(torch.addmm(eye, Lp.mT, Jt @ Lp))
+        mpl.append(m), Ppl.append(P), Lpl.append(Lp), Lsl.append(Ls), ipl.append(ip), isl.append(is_)
+        Xt = torch.linalg.solve_triangular(Ls, Lp.mT, upper=False)  # X^T = Ls^-1 Lp^T
+        P = Xt.mT @ Xt
+        v = torch.addmm(hl[t], Jt, m, alpha=-1.0)
+        m = torch.addmm(m, P, v)
+        vl.append(v), mfl.append(m), Pfl.append(P)
+    mp_all, Pp_all, Lp_all, Ls_all, vt_all, mf, Pf = (torch.stack(x) for x in (mpl, Ppl, Lpl, Lsl, vl, mfl, Pfl))
+    infos_p, infos_s = torch.stack(ipl), torch.stack(isl)
+    # log-likelihood terms, batched over t
+    mp = mp_all
+    Jm = J @ mp
+    quad = -2 * (hc * mp).sum((-2, -1)) + (mp * Jm).sum((-2, -1))
+    u = torch.linalg.solve_triangular(Ls_all, Lp_all.mT @ vt_all, upper=False)  # X^T v
+    quad = quad - (u * u).sum((-2, -1))
+    logdet = 2.0 * torch.log(torch.diagonal(Ls_all, dim1=-2, dim2=-1)).sum(-1)
+    yy_t = torch.as_tensor(yy, dtype=dtype, device=dev)
+    rows_t = torch.as_tensor(rows, dtype=dtype, device=dev)
+    ll = -0.5 * (yy_t + quad.sum() + logdet.sum() + rows_t * _LOG_2PI)
+    ok = (infos_p == 0).all() & (infos_s == 0).all()
+    if T == 1:
+        return SmootherResult(mf[..., 0], Pf, Pf.new_zeros(0, n, n), mf[..., 0], Pf, ll, ok)
+    # RTS gains G_t = P_t F_t^T P_{t+1|t}^{-1}, batched
+    FP = F @ Pf[:-1]
+    G = torch.cholesky_solve(FP, Lp_all[1:]).mT
+    dm = mf[:-1] - G @ mp_all[1:]  # m_t - G_t m_{t+1|t}
+    Gl, dml, Pfl2, Ppl2 = (x.unbind(0) for x in (G, dm, Pf, Pp_all))
+    ms, Ps = mf[-1], Pf[-1]
+    msl, Psl = [ms], [Ps]
+    for t in range(T - 2, -1, -1):
+        Gt = Gl[t]
+        ms = torch.addmm(dml[t], Gt, ms)
+        Ps = torch.addmm(Pfl2[t], Gt @ (Ps - Ppl2[t + 1]), Gt.mT)
+        msl.append(ms), Psl.append(Ps)
+    msm, Psm = torch.stack(msl[::-1]), torch.stack(Psl[::-1])
+    # symmetrised once at the end: the antisymmetric rounding part only adds up (~T eps)
+    Psm = _sym(Psm)
+    cross = Psm[1:] @ G.mT
+    return SmootherResult(msm[..., 0], Psm, cross, mf[..., 0], Pf, ll, ok)

@@ -98,6 +98,11 @@ class TrajectoryLearningConfig:
     noise_floor: float = 1e-4  # relative floor on learned variances
     priors: list[Prior] = field(default_factory=list)
     dtype: torch.dtype = torch.float64
+    # E-step smoother: "information" (sequential filter fed J_t, h_t directly,
+    # kalman.information_smoother; fastest on CPU), "parallel" (J_t compressed to rows
+    # by eigendecomposition, then the associative-scan smoother; fewer launches on
+    # accelerators), "auto" = information on CPU, parallel elsewhere.
+    smoother: str = "auto"
 
 
 @dataclass
@@ -316,8 +321,10 @@ class Observations:
     ``J_t = sum H_i^T H_i (T, n, n)``, ``h_t = sum H_i^T y_i (T, n)`` over the observed
     rows ``i`` at step t (demo slots and priors), ``rows (T,)`` their number and ``yy =
     sum |y_i|^2``; this is all the smoother needs (see :func:`compress_information`).
-    The slot-level residuals ``r0 (M, 22)``, Jacobians ``H (M, 22, n)`` (unwhitened),
-    steps ``t (M,)`` and weights ``w (M,)`` are kept for the M-step."""
+    The slot-level residuals ``r0 (M, 22)``, Jacobians ``H (M, 22, c)`` (unwhitened, on
+    the ``c`` columns ``cols (M, c)`` of the tangent that a slot touches: the shared
+    blocks and its demo's drift; the full Jacobian is zero elsewhere), steps ``t (M,)``
+    and weights ``w (M,)`` are kept for the M-step."""
 
     J: Tensor
     h: Tensor
@@ -327,6 +334,7 @@ class Observations:
     slot_H: Tensor
     slot_t: Tensor
     slot_w: Tensor
+    slot_cols: Tensor
     logdet_R: Tensor  # scalar: sum over observed rows of log det of their noise covariance
 
 
@@ -391,12 +399,13 @@ def _continuous_quats(q: Tensor) -> Tensor:
 
 
 def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
-    """Residuals ``r0`` (M, 22) and Jacobians ``H`` (M, 22, n) of every observed slot
-    about the nominal ``z``, ``r(dz) = r0 - H dz``, with the slots' (t, k) and weights."""
+    """Residuals ``r0`` (M, 22) and Jacobians ``H`` (M, 22, c) of every observed slot
+    about the nominal ``z``, ``r(dz) = r0 - H dz[cols]``, on the columns ``cols (M, c)``
+    it touches (the ``base`` shared ones, then its demo's 3 drift columns), with the
+    slots' (t, k) and weights. Returns ``(r0, H, t, k, w, cols)``."""
     tt, kk = (slots.w > 0).nonzero(as_tuple=True)
     y = slots.state[tt, kk]
     s = z.state[tt]
-    n = layout.dim
     M = kk.shape[0]
     r = y.new_zeros(M, OBS_DIM)
     dpos = y[:, 0:3] - s[:, 0:3]
@@ -410,7 +419,11 @@ def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
     r[:, 12:16] = slots.action[tt, kk] - z.action[tt]
     if layout.bias:
         r[:, 16:22] = slots.gamma[tt, kk] - z.bias[tt]
-    H = y.new_zeros(M, OBS_DIM, n)
+    base = layout.base
+    cols = torch.arange(base, device=y.device).expand(M, base)
+    if layout.drift:
+        cols = torch.cat((cols, base + 3 * kk[:, None] + torch.arange(3, device=y.device)), 1)
+    H = y.new_zeros(M, OBS_DIM, cols.shape[1])
     eye3 = torch.eye(3, dtype=y.dtype, device=y.device)
     H[:, 0:3, 0:3] = eye3
     H[:, 3:6, 3:6] = eye3
@@ -421,10 +434,8 @@ def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
     if layout.bias:
         H[:, 16:22, layout.B] = torch.eye(6, dtype=y.dtype, device=y.device)
     if layout.drift:
-        rows = torch.arange(M, device=y.device)
-        for i in range(3):
-            H[rows, i, layout.base + 3 * kk + i] = 1.0
-    return r, H, tt, kk, slots.w[tt, kk]
+        H[:, 0:3, base : base + 3] = eye3
+    return r, H, tt, kk, slots.w[tt, kk], cols
 
 
 def _prior_rows(z: HiddenTrajectory, priors: list[tuple[Prior, Tensor, Tensor]], layout: Layout):
@@ -464,13 +475,18 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     """
     T, K = slots.w.shape
     n = layout.dim
-    r, H, tt, kk, w = _demo_residuals(z, slots, layout)
+    r, H, tt, kk, w, cols = _demo_residuals(z, slots, layout)
     rows = OBS_DIM if layout.bias else 16
     sw = w.sqrt()[:, None]
     yw = torch.linalg.solve_triangular(obs_chol, r[:, :rows, None], upper=False)[..., 0] * sw
     Hw = torch.linalg.solve_triangular(obs_chol, H[:, :rows, :], upper=False) * sw[..., None]
-    J = r.new_zeros(T, n, n).index_add_(0, tt, Hw.transpose(-1, -2) @ Hw)
-    h = r.new_zeros(T, n).index_add_(0, tt, (Hw.transpose(-1, -2) @ yw[..., None])[..., 0])
+    # J_t[cols, cols] += H'^T H', h_t[cols] += H'^T y' on each slot's c columns only
+    c = cols.shape[1]
+    J = r.new_zeros(T, n, n).index_put_(
+        (tt[:, None, None].expand(-1, c, c), cols[:, :, None].expand(-1, c, c), cols[:, None, :].expand(-1, c, c)),
+        Hw.transpose(-1, -2) @ Hw, accumulate=True,
+    )  # fmt: skip
+    h = r.new_zeros(T, n).index_put_((tt[:, None].expand(-1, c), cols), (Hw.transpose(-1, -2) @ yw[..., None])[..., 0], accumulate=True)
     nrows = torch.zeros(T, dtype=torch.long, device=r.device).index_add_(0, tt, torch.full_like(tt, rows))
     yy = (yw * yw).sum()
     py, pH, pm = _prior_rows(z, priors, layout)
@@ -486,7 +502,7 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     logdet = 2 * torch.log(torch.diagonal(obs_chol)).sum() * tt.numel() - rows * torch.log(w).sum()
     for (p, v, _), m in zip(priors, _split_prior_masks(pm, priors)):
         logdet = logdet + 2 * math.log(p.sigma) * m.sum()
-    return Observations(J, h, nrows, yy, r, H, tt, w, logdet)
+    return Observations(J, h, nrows, yy, r, H, tt, w, cols, logdet)
 
 
 def _split_prior_masks(pm: Tensor, priors) -> list[Tensor]:
@@ -501,24 +517,44 @@ def _split_prior_masks(pm: Tensor, priors) -> list[Tensor]:
 # --------------------------------------------------------------------------- M-step
 
 
-def _process_second_moment(F, c, mean, cov, cross) -> Tensor:
+def _process_second_moment(F, c, mean, cov, cross, dyn_rows: int | None = None) -> Tensor:
     """``sum_t E[e_t e_t^T]`` with ``e_t = dz_{t+1} - F_t dz_t - c_t`` under the smoothed
     posterior: ``(m_{t+1} - F m_t - c)(.)^T + P_{t+1} - F C_t^T - C_t F^T + F P_t F^T``,
-    ``C_t = Cov(dz_{t+1}, dz_t)``. Returns ``(n, n)``."""
+    ``C_t = Cov(dz_{t+1}, dz_t)``. Returns ``(n, n)``.
+
+    ``dyn_rows = r``: only the first r rows of every F_t differ from the identity's
+    (:func:`linearize_transitions`: the state block; the rest are random walks), so with
+    ``F = [Fs; 0 I]``, ``F X = [Fs X; X_{r:}]`` and ``F P F^T = [[Fs P Fs^T, (Fs P)_{:, r:}],
+    [., P_{r:, r:}]]``: the products cost r/n of the dense ones (same sums to rounding)."""
     res = mean[1:] - (F @ mean[:-1, :, None])[..., 0] - c
-    FC = F @ cross.transpose(-1, -2)
-    S = res[:, :, None] * res[:, None, :] + cov[1:] - FC - FC.transpose(-1, -2) + F @ cov[:-1] @ F.transpose(-1, -2)
-    return S.sum(0)
-
-
+    if dyn_rows is None:
+        FC = F @ cross.transpose(-1, -2)
+        S = res[:, :, None] * res[:, None, :] + cov[1:] - FC - FC.transpose(-1, -2) + F @ cov[:-1] @ F.transpose(-1, -2)
+        return S.sum(0)
+    r = dyn_rows
+    Fs = F[:, :r]  # (T-1, r, n)
+    P = cov[:-1]
+    FsP = Fs @ P  # (T-1, r, n)
+    FPF = P.sum(0)
+    FPF[:r] = FsP.sum(0)
+    FPF[:, :r] = FPF[:r].T.clone()  # symmetric: the column block is the row block's transpose
+    FPF[:r, :r] = (FsP @ Fs.transpose(-1, -2)).sum(0)
+    Ct = cross.transpose(-1, -2)
+    FC = Ct.sum(0)
+    FC[:r] = (Fs @ Ct).sum(0)
+    S = res.T @ res + cov[1:].sum(0) - FC - FC.T + FPF
+    return S
 def _observation_second_moment(obs: Observations, mean, cov, rows: int) -> tuple[Tensor, Tensor]:
     """``sum_slots w E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
     ``sum w``. (With soft alignment the scatter of the frames around their slot mean is
     not included: a slight underestimate of the observation noise.)"""
-    Hm = obs.slot_H[:, :rows]  # (M, rows, n)
-    tt, w = obs.slot_t, obs.slot_w
-    res = obs.slot_r[:, :rows] - (Hm @ mean[tt][:, :, None])[..., 0]
-    S = res[:, :, None] * res[:, None, :] + Hm @ cov[tt] @ Hm.transpose(-1, -2)
+    Hm = obs.slot_H[:, :rows]  # (M, rows, c) on the columns obs.slot_cols (M, c)
+    tt, w, cols = obs.slot_t, obs.slot_w, obs.slot_cols
+    c = cols.shape[1]
+    mean_c = mean[tt[:, None], cols]  # (M, c)
+    cov_c = cov[tt[:, None, None].expand(-1, c, c), cols[:, :, None].expand(-1, c, c), cols[:, None, :].expand(-1, c, c)]
+    res = obs.slot_r[:, :rows] - (Hm @ mean_c[:, :, None])[..., 0]
+    S = res[:, :, None] * res[:, None, :] + Hm @ cov_c @ Hm.transpose(-1, -2)
     return (S * w[:, None, None]).sum(0), w.sum()
 
 
