@@ -12,8 +12,10 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
 
       Omegadot = D_5 + C_5 Omega + E_5 u_4 + F_5 sqrt(u^2 + v^2) + G_5 (u_1^2 + u_2^2) + H_5 w
 
-  identified by least squares on the engine-off frames of the demos (from the cut to
-  ``ground_m`` above the ground), the other 18 parameters from the crude model the
+  identified by least squares on the engine-off frames (from the cut to ``ground_m``
+  above the ground) of identification recordings (``identification``: autorotations
+  with an excited collective; default the demos, whose pilot moves the collective
+  because of the rotor speed), the other 18 parameters from the crude model the
   trajectory was learned with (identified with the engine on, at ``Omega_0``, where the
   thrust scale ``s = (Omega / Omega_0)^2`` is 1).
 * **The rotor-speed reference** along the learned trajectory: at hidden step t, the mean
@@ -24,7 +26,14 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
   14-D reference (state and rotor speed) with the 14-D model; ``rotor_weight`` weighs
   the rotor-speed error in the cost. Reported: crash, touchdown vertical speed (the
   true sink rate at the first frame within ``touch_m`` of the ground), rotor speed at
-  touchdown, RMS errors.
+  touchdown, RMS errors; the same flight with the 13-D crude model (no rotor speed) for
+  comparison. Outputs: ``autorotation.json`` and ``flight_<row>.pt`` (true and measured
+  states, controls, rotor speed, target) in ``out_dir``.
+
+Measured (``benchmarks/bench_autorotation.py``, README): the 13-D controller lands at
+0.77 m/s; the 14-D ones touch down at 3 m/s (a crash): the identified linear rotor
+equation has ``E_5 > 0`` (in a steep descent more collective extracts more power from
+the upflow: a collective x inflow product the linear form lacks).
 """
 
 from __future__ import annotations
