@@ -31,9 +31,10 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
   states, controls, rotor speed, target) in ``out_dir``.
 
 Measured (``benchmarks/bench_autorotation.py``, README): the 13-D controller lands at
-0.77 m/s; the 14-D ones touch down at 3 m/s (a crash): the identified linear rotor
-equation has ``E_5 > 0`` (in a steep descent more collective extracts more power from
-the upflow: a collective x inflow product the linear form lacks).
+0.77 m/s; the 14-D ones touch down at 3 m/s (a crash), cause not yet found: the rotor
+equation explains R^2 = 0.53 of held-out engine-off rotor accelerations against a
+noise ceiling of about 0.68, with ``E_5 > 0`` (more collective spins the rotor up in
+these descents).
 """
 
 from __future__ import annotations
