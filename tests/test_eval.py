@@ -160,3 +160,14 @@ def test_touchdown_and_crash_detection_from_recordings():
     tilted[-1, 6:10] = torch.tensor([math.cos(0.3), math.sin(0.3), 0.0, 0.0])  # 34 deg roll
     S = torch.stack((x, hard, tilted))
     assert crash_free_episodes(S, torch.tensor([50, 50, 50])) == [0]
+
+
+def test_smoothed_rotor_speed_reference_keeps_a_ramp_and_removes_jumps():
+    T = 200
+    tau = torch.arange(T)[None].repeat(2, 1)
+    ramp = torch.linspace(160.0, 100.0, T, dtype=D)
+    jumps = torch.where(torch.arange(T) % 2 == 0, 5.0, -5.0).to(D)
+    om = torch.stack((ramp + jumps, ramp + jumps))
+    ref = rotor_speed_reference(om, torch.tensor([T, T]), tau, T, smooth_steps=10.0)
+    inner = slice(40, 160)  # away from the replicated ends
+    assert (ref[inner] - ramp[inner]).abs().max() < 0.05

@@ -20,7 +20,8 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
   thrust scale ``s = (Omega / Omega_0)^2`` is 1).
 * **The rotor-speed reference** along the learned trajectory: at hidden step t, the mean
   of the demos' measured rotor speeds over the frames the learned alignment maps to
-  ``t`` (linear interpolation across steps no frame maps to).
+  ``t`` (linear interpolation across steps no frame maps to), smoothed over
+  ``rotor_reference_smooth_s`` (0.5 s, Gaussian std).
 * **The flight** starts at the engine cut of the learned trajectory (the median over
   the demos of the hidden step of their cut) with the engine off, and tracks the
   14-D reference (state and rotor speed) with the 14-D model; ``rotor_weight`` weighs
@@ -141,8 +142,12 @@ def identify_rotor_model(state: Tensor, action: Tensor, rotor_speed: Tensor, len
     return cls(params, rotor=True, omega0=crude.omega0, dtype=state.dtype), res, cut
 
 
-def rotor_speed_reference(rotor_speed: Tensor, lengths: Tensor, tau: Tensor, T: int) -> Tensor:
-    """``(T,)`` mean measured rotor speed of the demo frames aligned to each hidden step."""
+def rotor_speed_reference(rotor_speed: Tensor, lengths: Tensor, tau: Tensor, T: int, smooth_steps: float = 0.0) -> Tensor:
+    """``(T,)`` mean measured rotor speed of the demo frames aligned to each hidden step,
+    then (``smooth_steps > 0``) smoothed by a Gaussian of that many hidden steps (std):
+    which demos' frames land on a step changes from step to step, and the demos' rotor
+    speeds differ by ~10 rad/s at the same aligned time, so the raw mean jumps; a
+    controller tracking those jumps pumps the collective."""
     acc = torch.zeros(T, dtype=rotor_speed.dtype)
     cnt = torch.zeros(T, dtype=rotor_speed.dtype)
     for k in range(rotor_speed.shape[0]):
@@ -161,7 +166,13 @@ def rotor_speed_reference(rotor_speed: Tensor, lengths: Tensor, tau: Tensor, T: 
         return vals.expand(T).clone()
     x0, x1 = have[j - 1].to(grid.dtype), have[j].to(grid.dtype)
     w = ((grid - x0) / (x1 - x0)).clamp(0, 1)
-    return vals[j - 1] + w * (vals[j] - vals[j - 1])
+    ref = vals[j - 1] + w * (vals[j] - vals[j - 1])
+    if smooth_steps > 0:
+        J = int(3 * smooth_steps)
+        k = torch.exp(-0.5 * (torch.arange(-J, J + 1, dtype=ref.dtype) / smooth_steps) ** 2)
+        pad = torch.nn.functional.pad(ref[None, None], (J, J), mode="replicate")[0, 0]
+        ref = torch.nn.functional.conv1d(pad[None, None], (k / k.sum())[None, None])[0, 0]
+    return ref
 
 
 def touchdown(true_state: Tensor, rotor_speed: Tensor, touch_m: float = 0.3) -> dict:
@@ -215,7 +226,8 @@ def run_autorotation(cfg: dict) -> dict:
                                              scale=str(cfg.get("rotor_scale", "thrust")))  # fmt: skip
     cut = engine_cut_frames(demos.rotor_speed.double(), demos.lengths, demos.fps)
     T = L.x.shape[0]
-    om_ref = rotor_speed_reference(demos.rotor_speed.double(), demos.lengths, tau, T)
+    om_ref = rotor_speed_reference(demos.rotor_speed.double(), demos.lengths, tau, T,
+                                   smooth_steps=float(cfg.get("rotor_reference_smooth_s", 0.5)) / L.dt_hidden)  # fmt: skip
     cut_steps = torch.stack([tau[k, int(c)] for k, c in enumerate(cut) if c >= 0])
     t_cut = int(math.ceil(float(cut_steps.median()) / L.stride))  # control step of the cut
     x14 = torch.cat((L.x, om_ref[:, None]), -1)[:: L.stride][t_cut:]
