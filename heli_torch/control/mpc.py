@@ -227,9 +227,7 @@ class RecedingHorizonController:
         K = torch.where(sel[..., None], _take(f.K, steps[:, :H]), res.K)
         Kp = torch.where(sel[..., None], _take(f.K_prev, steps[:, :H]), res.K_prev)
         u0 = u[:, 0] + (K[:, 0] @ self.cost.space.minus(x_measured, x[:, 0])[..., None])[..., 0]
-        lo = torch.as_tensor(self.u_min, dtype=u.dtype, device=u.device)
-        hi = torch.as_tensor(self.u_max, dtype=u.dtype, device=u.device)
-        u0 = torch.minimum(torch.maximum(u0, lo), hi)
+        u0 = self._clamp(u0)
         u = u.clone()
         u[:, 0] = torch.where(bad[:, None], u0, u[:, 0])
         x = x.clone()
@@ -249,6 +247,10 @@ class RecedingHorizonController:
             kern = fast_kernel(self.dynamics, p.x.dtype, p.x.device) if self.options.get("fast", True) else None
             xbar = (self.dynamics if kern is None else kern).step(p.x[:, 0], p.u[:, 0], float(elapsed), self._t_prev)
         u = p.u[:, 0] + (p.K[:, 0] @ self.cost.space.minus(x_measured, xbar)[..., None])[..., 0]
+        return self._clamp(u)
+
+    def _clamp(self, u: Tensor) -> Tensor:
+        """``u`` clamped to ``[u_min, u_max]`` (floats or per-control tensors)."""
         lo = torch.as_tensor(self.u_min, dtype=u.dtype, device=u.device)
         hi = torch.as_tensor(self.u_max, dtype=u.dtype, device=u.device)
         return torch.minimum(torch.maximum(u, lo), hi)

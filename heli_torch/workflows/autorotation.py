@@ -40,7 +40,6 @@ these descents).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -198,7 +197,6 @@ def run_autorotation(cfg: dict) -> dict:
     better than demos, whose pilot moves the collective *because of* the rotor speed)."""
     import math
 
-    from ..control import RecedingHorizonController
     from ..data import load_demos, read_ground_truth, truth_paths
     from .common import CommandError, prepare_out_dir, write_json
     from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
@@ -208,15 +206,10 @@ def run_autorotation(cfg: dict) -> dict:
     out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
     dt_c = float((cfg.get("control") or {}).get("dt", 0.05))
     L = load_learned(Path(cfg["learned"]).expanduser().resolve(), dt_c, dtype)
-    al = json.loads((L.root / "alignment.json").read_text())["demos"]
+    demos, tau = L.aligned_demos(dtype)
     root = L.demos_root()
-    demos = load_demos(root, episodes=[int(a["episode_index"]) for a in al], dtype=dtype)
     if demos.rotor_speed is None:
         raise CommandError(f"{root}: the demos record no observation.rotor_speed; the rotor-speed model needs it")
-    tau = torch.zeros(demos.state.shape[:2], dtype=dtype)
-    for k, a in enumerate(al):
-        t = torch.as_tensor(a["tau"], dtype=dtype)
-        tau[k, : t.shape[0]], tau[k, t.shape[0] :] = t, t[-1]
     crude = L.crude_model(dtype)
     ident_root = cfg.get("identification")
     sysid = demos if ident_root is None else load_demos(Path(ident_root).expanduser(), dtype=dtype)
@@ -245,9 +238,7 @@ def run_autorotation(cfg: dict) -> dict:
     w = _weights(cfg, dtype)
     rw = float(cfg.get("rotor_weight", 0.02))
     Q14 = torch.block_diag(w["Q"], torch.tensor([[rw]], dtype=dtype))
-    ctl = dict(cfg.get("control") or {})
-    rhc14 = RecedingHorizonController(model14, x14, ur, Q=Q14, R=w["R"], S=w["S"], Q_terminal=10 * Q14, dt_control=dt_c,
-                                      horizon=int(ctl.get("horizon", 40)), iters_per_step=int(ctl.get("iters_per_step", 1)))  # fmt: skip
+    rhc14 = make_controller(model14, x14, ur, cfg, weights={**w, "Q": Q14, "Q_terminal": 10 * Q14})
     dur = (x14.shape[0] - 1) * dt_c
     for name, rhc, x0, rotor_state in (("rotor_model", rhc14, x14[0], True), ("crude_13d", make_controller(crude, xr13, ur, cfg), x14[0], False)):
         f = fly(env, rhc, x0 if rotor_state else x0[:13], dur, seed,

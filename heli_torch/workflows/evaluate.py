@@ -182,13 +182,15 @@ def _weights(cfg: dict, dtype) -> dict:
     return dict(Q=torch.diag(Q), R=float(w.get("control", 0.5)), S=float(w.get("control_rate", 2.0)), Q_terminal=torch.diag(10 * Q))
 
 
-def make_controller(model, xr: Tensor, ur: Tensor, cfg: dict):
-    """The receding-horizon controller of ``cfg["control"]`` tracking ``(xr, ur)``."""
+def make_controller(model, xr: Tensor, ur: Tensor, cfg: dict, weights: dict | None = None):
+    """The receding-horizon controller of ``cfg["control"]`` tracking ``(xr, ur)``;
+    ``weights`` (``Q, R, S, Q_terminal``) replaces the configured ones (e.g. with a
+    rotor-speed row)."""
     from ..control import RecedingHorizonController
 
     ctl = dict(cfg.get("control") or {})
     return RecedingHorizonController(
-        model, xr, ur, **_weights(cfg, xr.dtype), dt_control=float(ctl.get("dt", 0.05)),
+        model, xr, ur, **(weights or _weights(cfg, xr.dtype)), dt_control=float(ctl.get("dt", 0.05)),
         horizon=int(ctl.get("horizon", 40)), iters_per_step=int(ctl.get("iters_per_step", 1)),
     )  # fmt: skip
 
@@ -229,6 +231,24 @@ class Learned:
         d = self.summary.get("dataset")
         return Path(d) if d else None
 
+    def aligned_demos(self, dtype=torch.float64):
+        """The demos the trajectory was learned from, in ``alignment.json``'s order, and
+        the hidden step of every frame ``tau (K, N)`` (held at its last value past each
+        demo's end)."""
+        from ..data import load_demos
+
+        root = self.demos_root()
+        if root is None or not (root / "meta" / "info.json").exists():
+            raise CommandError(f"{self.root}/summary.json names the demos {root}, which are not there; refits and autorotation need them")
+        al = json.loads((self.root / "alignment.json").read_text())["demos"]
+        demos = load_demos(root, episodes=[int(a["episode_index"]) for a in al], dtype=dtype)
+        tau = torch.zeros(demos.state.shape[:2], dtype=dtype)
+        for k, a in enumerate(al):
+            t = torch.as_tensor(a["tau"], dtype=dtype)
+            tau[k, : t.shape[0]] = t
+            tau[k, t.shape[0] :] = t[-1]
+        return demos, tau
+
 
 def load_learned(learned_dir: Path, dt_control: float, dtype=torch.float64) -> Learned:
     from ..data import load_demos
@@ -247,19 +267,9 @@ def load_learned(learned_dir: Path, dt_control: float, dtype=torch.float64) -> L
 
 def _demo_recording(learned: Learned, dtype):
     """The demos with the learned alignment, as :class:`~heli_torch.models.local.AlignedRecording`."""
-    from ..data import load_demos
     from ..models.local import AlignedRecording
 
-    root = learned.demos_root()
-    if root is None or not (root / "meta" / "info.json").exists():
-        raise CommandError(f"refit needs the demos the trajectory was learned from; {learned.root}/summary.json names {root}")
-    al = json.loads((learned.root / "alignment.json").read_text())["demos"]
-    demos = load_demos(root, episodes=[int(a["episode_index"]) for a in al], dtype=dtype)
-    tau = torch.zeros(demos.state.shape[:2], dtype=dtype)
-    for k, a in enumerate(al):
-        t = torch.as_tensor(a["tau"], dtype=dtype)
-        tau[k, : t.shape[0]] = t
-        tau[k, t.shape[0] :] = t[-1]
+    demos, tau = learned.aligned_demos(dtype)
     return AlignedRecording(demos.state, demos.action, demos.lengths, tau.clamp(min=0), demos.dt)
 
 
@@ -302,8 +312,13 @@ def run_eval(cfg: dict) -> dict:
     crude = L.crude_model(dtype)
 
     demos_root = L.demos_root()
+    all_demos = None  # every demo of the dataset, for row (a) and the figures: read once
+    if demos_root is not None and (demos_root / "meta" / "info.json").exists():
+        from ..data import load_demos
+
+        all_demos = load_demos(demos_root)
     intended, truth = None, None
-    if demos_root is not None and truth_paths(demos_root)[0].exists():
+    if all_demos is not None and truth_paths(demos_root)[0].exists():
         truth, truth_meta = read_ground_truth(demos_root)
         intended = truth["intended_state"].double()
     in_place = _in_place(L.task)
@@ -325,7 +340,7 @@ def run_eval(cfg: dict) -> dict:
         if truth is None:
             print("eval: row 'demos' skipped: the demos have no ground-truth sidecar to score them against")
         else:
-            results["demos"] = _score_demos(truth, truth_meta, demos_root, in_place)
+            results["demos"] = _score_demos(truth, truth_meta, all_demos, in_place)
     if "hand" in rows:
         man = _maneuver(L.task)
         if man is None:
@@ -351,11 +366,11 @@ def run_eval(cfg: dict) -> dict:
             own = [flights["local"]]
             for k in range(1, refits + 1):
                 t0 = time.perf_counter()
+                usable = [_flight_recording(f, L.dt_hidden) for f in own if not f.crashed]
                 lm = fit_local_models(demo_rec.state, demo_rec.action, demo_rec.lengths, demo_rec.tau, demo_rec.dt,
-                                      L.dt_hidden, L.x.shape[0], crude, lcfg,
-                                      extra=[_flight_recording(f, L.dt_hidden) for f in own if not f.crashed])  # fmt: skip
+                                      L.dt_hidden, L.x.shape[0], crude, lcfg, extra=usable)  # fmt: skip
                 save_local_models(out / f"local_models_refit{k}", lm)
-                print(f"eval: refit {k}: local models refitted with {len(own)} own flight(s) in {time.perf_counter() - t0:.1f} s")
+                print(f"eval: refit {k}: local models refitted with {len(usable)} own flight(s) in {time.perf_counter() - t0:.1f} s")
                 name = f"refit{k}"
                 run_row(name, TimeVaryingCrudeModel(lm.theta[:: L.stride].contiguous(), rotor=False), L.xr, L.ur)
                 own.append(flights[name])
@@ -378,7 +393,7 @@ def run_eval(cfg: dict) -> dict:
         **results[final],
     }
     write_json(out / "metrics.json", metrics)
-    _figures(out, flights, L.xr, intended, demos_root)
+    _figures(out, flights, L.xr, intended, all_demos)
     print(format_table({L.task: results}))
     print(f"eval: outputs in {out} (metrics.json, flight/, flights/, tb/)")
     return metrics
@@ -411,15 +426,13 @@ def _in_place(task: str) -> bool:
     return sum(b - a for a, b in man.stay_in_place) >= 0.9 * man.duration
 
 
-def _score_demos(truth: dict, meta: dict, demos_root: Path, in_place: bool) -> dict:
+def _score_demos(truth: dict, meta: dict, demos, in_place: bool) -> dict:
     """Row (a): every demo's error against the intended trajectory; mean and best."""
-    from ..data import load_demos
     from ..metrics import aligned_error, position_spread
 
     intended = truth["intended_state"].double()
     true = truth["true_state"].double()
     lengths = truth["lengths"].long() if "lengths" in truth else torch.full((true.shape[0],), true.shape[1])
-    demos = load_demos(demos_root)
     per = []
     for k in range(true.shape[0]):
         n = int(lengths[k])
@@ -471,7 +484,7 @@ def format_table(by_task: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def _figures(out: Path, flights: dict, xr, intended, demos_root) -> None:
+def _figures(out: Path, flights: dict, xr, intended, demos) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -479,12 +492,9 @@ def _figures(out: Path, flights: dict, xr, intended, demos_root) -> None:
     from torch.utils.tensorboard import SummaryWriter
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
-    if demos_root is not None and (demos_root / "meta" / "info.json").exists():
-        from ..data import load_demos
-
-        d = load_demos(demos_root)
-        for k in range(len(d)):
-            p = d.state[k, : int(d.lengths[k])]
+    if demos is not None:
+        for k in range(len(demos)):
+            p = demos.state[k, : int(demos.lengths[k])]
             a.plot(p[:, 0], -p[:, 2], linewidth=0.6, alpha=0.4, color="0.5")
             b.plot(p[:, 1], p[:, 0], linewidth=0.6, alpha=0.4, color="0.5")
     if intended is not None:
