@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -36,15 +34,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _sh(args: list[str], log: Path) -> None:
-    with open(log, "w") as f:
-        r = subprocess.run([sys.executable, *args], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
-                           env={**os.environ, "HELI_TORCH_ROOT": str(ROOT)})  # fmt: skip
-    if r.returncode:
-        raise SystemExit(f"{' '.join(args)} failed; see {log}")
-
-
 def main() -> None:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_paper import _run as _sh  # the project's commands as subprocesses, logged
+
     from heli_torch.data import load_demos
     from heli_torch.workflows.autorotation import crash_free_episodes, run_autorotation
 
