@@ -12,11 +12,10 @@ heli_torch.discrepancy.REPORT_SCHEMA), ``report.md`` with figures, ``tensorboard
 """
 
 import os
-import sys
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 HERE = Path(__file__).resolve().parent
 os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
@@ -87,17 +86,9 @@ def run_diagnose(cfg: dict) -> dict:
 
 @hydra.main(config_path="conf", config_name="diagnose", version_base=None)
 def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
+    from heli_torch.workflows.common import hydra_command
 
-    from heli_torch.workflows.common import run_cli, set_threads
-
-    d = OmegaConf.to_container(cfg, resolve=True)
-    if d.get("out_dir") is None:
-        d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / "report")
-    set_threads(d.get("threads"))
-    rc = run_cli(lambda: run_diagnose(d))
-    if rc:
-        sys.exit(rc)
+    hydra_command(cfg, run_diagnose, run_subdir="report")
 
 
 if __name__ == "__main__":

@@ -8,11 +8,10 @@ Configuration: conf/eval.yaml (Hydra). Outputs: see heli_torch/workflows/evaluat
 """
 
 import os
-import sys
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 HERE = Path(__file__).resolve().parent
 os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
@@ -20,23 +19,15 @@ os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
 
 @hydra.main(config_path="conf", config_name="eval", version_base=None)
 def main(cfg: DictConfig) -> None:
-    import logging
-
-    from hydra.core.hydra_config import HydraConfig
-
-    from heli_torch.workflows.common import run_cli
+    from heli_torch.workflows.common import hydra_command
     from heli_torch.workflows.evaluate import run_eval
     from heli_torch.workflows.train import load_prior_sets
 
-    logging.getLogger("matplotlib").setLevel(logging.WARNING)
-    d = OmegaConf.to_container(cfg, resolve=True)
-    if d.get("out_dir") is None:
-        d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / "run")
-    if d.get("train") is not None:
-        d["train"]["priors_library"] = load_prior_sets(HERE / "conf" / "prior_sets")
-    rc = run_cli(lambda: run_eval(d))
-    if rc:
-        sys.exit(rc)
+    def prepare(d: dict) -> None:
+        if d.get("train") is not None:
+            d["train"]["priors_library"] = load_prior_sets(HERE / "conf" / "prior_sets")
+
+    hydra_command(cfg, run_eval, prepare=prepare)
 
 
 if __name__ == "__main__":

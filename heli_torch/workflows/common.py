@@ -67,6 +67,29 @@ def set_threads(n: int | None) -> None:
         torch.set_num_threads(int(n))
 
 
+def hydra_command(cfg, body: Callable[[dict], object], run_subdir: str = "run", prepare: Callable[[dict], None] | None = None) -> None:
+    """What every Hydra entry point (train.py, eval.py, diagnose.py) does with its
+    config: resolve it to a plain dict, default ``out_dir`` to ``<Hydra run dir>/<run_subdir>``,
+    let ``prepare`` fill in what the command needs from the repository (e.g. the prior
+    sets), set the torch threads (``threads``), run ``body(dict)`` under :func:`run_cli`
+    and exit with its status."""
+    import logging
+
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)
+    d = OmegaConf.to_container(cfg, resolve=True)
+    if d.get("out_dir") is None:
+        d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / run_subdir)
+    if prepare is not None:
+        prepare(d)
+    set_threads(d.get("threads"))
+    rc = run_cli(lambda: body(d))
+    if rc:
+        sys.exit(rc)
+
+
 def run_cli(fn: Callable[[], object]) -> int:
     """Run a command body; known errors print one line to stderr and exit 2."""
     from ..data.validate import DatasetError
