@@ -125,9 +125,9 @@ def test_rotor_model_is_recovered_from_engine_off_flights():
             x = truth.step(x, u, dt)
     X = torch.stack(states, 1)
     U = torch.stack(actions, 1)
-    crude = CrudeModel(dtype=D)
+    crude = CrudeModel({"A_z": -0.3, "C_4": -20.0}, dtype=D)  # engine-on heave row unlike the truth's
     model, res, cut = identify_rotor_model(X[..., :13], U, X[..., 13] + 0.0, torch.full((K,), n_on + n_off), fps, crude,
-                                           ground_m=-1e9)  # fmt: skip
+                                           ground_m=-1e9, fit_rows="rotor")  # fmt: skip
     assert ((cut >= n_on) & (cut <= n_on + 25)).all()
     want = dict(zip(truth.param_names, truth.theta.tolist()))
     got = dict(zip(model.param_names, model.theta.tolist()))
@@ -137,6 +137,14 @@ def test_rotor_model_is_recovered_from_engine_off_flights():
     for n in crude.param_names:  # the rest from the crude model
         assert got[n] == pytest.approx(float(crude.theta[crude.param_names.index(n)])), n
     assert set(ROTOR_PARAM_NAMES) <= set(model.param_names) and model.rotor
+    # the default also takes the heave row from the engine-off fit
+    model2, _, _ = identify_rotor_model(X[..., :13], U, X[..., 13] + 0.0, torch.full((K,), n_on + n_off), fps, crude, ground_m=-1e9)
+    got2 = dict(zip(model2.param_names, model2.theta.tolist()))
+    for n in ("A_z", "C_4", "D_4"):
+        assert got2[n] == pytest.approx(want[n], rel=0.05, abs=0.05), n
+    assert got2["B_x"] == pytest.approx(float(crude.theta[crude.param_names.index("B_x")]))
+    with pytest.raises(ValueError, match="fit_rows"):
+        identify_rotor_model(X[..., :13], U, X[..., 13] + 0.0, torch.full((K,), n_on + n_off), fps, crude, fit_rows="all")
 
 
 def test_rotor_speed_reference_is_the_mean_of_the_aligned_frames():

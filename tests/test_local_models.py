@@ -149,3 +149,48 @@ def test_gaussian_sums_on_the_grid_equal_the_dense_sum():
     off = t_s + 0.3 * dth  # off the grid: the dense path, exactly
     dense_off = torch.exp(-((th[:, None] - off[None]) ** 2) / sigma**2) @ Z
     assert torch.equal(_gaussian_sums(Z, off, T, dth, sigma), dense_off)
+
+
+def test_local_rotor_models_follow_a_collective_coefficient_that_changes_sign():
+    """Autorotation (workflows/autorotation.py): the simulator's dOmegadot/du_4 is
+    positive in the glide and negative in the flare. Truth: a 14-D model whose E_5 goes
+    from +10 to -30 half-way; the local 14-D models recover each value near its time,
+    while one least-squares fit over the whole flight gets neither."""
+    from heli_torch.dynamics.crude import ROTOR_PARAM_NAMES
+
+    rotor = {"D_5": -60.0, "C_5": -0.05, "F_5": 1.0, "G_5": -2.0, "H_5": 4.0}
+    K, fps, N = 4, 50, 250
+    dt, T = 1.0 / fps, 2 * N
+    base = CrudeModel({**rotor, "E_5": 0.0}, rotor=True, dtype=D)
+    names = list(base.param_names)
+    theta = base.theta.expand(T, -1).clone()
+    tt = torch.arange(T, dtype=D)
+    e5 = -10.0 - 20.0 * torch.tanh((tt - T / 2) / 20.0)  # +10 -> -30
+    theta[:, names.index("E_5")] = e5
+    truth = TimeVaryingCrudeModel(theta, rotor=True, omega0=base.omega0)
+    g = torch.Generator().manual_seed(3)
+    x = hover_state((K,), 60.0).to(D)
+    x = torch.cat((x, torch.full((K, 1), base.omega0, dtype=D)), -1)
+    x[:, 3] = 8.0
+    xs, us = [], []
+    for j in range(N):
+        u = torch.zeros(K, 4, dtype=D)
+        u[:, 3] = 0.1 + 0.15 * torch.randn(K, generator=g, dtype=D)
+        u[:, :3] = 0.05 * torch.randn(K, 3, generator=g, dtype=D)
+        xs.append(x.clone())
+        us.append(u)
+        x = truth.step(x, u, dt / 2, t=torch.full((K,), 2 * j))
+        x = truth.step(x, u, dt / 2, t=torch.full((K,), 2 * j + 1))
+    X, U, L = torch.stack(xs, 1), torch.stack(us, 1), torch.full((K,), N)
+    assert X[:, -1, 13].min() > 0.4 * base.omega0  # the rotor still turns
+    glob = identify(X, U, dt, L, rotor=True, omega0=base.omega0)
+    prior = CrudeModel(glob.params, rotor=True, omega0=base.omega0, dtype=D)
+    tau = (2 * torch.arange(N))[None].expand(K, -1)
+    # no ridge: the rotor row's collective column is weakly excited, and a prior of a few
+    # samples already pulls E_5 most of the way to the single fit's value
+    lm = fit_local_models(X, U, L, tau, dt, dt / 2, T, prior, LocalModelConfig(sigma_s=0.25, ridge=0.0))
+    i = lm.names.index("E_5")
+    early, late = float(lm.theta[T // 5, i]), float(lm.theta[4 * T // 5, i])
+    assert early == pytest.approx(10.0, abs=4.0) and late == pytest.approx(-30.0, abs=6.0)
+    assert -25.0 < glob.params["E_5"] < 5.0  # the single fit: in between
+    assert set(ROTOR_PARAM_NAMES) <= set(lm.names)

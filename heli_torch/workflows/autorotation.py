@@ -15,27 +15,42 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
   identified by least squares on the engine-off frames (from the cut to ``ground_m``
   above the ground) of identification recordings (``identification``: autorotations
   with an excited collective; default the demos, whose pilot moves the collective
-  because of the rotor speed), the other 18 parameters from the crude model the
-  trajectory was learned with (identified with the engine on, at ``Omega_0``, where the
-  thrust scale ``s = (Omega / Omega_0)^2`` is 1).
+  because of the rotor speed). With ``rotor_fit_rows="rotor+thrust"`` the heave row
+  ``a_w = A_z w + (C_4 u_4 + D_4) s`` comes from the same fit (in a descent the inflow
+  damping ``A_z`` and the collective's authority differ from their engine-on values);
+  the other parameters from the crude model the trajectory was learned with
+  (identified with the engine on, at ``Omega_0``, where ``s = (Omega / Omega_0)^2`` is 1).
+* **Local models** (paper section 4) of the 14-D form along the learned trajectory,
+  fitted on the aligned demos with their measured rotor speed and regularised toward
+  that model (:func:`_local_models`). They are what makes the flare work: the
+  simulator's true ``dOmegadot/du_4`` is positive in the steady glide (the windmilling
+  rotor takes more power from the air with more collective) and strongly negative in
+  the flare (``benchmarks/bench_autorotation.py`` measures it: median +15 and -32
+  rad/s^2 per unit collective), and the single identified ``E_5`` (+8.3) has the glide's
+  sign: a controller using it pulls collective in the flare believing it spins the rotor
+  up, the rotor speed collapses, and the flight ends in a pitch-collective oscillation
+  into the ground. The local ``E_5`` follows the phase (about +9 in the glide, -4 in
+  the flare; the prior pulls it toward +8.3).
 * **The rotor-speed reference** along the learned trajectory: at hidden step t, the mean
   of the demos' measured rotor speeds over the frames the learned alignment maps to
   ``t`` (linear interpolation across steps no frame maps to), smoothed over
   ``rotor_reference_smooth_s`` (0.5 s, Gaussian std).
 * **The flight** starts at the engine cut of the learned trajectory (the median over
   the demos of the hidden step of their cut) with the engine off, and tracks the
-  14-D reference (state and rotor speed) with the 14-D model; ``rotor_weight`` weighs
-  the rotor-speed error in the cost. Reported: crash, touchdown vertical speed (the
-  true sink rate at the first frame within ``touch_m`` of the ground), rotor speed at
-  touchdown, RMS errors; the same flight with the 13-D crude model (no rotor speed) for
-  comparison. Outputs: ``autorotation.json`` and ``flight_<row>.pt`` (true and measured
-  states, controls, rotor speed, target) in ``out_dir``.
+  14-D reference with a 14-D model (the rotor speed scales the thrust through ``s``);
+  ``rotor_weight`` weighs the rotor-speed error in the cost, 0 by default: with 0.02
+  per (rad/s)^2 the controller, short of rotor speed in the flare, dives for it near
+  the ground (measured: a crash). ``rows`` (default all of :data:`ROWS`): ``rotor_local``
+  (14-D local models), ``local_13d`` (13-D local models, no rotor speed),
+  ``rotor_model`` (the single identified 14-D model), ``crude_13d`` (the crude model).
+  Reported per row: crash, touchdown vertical speed (the true sink rate at the first
+  frame within ``touch_m`` of the ground), rotor speed at touchdown, RMS errors.
+  Outputs: ``autorotation.json`` and ``flight_<row>.pt`` (true and measured states,
+  controls, rotor speed, target) in ``out_dir``.
 
-Measured (``benchmarks/bench_autorotation.py``, README): the 13-D controller lands at
-0.77 m/s; the 14-D ones touch down at 3 m/s (a crash), cause not yet found: the rotor
-equation explains R^2 = 0.53 of held-out engine-off rotor accelerations against a
-noise ceiling of about 0.68, with ``E_5 > 0`` (more collective spins the rotor up in
-these descents).
+Measured (``benchmarks/bench_autorotation.py``, README): the 14-D local models land at
+0.34-0.64 m/s over three flight seeds, tracking the target to 0.21-0.38 m; the 13-D
+models at 0.60-0.78 m/s; the single identified 14-D model crashes.
 """
 
 from __future__ import annotations
@@ -105,10 +120,14 @@ def crash_free_episodes(state: Tensor, lengths: Tensor, max_sink: float = 1.0, m
 
 
 def identify_rotor_model(state: Tensor, action: Tensor, rotor_speed: Tensor, lengths: Tensor, fps: float, crude,
-                         ground_m: float = 0.5, drop: float = 5.0, scale: str = "all"):  # fmt: skip
+                         ground_m: float = 0.5, drop: float = 5.0, scale: str = "all", fit_rows: str = "rotor+thrust"):  # fmt: skip
     """The 14-D crude model: the rotor-speed equation fitted on the engine-off frames,
     the rest from ``crude``. ``scale``: ``"all"`` (survey eq. 12: ``s`` scales every
     control term) or ``"thrust"`` (:func:`ThrustScaledRotorModel`: the thrust row only).
+    ``fit_rows``: which rows come from the engine-off fit: ``"rotor"`` (the rotor-speed
+    equation only) or ``"rotor+thrust"`` (also the heave row ``a_w = A_z w + (C_4 u_4
+    + D_4) s``: in an autorotative descent the inflow damping ``A_z`` and the thrust
+    per unit collective differ from their engine-on values).
     Returns ``(model, IdentificationResult, cut frames)``."""
     from ..dynamics import identify
 
@@ -134,9 +153,12 @@ def identify_rotor_model(state: Tensor, action: Tensor, rotor_speed: Tensor, len
         X[i, x.shape[0] :], U[i, x.shape[0] :] = x[-1], u[-1]
     res = identify(X, U, 1.0 / fps, L, rotor=True, omega0=crude.omega0)
     params = dict(zip(crude.param_names, (float(v) for v in crude.theta)))
-    params.update({n: float(res.params[n]) for n in CrudeModel.param_names_for(True) if n not in params})
     if scale not in ("all", "thrust"):
         raise ValueError(f"scale must be 'all' or 'thrust', got {scale!r}")
+    if fit_rows not in ("rotor", "rotor+thrust"):
+        raise ValueError(f"fit_rows must be 'rotor' or 'rotor+thrust', got {fit_rows!r}")
+    fitted = [n for n in CrudeModel.param_names_for(True) if n not in params] + (["A_z", "C_4", "D_4"] if fit_rows == "rotor+thrust" else [])
+    params.update({n: float(res.params[n]) for n in fitted})
     cls = ThrustScaledRotorModel if scale == "thrust" else CrudeModel
     return cls(params, rotor=True, omega0=crude.omega0, dtype=state.dtype), res, cut
 
@@ -185,6 +207,32 @@ def touchdown(true_state: Tensor, rotor_speed: Tensor, touch_m: float = 0.3) -> 
             "horizontal_speed_m_s": float(true_state[i, 3:5].norm()), "time_index": i}  # fmt: skip
 
 
+ROWS = ("rotor_local", "local_13d", "rotor_model", "crude_13d")
+
+
+def _local_models(L, demos, tau, crude, model14, t_cut: int, lcfg: dict) -> dict:
+    """Local models along the learned trajectory (paper section 4, :mod:`heli_torch.models.local`)
+    from the aligned demos, from the engine cut on, at the control rate: ``{14: the 14-D
+    ones (rotor-speed row included, regularised toward the identified 14-D model in
+    the survey's form), 13: the 13-D ones (toward the crude model)}``. The rotor
+    equation's collective coefficient is what they are for: the simulator's
+    ``dOmegadot/du_4`` is positive in the steady glide and strongly negative in the
+    flare (README), and a single ``E_5`` has the glide's sign."""
+    from ..dynamics.crude import TimeVaryingCrudeModel
+    from ..models.local import LocalModelConfig, fit_local_models
+
+    cfg = LocalModelConfig(**{k: v for k, v in lcfg.items() if k in LocalModelConfig.__dataclass_fields__})
+    prior14 = CrudeModel(dict(zip(model14.param_names, (float(v) for v in model14.theta))), rotor=True, omega0=model14.omega0,
+                         dtype=demos.state.dtype)  # fmt: skip
+    X14 = torch.cat((demos.state, demos.rotor_speed.to(demos.state.dtype)[..., None]), -1)
+    out = {}
+    for n, X, prior in ((14, X14, prior14), (13, demos.state, crude)):
+        lm = fit_local_models(X, demos.action, demos.lengths, tau, 1.0 / demos.fps, L.dt_hidden, L.x.shape[0], prior, cfg)
+        th = lm.theta[:: L.stride][t_cut:].contiguous()
+        out[n] = TimeVaryingCrudeModel(th, rotor=n == 14, omega0=prior.omega0)
+    return out
+
+
 def run_autorotation(cfg: dict) -> dict:
     """Fly a learned autorotation (a train.py output learned from autorotation demos
     that record the rotor speed) from the engine cut with the 14-D model; also fly it
@@ -216,7 +264,7 @@ def run_autorotation(cfg: dict) -> dict:
     if sysid.rotor_speed is None:
         raise CommandError(f"identification={ident_root}: the recordings hold no observation.rotor_speed")
     model14, ident, _ = identify_rotor_model(sysid.state, sysid.action, sysid.rotor_speed.double(), sysid.lengths, sysid.fps, crude,
-                                             scale=str(cfg.get("rotor_scale", "thrust")))  # fmt: skip
+                                             scale=str(cfg.get("rotor_scale", "thrust")), fit_rows=str(cfg.get("rotor_fit_rows", "rotor+thrust")))  # fmt: skip
     cut = engine_cut_frames(demos.rotor_speed.double(), demos.lengths, demos.fps)
     T = L.x.shape[0]
     om_ref = rotor_speed_reference(demos.rotor_speed.double(), demos.lengths, tau, T,
@@ -236,11 +284,22 @@ def run_autorotation(cfg: dict) -> dict:
         intended = intended[max(0, int(ci)) :]
     rows = {}
     w = _weights(cfg, dtype)
-    rw = float(cfg.get("rotor_weight", 0.02))
+    rw = float(cfg.get("rotor_weight", 0.0))
     Q14 = torch.block_diag(w["Q"], torch.tensor([[rw]], dtype=dtype))
-    rhc14 = make_controller(model14, x14, ur, cfg, weights={**w, "Q": Q14, "Q_terminal": 10 * Q14})
+    w14 = {**w, "Q": Q14, "Q_terminal": 10 * Q14}
     dur = (x14.shape[0] - 1) * dt_c
-    for name, rhc, x0, rotor_state in (("rotor_model", rhc14, x14[0], True), ("crude_13d", make_controller(crude, xr13, ur, cfg), x14[0], False)):
+    want = list(cfg.get("rows") or ROWS)
+    bad = [r for r in want if r not in ROWS]
+    if bad:
+        raise CommandError(f"rows: unknown {bad}; expected some of {list(ROWS)}")
+    local = {}
+    if any(r in want for r in ("rotor_local", "local_13d")):
+        local = _local_models(L, demos, tau, crude, model14, t_cut, dict(cfg.get("local_models") or {}))
+    for name in want:
+        rotor_state = name in ("rotor_local", "rotor_model")
+        model = {"rotor_local": local.get(14), "rotor_model": model14, "local_13d": local.get(13), "crude_13d": crude}[name]
+        rhc = make_controller(model, x14, ur, cfg, weights=w14) if rotor_state else make_controller(model, xr13, ur, cfg)
+        x0 = x14[0]
         f = fly(env, rhc, x0 if rotor_state else x0[:13], dur, seed,
                 reset_options={"engine_on": False, "rotor_speed": float(x14[0, 13])}, rotor_state=rotor_state)  # fmt: skip
         r = score_flight(f, x14 if rotor_state else xr13, dt_c, intended)
@@ -267,5 +326,10 @@ def run_autorotation(cfg: dict) -> dict:
         "rotor_weight": rw,
         "rows": rows,
     }
+    if 14 in local:  # the local models' collective coefficient, by phase of the reference
+        e5 = local[14].theta[:, local[14].param_names.index("E_5")]
+        alt = -x14[: e5.shape[0], 2]
+        pick = lambda m: float(e5[m].median()) if bool(m.any()) else float("nan")  # noqa: E731
+        result["local_E_5"] = {"glide": pick(alt > 10), "flare": pick((alt < 5) & (alt > 0.3))}
     write_json(out / "autorotation.json", result)
     return result
