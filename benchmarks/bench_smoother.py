@@ -5,7 +5,10 @@ Runs, in one process and interleaved per repeat (so that machine load hits all a
 - ours: ``extended_smoother`` (linearised around a nominal, all t at once) with the
   parallel (associative scan) and the sequential (RTS) linear smoother, the classic
   EKF-RTS (``linearization="filter"``), and the linear smoothers alone on the
-  linearised model;
+  linearised model; and ``information_smoother`` (what trajectory learning runs on the
+  CPU) on the same linearised model in information form, ``J_t = H_t^T R^-1 H_t``,
+  ``h_t = H_t^T R^-1 (y_t - e_t)`` (built outside the timing), both its native (C)
+  loop and its torch reference loop;
 - dynamax (JAX, jit-compiled, compile time excluded): its serial extended Kalman
   smoother on the same nonlinear model, and its serial and parallel linear smoothers
   on the same linearised model;
@@ -48,7 +51,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from heli_torch.inference.extended import extended_smoother, linearize  # noqa: E402
-from heli_torch.inference.kalman import kalman_smoother  # noqa: E402
+from heli_torch.inference.kalman import (  # noqa: E402
+    _information_smoother_torch,
+    information_smoother,
+    kalman_smoother,
+)
 
 torch.set_num_threads(ARGS.threads)
 D = torch.float64
@@ -107,6 +114,9 @@ def main() -> None:
             peers["pykalman"] = pykalman
         except ImportError:
             print("# pykalman not available; pip install pykalman")
+    from heli_torch.inference._kalman_native import _lib
+
+    print(f"# ours information native: {'compiled C loops' if _lib() is not None else 'NOT AVAILABLE (torch fallback)'}")
     rows = []
     for T in ARGS.T:
         n, k = ARGS.n, ARGS.k
@@ -125,6 +135,14 @@ def main() -> None:
             "ours linear parallel": lambda: kalman_smoother(model, yt, method="parallel"),
             "ours linear sequential": lambda: kalman_smoother(model, yt, method="sequential"),
         }
+        # the same linearised model in information form (whitened by R = L L^T)
+        Lr = torch.linalg.cholesky(model.R.expand(T, k, k))
+        Hw = torch.linalg.solve_triangular(Lr, model.H.expand(T, k, n), upper=False)
+        yw = torch.linalg.solve_triangular(Lr, (yt - model.e.expand(T, k))[..., None], upper=False)[..., 0]
+        info = (model.F, model.c, model.Q.expand(1, n, n) if model.Q.ndim == 2 else model.Q, Hw.mT @ Hw,
+                (Hw.mT @ yw[..., None])[..., 0], model.m0, model.P0, float((yw * yw).sum()), T * k)  # fmt: skip
+        cases["ours information native"] = lambda: information_smoother(*info)
+        cases["ours information torch"] = lambda: _information_smoother_torch(*info)
         if T <= ARGS.ekf_max_T:
             cases["ours EKF-RTS (filter lin.)"] = lambda: extended_smoother(
                 f, h, yt, x0, P0, Qt, Rt, linearization="filter"
@@ -178,7 +196,8 @@ def main() -> None:
                 results[name] = r
         # agreement of the linear smoothers on the same linearised model
         ours = results["ours linear parallel"]
-        checks = {"ours linear sequential": results["ours linear sequential"].mean.numpy()}
+        checks = {name: results[name].mean.numpy()
+                  for name in ("ours linear sequential", "ours information native", "ours information torch")}
         if "dynamax linear serial (jit)" in results:
             checks["dynamax linear serial (jit)"] = np.asarray(results["dynamax linear serial (jit)"].smoothed_means)
             checks["dynamax linear parallel (jit)"] = np.asarray(

@@ -146,8 +146,26 @@ def test_linear_smoother_equals_dense_posterior(method, B, masked):
             torch.testing.assert_close(res.filtered_cov[b, t], covs_t[t], rtol=0, atol=1e-8)
 
 
+@pytest.fixture
+def native_disabled(monkeypatch):
+    """``HELI_TORCH_NATIVE=0`` for this test (the loaded native libraries forgotten)."""
+    from heli_torch.dynamics import fast
+
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
+    monkeypatch.setattr(fast, "_LIBS", {})
+
+
+def _native_kalman_or_skip():
+    from heli_torch.inference import _kalman_native
+
+    if _kalman_native._lib() is None:
+        pytest.skip("no native information smoother here (no C compiler or HELI_TORCH_NATIVE=0)")
+    return _kalman_native
+
+
+@pytest.mark.parametrize("path", ["native", "torch"])
 @pytest.mark.parametrize("T", [1, 2, 9])
-def test_information_smoother_equals_dense_posterior(T):
+def test_information_smoother_equals_dense_posterior(T, path, request):
     """Observations given only as J = H'^T H', h = H'^T y' of the whitened rows
     (y' = L^-1 (y - e), H' = L^-1 H, R = L L^T), fewer rows than states (J singular)
     and a step with none: the same posterior, filtered moments and log p(y) as the
@@ -169,6 +187,10 @@ def test_information_smoother_equals_dense_posterior(T):
         J[t], h[t] = Hw.T @ Hw, Hw.T @ yw
         yy += float(yw @ yw)
         logdet += 2 * float(torch.log(torch.diagonal(L)).sum())
+    if path == "native":
+        _native_kalman_or_skip()
+    else:
+        request.getfixturevalue("native_disabled")
     res = information_smoother(F, c, Q, J, h, model.m0[0], model.P0[0], yy, int(mask.sum()))
     assert res.ok
     mu, covs, cross, ll, _ = dense_posterior(model, y, mask, 0)
@@ -181,6 +203,96 @@ def test_information_smoother_equals_dense_posterior(T):
     torch.testing.assert_close(res.filtered_cov, ref.filtered_cov[0], rtol=0, atol=1e-8)
     with pytest.raises(ValueError, match="J, h"):
         information_smoother(F, c, Q, J, h[:, :-1], model.m0[0], model.P0[0])
+
+
+def _information_problem(T, n, seed, shared_q=False, dtype=D):
+    """A random information-form problem: J_t = H_t^T H_t of rank n // 2 (singular), one
+    step with no observation (J = 0, h = 0), time-varying or shared Q."""
+    g = torch.Generator().manual_seed(seed)
+    F = torch.eye(n, dtype=D) + 0.4 * torch.randn(T - 1, n, n, generator=g, dtype=D) / math.sqrt(n)
+    c = 0.3 * torch.randn(T - 1, n, generator=g, dtype=D)
+    Q = _spd((1 if shared_q else T - 1,), n, g, 0.3)
+    H = torch.randn(T, max(n // 2, 1), n, generator=g, dtype=D)
+    if T > 2:
+        H[T // 2] = 0
+    yv = torch.randn(T, H.shape[1], generator=g, dtype=D)
+    J, h = H.mT @ H, (H.mT @ yv[..., None])[..., 0]
+    m0, P0 = torch.randn(n, generator=g, dtype=D), _spd((), n, g, 1.0)
+    args = (F, c, Q, J, h, m0, P0)
+    return tuple(x.to(dtype) for x in args) + (float((yv * yv).sum()), int(T * H.shape[1]))
+
+
+def _assert_results_close(a, b, rtol):
+    for name, x, z in zip(a._fields, a, b):
+        assert x.shape == z.shape and x.dtype == z.dtype, name
+        if name == "ok":
+            assert bool(x) == bool(z)
+            continue
+        scale = z.abs().max().item() if z.numel() else 0.0
+        torch.testing.assert_close(x, z, rtol=rtol, atol=rtol * scale, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("T, n, shared_q", [(1, 5, False), (2, 3, True), (2, 9, False), (7, 8, True),
+                                            (13, 37, False), (6, 17, True)])  # fmt: skip
+def test_native_information_smoother_equals_torch(T, n, shared_q):
+    """The native loops (n around and across the SIMD width, shared and per-step Q,
+    T = 1 and 2 included) give the torch reference's outputs to 1e-10 relative."""
+    kn = _native_kalman_or_skip()
+    from heli_torch.inference.kalman import _information_smoother_torch
+
+    args = _information_problem(T, n, seed=T * 100 + n, shared_q=shared_q)
+    ref = _information_smoother_torch(*args)
+    assert ref.ok
+    nat = information_smoother(*args)  # dispatches to the native code
+    _assert_results_close(nat, ref, 1e-10)
+    _assert_results_close(type(ref)(*kn.native_information_smoother(*args)), ref, 1e-10)
+    # float32: the native loops in single precision agree loosely with float64
+    args32 = tuple(x.float() if isinstance(x, torch.Tensor) else x for x in args)
+    n32 = information_smoother(*args32)
+    assert n32.mean.dtype == torch.float32 and n32.ok
+    for name, x, z in zip(ref._fields[:6], n32[:6], ref[:6]):
+        scale = z.abs().max().item() if z.numel() else 0.0
+        torch.testing.assert_close(x.double(), z, rtol=1e-3, atol=1e-3 * scale, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("where", ["P0", "S", "Q"])
+def test_information_smoother_not_positive_definite_gives_not_ok(where):
+    """A prior, an innovation-side matrix S_t = I + Lp^T J_t Lp, or a predicted covariance
+    that is not positive definite: ok is False on both paths (as cholesky_ex's info)."""
+    _native_kalman_or_skip()
+    from heli_torch.inference.kalman import _information_smoother_torch
+
+    F, c, Q, J, h, m0, P0, yy, rows = _information_problem(6, 5, seed=3)
+    if where == "P0":
+        P0 = -P0
+    elif where == "S":
+        J = J.clone()
+        J[3] = -50.0 * torch.eye(5, dtype=D)
+    else:
+        F, Q = F.clone(), Q.clone()
+        F[2], Q[2] = 0.0, -torch.eye(5, dtype=D)
+    args = (F, c, Q, J, h, m0, P0, yy, rows)
+    assert not bool(_information_smoother_torch(*args).ok)
+    assert not bool(information_smoother(*args).ok)
+    assert bool(information_smoother(*_information_problem(6, 5, seed=3)).ok)
+
+
+def test_information_smoother_dispatch(monkeypatch):
+    """Inputs that need autograd, or HELI_TORCH_NATIVE=0, run the torch code (bit for
+    bit the reference; gradients flow)."""
+    from heli_torch.dynamics import fast
+    from heli_torch.inference.kalman import _information_smoother_torch
+
+    args = _information_problem(5, 4, seed=1)
+    h = args[4].clone().requires_grad_(True)
+    res = information_smoother(*args[:4], h, *args[5:])
+    res.log_likelihood.backward()
+    assert h.grad is not None and torch.isfinite(h.grad).all()
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
+    monkeypatch.setattr(fast, "_LIBS", {})
+    a, b = information_smoother(*args), _information_smoother_torch(*args)
+    for x, z in zip(a, b):
+        assert torch.equal(x, z)
 
 
 @pytest.mark.parametrize("block", [None, 3, 4])

@@ -523,13 +523,32 @@ def _cache_dir() -> Path:
     return Path(tempfile.gettempdir())
 
 
-def _build(name: str, source: str, signatures: dict) -> ctypes.CDLL | None:
+def _machine_tag() -> str:
+    """What identifies this CPU for a library built with ``-march=native`` (the cache may
+    be a shared home directory): the model name and feature flags of /proc/cpuinfo, else
+    what :mod:`platform` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = [ln for ln in f.read().split("\n\n")[0].splitlines() if ln.startswith(("model name", "flags"))]
+        if info:
+            return "\n".join(info)
+    except OSError:
+        pass
+    import platform
+
+    return platform.machine() + platform.processor()
+
+
+def _build(name: str, source: str, signatures: dict, flags: tuple[str, ...] | None = None) -> ctypes.CDLL | None:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None:
         return None
-    # -ffp-contract=off: no fused multiply-adds, the rounding of the torch code
-    flags = ["-O2", "-fPIC", "-shared", "-ffp-contract=off"]
-    tag = hashlib.sha256((source + cc + sys.platform + " ".join(flags)).encode()).hexdigest()[:16]
+    # default -ffp-contract=off: no fused multiply-adds, the rounding of the torch code
+    flags = ["-O2", "-fPIC", "-shared", "-ffp-contract=off"] if flags is None else ["-fPIC", "-shared", *flags]
+    key = source + cc + sys.platform + " ".join(flags)
+    if any(f.startswith(("-march=native", "-mcpu=native", "-mtune=native")) for f in flags):
+        key += _machine_tag()  # the library only runs on this kind of CPU
+    tag = hashlib.sha256(key.encode()).hexdigest()[:16]
     out = _cache_dir() / f"heli_torch_{name}_{tag}.so"
     if not out.exists():
         with tempfile.TemporaryDirectory() as tmp:
@@ -552,11 +571,14 @@ def _build(name: str, source: str, signatures: dict) -> ctypes.CDLL | None:
     return lib
 
 
-def load_native(name: str, source: str, signatures: dict) -> ctypes.CDLL | None:
+def load_native(name: str, source: str, signatures: dict, flags: tuple[str, ...] | None = None) -> ctypes.CDLL | None:
     """Compile C ``source`` with the system compiler (once; cached by its hash under
     ``$HELI_TORCH_CACHE`` or ``~/.cache/heli_torch``) and load it with ctypes, the
     functions typed by ``signatures {name: argtypes}``. None where it cannot be built
-    or ``HELI_TORCH_NATIVE=0``: callers then run their torch code."""
+    or ``HELI_TORCH_NATIVE=0``: callers then run their torch code. ``flags``: compiler
+    options instead of the default ``-O2 -ffp-contract=off`` (part of the cache key,
+    with the CPU's identity where they hold ``-march=native``); ``name`` keys the
+    loaded library for the process, so one name is built with one set of flags."""
     if name in _LIBS:
         return _LIBS[name]
     with _LOCK:
@@ -564,7 +586,7 @@ def load_native(name: str, source: str, signatures: dict) -> ctypes.CDLL | None:
             lib = None
             if os.environ.get("HELI_TORCH_NATIVE", "1") not in ("0", "false", "False", "no"):
                 try:
-                    lib = _build(name, source, signatures)
+                    lib = _build(name, source, signatures, None if flags is None else tuple(flags))
                 except (OSError, subprocess.SubprocessError, AttributeError) as e:
                     warnings.warn(f"heli_torch: native {name} unavailable ({e}); using torch")
             _LIBS[name] = lib

@@ -25,8 +25,8 @@ Two implementations compute the same posterior (the tests hold them to 1e-8):
 :func:`kalman_smoother` picks one (parallel by default). :func:`information_smoother`
 is the sequential filter for whitened observations given only in information form
 (``J_t = H_t^T H_t``, ``h_t = H_t^T y_t``), what trajectory learning assembles; on a CPU
-it is the fastest of the three for long T (a few small ops per step; the parallel
-scans do ~3x the flops, which the 2-core CPU does not hide).
+it is the fastest of the three for long T (a few small ops per step, natively in C
+there; the parallel scans do ~3x the flops, which the 2-core CPU does not hide).
 
 Shapes are batch first. Model tensors broadcast against the leading batch dims
 ``*B`` and have a time dim (size T-1 for the dynamics, T for the observations, or 1
@@ -334,6 +334,10 @@ def information_smoother(
 
     Smoother: the RTS recursion of :func:`rts_smoother` (gains batched over t).
 
+    On the CPU without autograd both loops run natively (:mod:`._kalman_native`: the
+    same equations, 5-7x faster at n = 37 in ``benchmarks/bench_smoother.py``);
+    elsewhere, or with ``HELI_TORCH_NATIVE=0``, in torch ops. The two agree to rounding.
+
     Args:
         F: (T-1, n, n); c: (T-1, n); Q: (T-1|1, n, n) positive definite.
         J: (T, n, n) positive semi-definite; h: (T, n).
@@ -351,6 +355,23 @@ def information_smoother(
                          f"got {tuple(F.shape)}, {tuple(c.shape)}, {tuple(Q.shape)}")  # fmt: skip
     if m0.shape != (n,) or P0.shape != (n, n):
         raise ValueError(f"m0, P0: expected ({n},), ({n}, {n}); got {tuple(m0.shape)}, {tuple(P0.shape)}")
+    # Deviation from writing it in torch, for speed: on the CPU the two loops run as
+    # one native call with the same equations (heli_torch.inference._kalman_native);
+    # the torch code below is the reference, run wherever that cannot (tests compare).
+    from ._kalman_native import native_information_smoother  # (imports the compiler glue lazily)
+
+    out = native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows)
+    if out is not None:
+        return SmootherResult(*out)
+    return _information_smoother_torch(F, c, Q, J, h, m0, P0, yy, rows)
+
+
+def _information_smoother_torch(
+    F: Tensor, c: Tensor, Q: Tensor, J: Tensor, h: Tensor, m0: Tensor, P0: Tensor,
+    yy: Tensor | float, rows: Tensor | int,
+) -> SmootherResult:
+    """:func:`information_smoother` in torch ops (the reference; shapes checked)."""
+    T, n = h.shape
     dtype, dev = h.dtype, h.device
     eye = torch.eye(n, dtype=dtype, device=dev)
     Qs = Q.expand(T - 1, n, n)
