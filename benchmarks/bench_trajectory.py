@@ -29,6 +29,14 @@ after the best time alignment to the intended trajectory (heli_torch.metrics):
   error: the median |j_state - j_nominal| (in hidden steps) of each demo's *true*
   states aligned directly onto the intended trajectory by the same DP, i.e. how well
   nominal time can be read off the states at all (pilot timing errors, hovers);
+* how low "consensus" can go from states: the learned consensus split into nominal
+  times where the intended trajectory turns (|w| > 0.5 rad/s) and the rest; the same
+  metric for oracle alignments (each demo's true or observed states DP-aligned by
+  ``aligned_error`` onto a known target: the intended trajectory, or the demos' own
+  mean at equal nominal time on a drift-free velocity/attitude/rate cost); and, with no
+  DP at all, the state lag spread: in each turning 1-s window, the shift of nominal
+  time that best matches each demo's true attitude to the intended one, scored like
+  "consensus" (a per-demo tracking lag that any alignment of states must follow);
 * the wall time of learning (EM + alignment, after the data are loaded).
 """
 
@@ -104,7 +112,7 @@ def _alignment_error(learned, demos, tens, fps_demo) -> float:
     return float(np.median(np.concatenate(errs)))
 
 
-def _state_timing_floor(demos, tens, fps_demo, factor: int = 2) -> float:
+def _state_timing_floor(demos, tens, fps_demo, factor: int = 2, band: float | None = 0.1) -> float:
     """median over demos and intended frames i of |j_state(i) - j_nominal(i)| x factor
     (hidden steps): j_state is the demo frame matched to intended frame i by aligning the
     demo's true states onto the intended trajectory (the DP of ``aligned_error``, as for
@@ -116,30 +124,164 @@ def _state_timing_floor(demos, tens, fps_demo, factor: int = 2) -> float:
     for k in range(len(demos)):
         n = int(demos.lengths[k])
         s = tens["time_warp"][k, :n].double().numpy()
-        al = aligned_error(tens["true_state"][k, :n].double(), intended, attitude_weight_m_per_rad=20.0)
+        al = aligned_error(tens["true_state"][k, :n].double(), intended, attitude_weight_m_per_rad=20.0, band=band)
         j_state = al["tau"].double().numpy() * (n - 1) / (2 * (Ti - 1))
         j_nom = np.interp(np.arange(Ti) / fps_demo, s, np.arange(n))
         out.append(np.abs(j_state - j_nom) * factor)
     return float(np.median(np.concatenate(out)))
 
 
-def _consensus_alignment_error(learned, demos, tens, fps_demo, remove_offset: bool = False) -> float:
-    """median over demos and nominal times s of |tau_k(s) - mean_l tau_l(s)| (hidden
-    steps): frames flown at the same true maneuver time should map to one hidden step,
-    whatever the hidden trajectory's own time axis. ``remove_offset``: minus each demo's
-    median deviation first (what is left once a constant per-demo lag is allowed)."""
+def _consensus_deviation(tau: np.ndarray, demos, tens, n_grid: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """``(grid (G,), dev (K, G))``: ``dev[k, g] = tau_k(s_g) - mean_l tau_l(s_g)`` on ``G``
+    nominal times ``s_g`` from 0 to the shortest demo's end, ``tau_k(s)`` the hidden step
+    of demo k's frame flown at nominal time s (``tau (K, N)`` per frame, linear in between)."""
     ends = [float(tens["time_warp"][k, int(demos.lengths[k]) - 1]) for k in range(len(demos))]
-    grid = np.linspace(0.0, min(ends), 400)
+    grid = np.linspace(0.0, min(ends), n_grid)
     taus = []
     for k in range(len(demos)):
         n = int(demos.lengths[k])
         s = tens["time_warp"][k, :n].double().numpy()
-        taus.append(np.interp(grid, s, learned.tau[k, :n].double().numpy()))
+        taus.append(np.interp(grid, s, np.asarray(tau[k, :n], dtype=np.float64)))
     taus = np.stack(taus)
-    dev = taus - taus.mean(0, keepdims=True)
+    return grid, taus - taus.mean(0, keepdims=True)
+
+
+def _consensus_alignment_error(learned, demos, tens, fps_demo, remove_offset: bool = False, frames: np.ndarray | None = None) -> float:
+    """median over demos and nominal times s of |tau_k(s) - mean_l tau_l(s)| (hidden
+    steps): frames flown at the same true maneuver time should map to one hidden step,
+    whatever the hidden trajectory's own time axis. ``remove_offset``: minus each demo's
+    median deviation first (what is left once a constant per-demo lag is allowed).
+    ``learned``: a result with ``.tau (K, N)`` or that array itself. ``frames``: a (G,)
+    bool mask of the nominal times to score (:func:`_dynamic_times`), default all."""
+    tau = learned.tau.double().numpy() if hasattr(learned, "tau") else np.asarray(learned, dtype=np.float64)
+    _, dev = _consensus_deviation(tau, demos, tens)
     if remove_offset:
         dev = dev - np.median(dev, 1, keepdims=True)
+    if frames is not None:
+        dev = dev[:, frames]
     return float(np.median(np.abs(dev)))
+
+
+def _dynamic_times(demos, tens, fps_demo, rate_threshold: float = 0.5) -> np.ndarray:
+    """(G,) bool on the grid of :func:`_consensus_deviation`: nominal times s at which the
+    intended trajectory turns at ``|w(s)| > rate_threshold`` rad/s (loops, flips, rolls;
+    the rest is hover, cruise and straight acceleration, where timing hardly shows in
+    the states)."""
+    intended = tens["intended_state"].double()
+    grid, _ = _consensus_deviation(np.zeros((len(demos), demos.state.shape[1])), demos, tens)
+    i = np.clip(np.round(grid * fps_demo).astype(int), 0, intended.shape[0] - 1)
+    return intended[i, 10:13].norm(dim=-1).numpy() > rate_threshold
+
+
+def _oracle_tau(states, demos, target, T: int, band: float | None = 0.1, **weights) -> np.ndarray:
+    """(K, N) hidden step of each demo frame when the demo's ``states (K, N, 13)`` are
+    aligned by the DP of :func:`aligned_error` (steps 1..3 on the target resampled to
+    ``2 (N_k - 1) + 1`` frames, start and end matched, ``weights`` its cost weights) onto
+    a known ``target (Ti, 13)`` on the hidden time axis (``T`` steps): an oracle that
+    knows the trajectory, so that only the observability of timing in the states is
+    left. ``tau_k(j) = m_j (T - 1) / (2 (N_k - 1))``, ``m_j`` the matched target index.
+    ``band``: of :func:`aligned_error` (widened until the path fits)."""
+    out = np.zeros((len(demos), states.shape[1]))
+    for k in range(len(demos)):
+        n = int(demos.lengths[k])
+        al = aligned_error(target, states[k, :n].double(), band=band, **weights)
+        out[k, :n] = al["tau"].double().numpy() * (T - 1) / (2 * (n - 1))
+    return out
+
+
+def _true_time_mean(states, demos, tens, fps_demo) -> torch.Tensor:
+    """(Ti, 13) the demos' own mean at equal nominal time, ``z*(s_i) = mean_k x_k(w_k^-1(s_i))``
+    on the intended trajectory's frames ``s_i = i / fps`` (each demo's state interpolated
+    linearly at the frame where it flew nominal time ``s_i``; the quaternion mean
+    sign-aligned and normalised; demos that end before ``s_i`` left out): the target that
+    best agrees with the consensus metric, since demos flown at equal s are averaged."""
+    Ti = tens["intended_state"].shape[0]
+    g = np.arange(Ti) / fps_demo
+    acc = torch.zeros(Ti, 13, dtype=torch.float64)
+    cnt = torch.zeros(Ti, 1, dtype=torch.float64)
+    q_ref = None
+    for k in range(len(demos)):
+        n = int(demos.lengths[k])
+        s = tens["time_warp"][k, :n].double().numpy()
+        x = torch.stack([torch.as_tensor(np.interp(g, s, states[k, :n, c].double().numpy())) for c in range(13)], -1)
+        q = quat_normalize(x[:, 6:10])
+        q_ref = q.clone() if q_ref is None else q_ref
+        x[:, 6:10] = torch.where((q * q_ref).sum(-1, keepdim=True) < 0, -q, q)
+        ok = torch.as_tensor((g >= s[0]) & (g <= s[-1]))
+        acc[ok] += x[ok]
+        cnt[ok] += 1
+    z = acc / cnt.clamp(min=1)
+    z[:, 6:10] = quat_normalize(z[:, 6:10])
+    return z
+
+
+def _local_lag_spread(states, demos, tens, fps_demo, T: int, window_s: float = 1.0, rate_threshold: float = 0.5,
+                      max_lag_s: float = 0.3) -> tuple[float, float, int]:  # fmt: skip
+    """How far the demos' *states* disagree in timing where timing is observable, with no DP.
+
+    In every window ``[a, a + window_s)`` of nominal time (half-overlapping) where the
+    intended trajectory turns at a mean ``|w| > rate_threshold`` rad/s, each demo's state
+    lag is the shift (nominal seconds, 2 ms grid, ``|lambda| <= max_lag_s``)::
+
+        lambda_k = argmin_lambda  mean_{j: s_kj in window} angle(q_kj, q*(s_kj - lambda))^2
+
+    (``q*`` the intended attitude, frames where demo k flew nominal time ``s_kj``). A
+    state-based alignment maps demo k's frames at s onto the hidden step of ``s -
+    lambda_k``, so ``|lambda_k - mean_l lambda_l| x (T - 1) / D`` (hidden steps, ``D``
+    the nominal duration) is what the consensus metric sees in that window even from a
+    perfect alignment of states. Returns (median over windows and demos, fraction of
+    those > 2 hidden steps, number of windows)."""
+    from heli_torch.geometry import quat_angle_between
+
+    intended = tens["intended_state"].double()
+    Ti = intended.shape[0]
+    D = (Ti - 1) / fps_demo
+    hidden_per_s = (T - 1) / D
+    rate = intended[:, 10:13].norm(dim=-1).numpy()
+    fine = resample(intended, 10 * (Ti - 1) + 1)  # 0.1-frame resolution
+    shifts = np.arange(-max_lag_s, max_lag_s + 1e-9, 0.002)
+    devs = []
+    for a in np.arange(0.5, D - 0.5 - window_s, window_s / 2):
+        if rate[int(a * fps_demo) : int((a + window_s) * fps_demo)].mean() <= rate_threshold:
+            continue
+        lag = []
+        for k in range(len(demos)):
+            n = int(demos.lengths[k])
+            s = tens["time_warp"][k, :n].double().numpy()
+            sel = np.nonzero((s >= a) & (s < a + window_s))[0]
+            f = np.clip(np.round((s[sel][None] - shifts[:, None]) * fps_demo * 10).astype(int), 0, fine.shape[0] - 1)
+            q = states[k, sel, 6:10].double()
+            e = quat_angle_between(q[None].expand(len(shifts), -1, -1), fine[torch.as_tensor(f)][..., 6:10]).pow(2).mean(-1)
+            lag.append(shifts[int(e.argmin())])
+        devs.append(np.abs(np.array(lag) - np.mean(lag)) * hidden_per_s)
+    if not devs:
+        return float("nan"), float("nan"), 0
+    d = np.concatenate(devs)
+    return float(np.median(d)), float((d > 2).mean()), len(devs)
+
+
+def _consensus_floor(demos, tens, fps_demo, T: int) -> dict:
+    """The consensus metric of oracle alignments and the state-lag spread (module docstring)."""
+    intended = tens["intended_state"].double()
+    true = tens["true_state"].double()
+    dyn = _dynamic_times(demos, tens, fps_demo)
+    w_truth = {"attitude_weight_m_per_rad": 20.0}  # the cost of the tau_true mapping
+    # drift-free cost for the true-time mean (velocity 1 s, attitude 5 m/rad, rates 1.67 m s/rad,
+    # the ratios of the learner's initial observation stds 0.5 m/s, 0.1 rad, 0.3 rad/s)
+    w_nodrift = {"attitude_weight_m_per_rad": 5.0, "position_weight": 0.0, "velocity_weight_s": 1.0, "rate_weight_m_s_per_rad": 5.0 / 3.0}
+    out = {}
+    for label, st, target, w in (
+        ("true states -> intended", true, intended, w_truth),
+        ("observed states -> intended", demos.state, intended, w_truth),
+        ("true states -> their true-time mean", true, _true_time_mean(true, demos, tens, fps_demo), w_nodrift),
+    ):
+        tau = _oracle_tau(st, demos, target, T, **w)
+        out[label] = {"all": _consensus_alignment_error(tau, demos, tens, fps_demo),
+                      "dynamic": _consensus_alignment_error(tau, demos, tens, fps_demo, frames=dyn),
+                      "calm": _consensus_alignment_error(tau, demos, tens, fps_demo, frames=~dyn)}  # fmt: skip
+    med, frac, n_win = _local_lag_spread(true, demos, tens, fps_demo, T)
+    out["state lag spread"] = {"median": med, "frac_over_2": frac, "windows": n_win, "dynamic_fraction": float(dyn.mean())}
+    return out
 
 
 def _overrides(items: list[str]) -> dict:
@@ -164,6 +306,7 @@ def run(maneuver: str, args) -> dict:
     priors = OmegaConf.to_container(OmegaConf.load(prior_file)) if prior_file.exists() else []
     rows = {}
     learned = {}
+    dyn = _dynamic_times(demos, tens, demos.fps)
     for label, pri in (("learned (with prior)", priors), ("learned (no prior)", [])):
         if label == "learned (with prior)" and not priors:
             continue
@@ -176,7 +319,9 @@ def run(maneuver: str, args) -> dict:
                        "time_s": dt_learn, "iterations": len(res.objective),
                        "align_err_median": _alignment_error(res, demos, tens, demos.fps),
                        "align_err_consensus": _consensus_alignment_error(res, demos, tens, demos.fps),
-                       "align_err_consensus_offset": _consensus_alignment_error(res, demos, tens, demos.fps, remove_offset=True)}  # fmt: skip
+                       "align_err_consensus_offset": _consensus_alignment_error(res, demos, tens, demos.fps, remove_offset=True),
+                       "align_err_consensus_dynamic": _consensus_alignment_error(res, demos, tens, demos.fps, frames=dyn),
+                       "align_err_consensus_calm": _consensus_alignment_error(res, demos, tens, demos.fps, frames=~dyn)}  # fmt: skip
         learned[label] = res
     demo_rows = []
     series = []
@@ -208,7 +353,7 @@ def run(maneuver: str, args) -> dict:
     best_demo = float(np.min([r["rms_pos"] for r in demo_rows]))
     floor = _state_timing_floor(demos, tens, demos.fps, factor=round((T - 1) / (float(demos.lengths.double().mean()) - 1)))
     return {"maneuver": maneuver, "rows": rows, "demos": demo_rows, "mean_demo_rms_pos": mean_demo, "best_demo_rms_pos": best_demo,
-            "align_floor": floor,
+            "align_floor": floor, "consensus_floor": _consensus_floor(demos, tens, demos.fps, T),
             "intended_spread": position_spread(intended), "hidden_steps": T, "demo_frames": [int(v) for v in demos.lengths]}  # fmt: skip
 
 
@@ -286,6 +431,17 @@ def main() -> None:
                   f"{row.get('time_s', float('nan')):9.1f} {row.get('align_err_median', float('nan')):9.2f} {row.get('align_err_consensus', float('nan')):9.2f} "
                   f"{row.get('align_err_consensus_offset', float('nan')):9.2f}")  # fmt: skip
         print(f"  floor of 'align med' (true demo states aligned onto the intended trajectory vs nominal time): {r['align_floor']:.2f} hidden steps")
+        cf = r["consensus_floor"]
+        lag = cf["state lag spread"]
+        print(f"  consensus (hidden steps), all / turning at |w| > 0.5 rad/s ({lag['dynamic_fraction']:.0%} of the time) / the rest:")
+        for name, row in r["rows"].items():
+            if "align_err_consensus_dynamic" in row:
+                print(f"    {name:52s} {row['align_err_consensus']:5.2f} / {row['align_err_consensus_dynamic']:5.2f} / {row['align_err_consensus_calm']:5.2f}")
+        for name, v in cf.items():
+            if name != "state lag spread":
+                print(f"    oracle DP, {name:41s} {v['all']:5.2f} / {v['dynamic']:5.2f} / {v['calm']:5.2f}")
+        print(f"  state lag spread (no DP): median |lambda_k - mean lambda| {lag['median']:.2f} hidden steps over {lag['windows']} turning 1-s windows "
+              f"({lag['frac_over_2']:.0%} of demo-windows > 2)")  # fmt: skip
         for k, row in enumerate(r["demos"]):
             print(f"  {'demo ' + str(k):34s} {row['rms_pos']:11.2f} {row['rms_att_deg']:13.1f} {row['spread']:10.2f}")
         for name, row in r["rows"].items():

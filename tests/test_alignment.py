@@ -585,3 +585,68 @@ def test_alignment_recovers_a_planted_warp():
     assert (post.tau_mean - tau).abs().mean().item() < 0.2
     ld = estimate_step_probs(res.tau, pseudocount=0.0)
     assert torch.allclose(ld.exp().mean(0), d, atol=0.12)
+
+
+def _planted_reference(N: int, seed: int, channel: slice, lagging: bool = False):
+    """An estimate of ``M = 2 (N - 1) + 1`` frames (so :func:`aligned_error` does not
+    resample it) that holds timing information only in ``channel`` (smooth random
+    signals; all else constant: zero position, level attitude), and the reference
+    ``estimate[tau]`` at a planted ``tau`` (steps 1..3 in pairs (1, 3), (3, 1), (2, 2), so
+    that ``tau`` ends at ``M - 1``); ``lagging``: all steps 1 first, then all 3, a
+    path that leaves the diagonal by ``(N - 1) / 2``."""
+    g = torch.Generator().manual_seed(seed)
+    M = 2 * (N - 1) + 1
+    t = torch.arange(M, dtype=F64)[:, None]
+    est = torch.zeros(M, 13, dtype=F64)
+    est[:, 6] = 1.0
+    freq = 0.02 + 0.05 * torch.rand(1, 3, generator=g, dtype=F64)
+    phase = 6.3 * torch.rand(1, 3, generator=g, dtype=F64)
+    est[:, channel] = torch.sin(freq * t + phase) + 0.3 * torch.sin(2.7 * freq * t + 2 * phase)
+    pairs = torch.tensor([[1, 3], [3, 1], [2, 2]])[torch.randint(0, 3, ((N - 1) // 2,), generator=g)].reshape(-1)
+    if lagging:
+        pairs = torch.tensor([1, 3]).repeat_interleave((N - 1) // 2)
+    tau = torch.cat((torch.zeros(1, dtype=torch.long), pairs.cumsum(0)))
+    assert int(tau[-1]) == M - 1
+    return est, est[tau], tau
+
+
+@pytest.mark.parametrize("channel, weights", [(slice(3, 6), {"velocity_weight_s": 1.0}), (slice(10, 13), {"rate_weight_m_s_per_rad": 2.0})])
+def test_aligned_error_weights_recover_a_warp_seen_only_in_velocity_or_rates(channel, weights):
+    """heli_torch.metrics.aligned_error: the velocity and rate terms of its cost find a
+    planted warp that the default cost (position + attitude) cannot see."""
+    from heli_torch.metrics import aligned_error
+
+    est, ref, tau = _planted_reference(41, 3, channel)
+    on = aligned_error(est, ref, position_weight=0.0, attitude_weight_m_per_rad=0.0, **weights)
+    assert torch.equal(on["tau"], tau)
+    assert on["rms_pos"] == 0.0 and on["rms_att_deg"] == 0.0
+    blind = aligned_error(est, ref)  # all costs 0: ties, not the planted warp
+    assert not torch.equal(blind["tau"], tau)
+    # the cost built a few rows at a time is the same cost
+    assert torch.equal(aligned_error(est, ref, position_weight=0.0, rows=3, **weights)["tau"], on["tau"])
+
+
+def test_aligned_error_band_widens_until_it_holds_the_full_dp_path():
+    """A band narrower than the path's excursion from the diagonal is doubled until the
+    path fits: the full DP's answer, here the planted warp."""
+    from heli_torch.metrics import aligned_error
+
+    est, ref, tau = _planted_reference(41, 5, slice(3, 6), lagging=True)
+    assert int((tau - 2 * torch.arange(41)).abs().max()) == 20
+    w = {"position_weight": 0.0, "attitude_weight_m_per_rad": 0.0, "velocity_weight_s": 1.0}
+    full = aligned_error(est, ref, **w)
+    assert torch.equal(full["tau"], tau)
+    for band in (0.01, 0.1, 0.5):
+        assert torch.equal(aligned_error(est, ref, band=band, **w)["tau"], tau)
+
+
+def test_aligned_error_rejects_bad_weights():
+    from heli_torch.metrics import aligned_error
+
+    est, ref, _ = _planted_reference(9, 0, slice(3, 6))
+    with pytest.raises(ValueError, match="velocity_weight_s"):
+        aligned_error(est, ref, velocity_weight_s=-1.0)
+    with pytest.raises(ValueError, match="not all 0"):
+        aligned_error(est, ref, position_weight=0.0, attitude_weight_m_per_rad=0.0)
+    with pytest.raises(ValueError, match="band"):
+        aligned_error(est, ref, band=0.0)
