@@ -22,15 +22,19 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
   (identified with the engine on, at ``Omega_0``, where ``s = (Omega / Omega_0)^2`` is 1).
 * **Local models** (paper section 4) of the 14-D form along the learned trajectory,
   fitted on the aligned demos with their measured rotor speed and regularised toward
-  that model (:func:`_local_models`). They are what makes the flare work: the
-  simulator's true ``dOmegadot/du_4`` is positive in the steady glide (the windmilling
-  rotor takes more power from the air with more collective) and strongly negative in
-  the flare (``benchmarks/bench_autorotation.py`` measures it: median +15 and -32
-  rad/s^2 per unit collective), and the single identified ``E_5`` (+8.3) has the glide's
-  sign: a controller using it pulls collective in the flare believing it spins the rotor
-  up, the rotor speed collapses, and the flight ends in a pitch-collective oscillation
-  into the ground. The local ``E_5`` follows the phase (about +9 in the glide, -4 in
-  the flare; the prior pulls it toward +8.3).
+  that model (:func:`_local_models`). They are what makes the flare work. The rotor
+  equation does not hold one set of coefficients from glide to flare: the simulator's
+  true ``dOmegadot/du_4`` is +20 rad/s^2 per unit collective in the glide (the
+  windmilling rotor takes more power from the air with more collective) and -24 in the
+  flare (medians along the demos, ``benchmarks/bench_autorotation.py``), while the
+  single fit's ``E_5`` is +8.3. With the single 14-D model the controller pulls
+  collective in the flare, the rotor speed collapses and the flight ends in a
+  pitch-collective oscillation into the ground. Ablations (flight seed 0): local rotor
+  row with every other row from the single model: lands (0.96 m/s); the single
+  model's rotor row with every other row local: crashes (rotor at 51 rad/s); the
+  single ``E_5`` alone in the local models: lands (0.69 m/s). So it is the rotor row
+  as a whole, fitted per phase, not the collective coefficient alone (the local
+  ``E_5`` only moves from +10 in the glide to +4 in the flare: the prior holds it).
 * **The rotor-speed reference** along the learned trajectory: at hidden step t, the mean
   of the demos' measured rotor speeds over the frames the learned alignment maps to
   ``t`` (linear interpolation across steps no frame maps to), smoothed over
@@ -48,9 +52,8 @@ Pieces, all from recordings (the demos' ground truth is used for scoring only):
   Outputs: ``autorotation.json`` and ``flight_<row>.pt`` (true and measured states,
   controls, rotor speed, target) in ``out_dir``.
 
-Measured (``benchmarks/bench_autorotation.py``, README): the 14-D local models land at
-0.34-0.64 m/s over three flight seeds, tracking the target to 0.21-0.38 m; the 13-D
-models at 0.60-0.78 m/s; the single identified 14-D model crashes.
+Measured (``benchmarks/bench_autorotation.py``, three flight seeds, README): the 14-D
+local models land softest and track best; the single identified 14-D model crashes.
 """
 
 from __future__ import annotations
@@ -217,7 +220,7 @@ def _local_models(L, demos, tau, crude, model14, t_cut: int, lcfg: dict) -> dict
     the survey's form), 13: the 13-D ones (toward the crude model)}``. The rotor
     equation's collective coefficient is what they are for: the simulator's
     ``dOmegadot/du_4`` is positive in the steady glide and strongly negative in the
-    flare (README), and a single ``E_5`` has the glide's sign."""
+    flare, and one rotor equation cannot follow it (module docstring)."""
     from ..dynamics.crude import TimeVaryingCrudeModel
     from ..models.local import LocalModelConfig, fit_local_models
 
@@ -235,11 +238,13 @@ def _local_models(L, demos, tau, crude, model14, t_cut: int, lcfg: dict) -> dict
 
 def run_autorotation(cfg: dict) -> dict:
     """Fly a learned autorotation (a train.py output learned from autorotation demos
-    that record the rotor speed) from the engine cut with the 14-D model; also fly it
-    with the 13-D crude model (no rotor speed), and score the demos' touchdowns.
+    that record the rotor speed) from the engine cut, one flight per row of ``rows``
+    (module docstring), and score the demos' touchdowns.
 
     ``cfg``: ``learned`` (dir), ``out_dir``, ``overwrite``, ``seed``, ``control`` (as
-    eval.py's), ``rotor_weight`` (cost per (rad/s)^2 of rotor-speed error), ``env``,
+    eval.py's), ``rows``, ``rotor_weight`` (cost per (rad/s)^2 of rotor-speed error, 0),
+    ``rotor_scale`` (``thrust``), ``rotor_fit_rows`` (``rotor+thrust``),
+    ``local_models`` (:class:`~heli_torch.models.local.LocalModelConfig` fields), ``env``,
     ``identification`` (recordings with rotor speed to identify the rotor model on,
     default the demos: engine-off flights with an excited collective identify it far
     better than demos, whose pilot moves the collective *because of* the rotor speed)."""
