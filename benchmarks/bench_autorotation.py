@@ -3,7 +3,7 @@
 
     .venv/bin/python benchmarks/bench_autorotation.py [--data outputs/bench_demos]
         [--out outputs/bench_autorotation] [--n-demos 10] [--seed 1] [--flight-seed 0]
-        [--rotor-weight 0] [--fit-rows rotor+thrust]
+        [--rotor-weight 0] [--fit-rows rotor+thrust] [--rotor-scale all]
 
 Steps (every input is a recording; the ground-truth sidecar scores only):
 
@@ -18,7 +18,8 @@ Steps (every input is a recording; the ground-truth sidecar scores only):
    row and heave row identified on the identification flights' engine-off frames, the
    rotor-speed reference from the aligned demos, and four flights from the engine cut:
    14-D local models along the trajectory (regularised toward that model), 13-D local
-   models, the single identified 14-D model (thrust scaled by ``(Omega/Omega_0)^2``),
+   models, the single identified 14-D model (the same survey form, ``s = (Omega/Omega_0)^2``
+   scaling every control term; ``--rotor-scale thrust``: the thrust only),
    and the 13-D crude model.
 
 Prints touchdown sink rate, rotor speed at touchdown, crashes, for the demos and each
@@ -86,6 +87,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1, help="seed of the demos")
     ap.add_argument("--flight-seed", type=int, default=0, help="seed of the flights (wind, sensor noise)")
     ap.add_argument("--rotor-weight", type=float, default=0.0, help="cost per (rad/s)^2 of rotor-speed error")
+    ap.add_argument("--rotor-scale", default="all", choices=("all", "thrust"),
+                    help="the single 14-D model: s scales every control term (survey eq. 12) or the thrust only")
     ap.add_argument("--fit-rows", default="rotor+thrust", choices=("rotor", "rotor+thrust"),
                     help="rows of the 14-D model from the engine-off identification flights")
     a = ap.parse_args()
@@ -105,7 +108,7 @@ def main() -> None:
         _sh(["train.py", f"dataset.root={demos}", "dataset.episodes=[" + ",".join(str(d.episode_index[k]) for k in keep) + "]",
              f"out_dir={learned}", "progress=false", "resume=true"], a.out / "train.log")  # fmt: skip
     r = run_autorotation({"learned": str(learned), "out_dir": str(a.out / "fly"), "overwrite": True, "seed": a.flight_seed,
-                          "control": {"dt": 0.05, "horizon": 40}, "identification": str(sysid), "rotor_scale": "thrust",
+                          "control": {"dt": 0.05, "horizon": 40}, "identification": str(sysid), "rotor_scale": a.rotor_scale,
                           "rotor_fit_rows": a.fit_rows, "rotor_weight": a.rotor_weight})  # fmt: skip
     lines = ["| controller | crashed | touchdown sink (m/s) | rotor speed at touchdown (rad/s) | RMS pos vs target (m) |", "|---|---|---|---|---|"]
     dem = r["rows"].get("demos")
@@ -117,7 +120,7 @@ def main() -> None:
                      f"{min(om):.0f}-{max(om):.0f} | - |")  # fmt: skip
     labels = {"rotor_local": "14-D local models (rotor-speed row) along the trajectory",
               "local_13d": "13-D local models (no rotor speed)",
-              "rotor_model": "14-D identified model, thrust scaled by (Omega/Omega_0)^2",
+              "rotor_model": "14-D single identified model" + (" (thrust scaled by (Omega/Omega_0)^2)" if a.rotor_scale == "thrust" else ""),
               "crude_13d": "13-D crude model (no rotor speed)"}  # fmt: skip
     for key, label in labels.items():
         row = r["rows"][key]

@@ -243,7 +243,8 @@ def run_autorotation(cfg: dict) -> dict:
 
     ``cfg``: ``learned`` (dir), ``out_dir``, ``overwrite``, ``seed``, ``control`` (as
     eval.py's), ``rows``, ``rotor_weight`` (cost per (rad/s)^2 of rotor-speed error, 0),
-    ``rotor_scale`` (``thrust``), ``rotor_fit_rows`` (``rotor+thrust``),
+    ``rotor_scale`` (``all``: the survey's form, that of the local models; ``thrust``:
+    :class:`ThrustScaledRotorModel`, torch only and ~20x slower), ``rotor_fit_rows`` (``rotor+thrust``),
     ``local_models`` (:class:`~heli_torch.models.local.LocalModelConfig` fields), ``env``,
     ``identification`` (recordings with rotor speed to identify the rotor model on,
     default the demos: engine-off flights with an excited collective identify it far
@@ -269,7 +270,7 @@ def run_autorotation(cfg: dict) -> dict:
     if sysid.rotor_speed is None:
         raise CommandError(f"identification={ident_root}: the recordings hold no observation.rotor_speed")
     model14, ident, _ = identify_rotor_model(sysid.state, sysid.action, sysid.rotor_speed.double(), sysid.lengths, sysid.fps, crude,
-                                             scale=str(cfg.get("rotor_scale", "thrust")), fit_rows=str(cfg.get("rotor_fit_rows", "rotor+thrust")))  # fmt: skip
+                                             scale=str(cfg.get("rotor_scale", "all")), fit_rows=str(cfg.get("rotor_fit_rows", "rotor+thrust")))  # fmt: skip
     cut = engine_cut_frames(demos.rotor_speed.double(), demos.lengths, demos.fps)
     T = L.x.shape[0]
     om_ref = rotor_speed_reference(demos.rotor_speed.double(), demos.lengths, tau, T,
