@@ -330,6 +330,8 @@ def run_autorotation(cfg: dict) -> dict:
         "rotor_params": {n: float(ident.params[n]) for n in ("D_5", "C_5", "E_5", "F_5", "G_5", "H_5")},
         "rotor_stderr": {n: float(ident.stderr[n]) for n in ("D_5", "C_5", "E_5", "F_5", "G_5", "H_5")},
         "rotor_weight": rw,
+        "rotor_scale": str(cfg.get("rotor_scale", "all")),
+        "rotor_fit_rows": str(cfg.get("rotor_fit_rows", "rotor+thrust")),
         "rows": rows,
     }
     if 14 in local:  # the local models' collective coefficient, by phase of the reference
