@@ -179,3 +179,13 @@ def test_smoothed_rotor_speed_reference_keeps_a_ramp_and_removes_jumps():
     ref = rotor_speed_reference(om, torch.tensor([T, T]), tau, T, smooth_steps=10.0)
     inner = slice(40, 160)  # away from the replicated ends
     assert (ref[inner] - ramp[inner]).abs().max() < 0.05
+
+
+def test_autorotation_names_an_unknown_row_before_touching_anything(tmp_path):
+    from heli_torch.workflows.autorotation import run_autorotation
+    from heli_torch.workflows.common import CommandError
+
+    out = tmp_path / "out"
+    with pytest.raises(CommandError, match=r"rows: unknown \['bogus'\]"):
+        run_autorotation({"learned": str(tmp_path / "none"), "out_dir": str(out), "rows": ["rotor_local", "bogus"]})
+    assert not out.exists()

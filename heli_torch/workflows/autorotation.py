@@ -255,6 +255,10 @@ def run_autorotation(cfg: dict) -> dict:
     from .common import CommandError, prepare_out_dir, write_json
     from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
 
+    want = list(cfg.get("rows") or ROWS)
+    bad = [r for r in want if r not in ROWS]
+    if bad:
+        raise CommandError(f"rows: unknown {bad}; expected some of {list(ROWS)}")
     dtype = torch.float64
     torch.set_num_threads(int(cfg.get("threads") or 1))
     out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
@@ -294,10 +298,6 @@ def run_autorotation(cfg: dict) -> dict:
     Q14 = torch.block_diag(w["Q"], torch.tensor([[rw]], dtype=dtype))
     w14 = {**w, "Q": Q14, "Q_terminal": 10 * Q14}
     dur = (x14.shape[0] - 1) * dt_c
-    want = list(cfg.get("rows") or ROWS)
-    bad = [r for r in want if r not in ROWS]
-    if bad:
-        raise CommandError(f"rows: unknown {bad}; expected some of {list(ROWS)}")
     local = {}
     if any(r in want for r in ("rotor_local", "local_13d")):
         local = _local_models(L, demos, tau, crude, model14, t_cut, dict(cfg.get("local_models") or {}))
