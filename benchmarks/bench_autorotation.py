@@ -131,7 +131,6 @@ def main() -> None:
     md = "\n".join(lines)
     print(md)
     (a.out / f"autorotation_seed{a.flight_seed}.md").write_text(md + "\n")
-    (a.out / f"autorotation_seed{a.flight_seed}.json").write_text(json.dumps(r, indent=1, default=str) + "\n")
     print(f"rotor model (identification flights): {r['rotor_params']}")
     sens = collective_sensitivity(demos)
     r["true_collective_sensitivity"] = sens

@@ -131,12 +131,17 @@ def _state_timing_floor(demos, tens, fps_demo, factor: int = 2, band: float | No
     return float(np.median(np.concatenate(out)))
 
 
-def _consensus_deviation(tau: np.ndarray, demos, tens, n_grid: int = 400) -> tuple[np.ndarray, np.ndarray]:
-    """``(grid (G,), dev (K, G))``: ``dev[k, g] = tau_k(s_g) - mean_l tau_l(s_g)`` on ``G``
-    nominal times ``s_g`` from 0 to the shortest demo's end, ``tau_k(s)`` the hidden step
-    of demo k's frame flown at nominal time s (``tau (K, N)`` per frame, linear in between)."""
+def _nominal_grid(demos, tens, n_grid: int = 400) -> np.ndarray:
+    """``(G,)`` nominal times ``s_g`` from 0 to the shortest demo's end."""
     ends = [float(tens["time_warp"][k, int(demos.lengths[k]) - 1]) for k in range(len(demos))]
-    grid = np.linspace(0.0, min(ends), n_grid)
+    return np.linspace(0.0, min(ends), n_grid)
+
+
+def _consensus_deviation(tau: np.ndarray, demos, tens, n_grid: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """``(grid (G,), dev (K, G))``: ``dev[k, g] = tau_k(s_g) - mean_l tau_l(s_g)`` on the
+    :func:`_nominal_grid`, ``tau_k(s)`` the hidden step of demo k's frame flown at
+    nominal time s (``tau (K, N)`` per frame, linear in between)."""
+    grid = _nominal_grid(demos, tens, n_grid)
     taus = []
     for k in range(len(demos)):
         n = int(demos.lengths[k])
@@ -163,12 +168,12 @@ def _consensus_alignment_error(learned, demos, tens, fps_demo, remove_offset: bo
 
 
 def _dynamic_times(demos, tens, fps_demo, rate_threshold: float = 0.5) -> np.ndarray:
-    """(G,) bool on the grid of :func:`_consensus_deviation`: nominal times s at which the
+    """(G,) bool on the :func:`_nominal_grid`: nominal times s at which the
     intended trajectory turns at ``|w(s)| > rate_threshold`` rad/s (loops, flips, rolls;
     the rest is hover, cruise and straight acceleration, where timing hardly shows in
     the states)."""
     intended = tens["intended_state"].double()
-    grid, _ = _consensus_deviation(np.zeros((len(demos), demos.state.shape[1])), demos, tens)
+    grid = _nominal_grid(demos, tens)
     i = np.clip(np.round(grid * fps_demo).astype(int), 0, intended.shape[0] - 1)
     return intended[i, 10:13].norm(dim=-1).numpy() > rate_threshold
 

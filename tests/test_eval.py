@@ -181,11 +181,13 @@ def test_smoothed_rotor_speed_reference_keeps_a_ramp_and_removes_jumps():
     assert (ref[inner] - ramp[inner]).abs().max() < 0.05
 
 
-def test_autorotation_names_an_unknown_row_before_touching_anything(tmp_path):
+def test_autorotation_names_an_unknown_row_or_option_before_touching_anything(tmp_path):
     from heli_torch.workflows.autorotation import run_autorotation
     from heli_torch.workflows.common import CommandError
 
     out = tmp_path / "out"
     with pytest.raises(CommandError, match=r"rows: unknown \['bogus'\]"):
         run_autorotation({"learned": str(tmp_path / "none"), "out_dir": str(out), "rows": ["rotor_local", "bogus"]})
+    with pytest.raises(CommandError, match=r"local_models: unknown \['sigma'\]"):
+        run_autorotation({"learned": str(tmp_path / "none"), "out_dir": str(out), "local_models": {"sigma": 1.0}})
     assert not out.exists()

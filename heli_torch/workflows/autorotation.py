@@ -64,7 +64,7 @@ import torch
 from torch import Tensor
 
 from ..dynamics import CrudeModel
-from ..dynamics.crude import crude_accel
+from ..dynamics.crude import ROTOR_PARAM_NAMES, crude_accel
 from ..state import OMEGA
 
 __all__ = ["ThrustScaledRotorModel", "engine_cut_frames", "identify_rotor_model", "rotor_speed_reference", "touchdown", "crash_free_episodes"]
@@ -155,12 +155,12 @@ def identify_rotor_model(state: Tensor, action: Tensor, rotor_speed: Tensor, len
         X[i, : x.shape[0]], U[i, : x.shape[0]] = x, u
         X[i, x.shape[0] :], U[i, x.shape[0] :] = x[-1], u[-1]
     res = identify(X, U, 1.0 / fps, L, rotor=True, omega0=crude.omega0)
-    params = dict(zip(crude.param_names, (float(v) for v in crude.theta)))
+    params = crude.params
     if scale not in ("all", "thrust"):
         raise ValueError(f"scale must be 'all' or 'thrust', got {scale!r}")
     if fit_rows not in ("rotor", "rotor+thrust"):
         raise ValueError(f"fit_rows must be 'rotor' or 'rotor+thrust', got {fit_rows!r}")
-    fitted = [n for n in CrudeModel.param_names_for(True) if n not in params] + (["A_z", "C_4", "D_4"] if fit_rows == "rotor+thrust" else [])
+    fitted = list(ROTOR_PARAM_NAMES) + (["A_z", "C_4", "D_4"] if fit_rows == "rotor+thrust" else [])
     params.update({n: float(res.params[n]) for n in fitted})
     cls = ThrustScaledRotorModel if scale == "thrust" else CrudeModel
     return cls(params, rotor=True, omega0=crude.omega0, dtype=state.dtype), res, cut
@@ -213,23 +213,24 @@ def touchdown(true_state: Tensor, rotor_speed: Tensor, touch_m: float = 0.3) -> 
 ROWS = ("rotor_local", "local_13d", "rotor_model", "crude_13d")
 
 
-def _local_models(L, demos, tau, crude, model14, t_cut: int, lcfg: dict) -> dict:
+def _local_models(L, demos, tau, crude, model14, t_cut: int, cfg, dims: tuple[int, ...] = (14, 13)) -> dict:
     """Local models along the learned trajectory (paper section 4, :mod:`heli_torch.models.local`)
     from the aligned demos, from the engine cut on, at the control rate: ``{14: the 14-D
     ones (rotor-speed row included, regularised toward the identified 14-D model in
-    the survey's form), 13: the 13-D ones (toward the crude model)}``. The rotor
-    equation's collective coefficient is what they are for: the simulator's
-    ``dOmegadot/du_4`` is positive in the steady glide and strongly negative in the
-    flare, and one rotor equation cannot follow it (module docstring)."""
+    the survey's form), 13: the 13-D ones (toward the crude model)}``, those of ``dims``.
+    What they are for: the rotor equation's coefficients change from glide to flare
+    (the simulator's ``dOmegadot/du_4`` changes sign), and one set cannot follow them
+    (module docstring: measured, with ablations)."""
     from ..dynamics.crude import TimeVaryingCrudeModel
-    from ..models.local import LocalModelConfig, fit_local_models
+    from ..models.local import fit_local_models
 
-    cfg = LocalModelConfig(**{k: v for k, v in lcfg.items() if k in LocalModelConfig.__dataclass_fields__})
-    prior14 = CrudeModel(dict(zip(model14.param_names, (float(v) for v in model14.theta))), rotor=True, omega0=model14.omega0,
-                         dtype=demos.state.dtype)  # fmt: skip
-    X14 = torch.cat((demos.state, demos.rotor_speed.to(demos.state.dtype)[..., None]), -1)
     out = {}
-    for n, X, prior in ((14, X14, prior14), (13, demos.state, crude)):
+    for n in dims:
+        if n == 14:
+            X = torch.cat((demos.state, demos.rotor_speed.to(demos.state.dtype)[..., None]), -1)
+            prior = CrudeModel(model14.params, rotor=True, omega0=model14.omega0, dtype=demos.state.dtype)
+        else:
+            X, prior = demos.state, crude
         lm = fit_local_models(X, demos.action, demos.lengths, tau, 1.0 / demos.fps, L.dt_hidden, L.x.shape[0], prior, cfg)
         th = lm.theta[:: L.stride][t_cut:].contiguous()
         out[n] = TimeVaryingCrudeModel(th, rotor=n == 14, omega0=prior.omega0)
@@ -252,6 +253,7 @@ def run_autorotation(cfg: dict) -> dict:
     import math
 
     from ..data import load_demos, read_ground_truth, truth_paths
+    from ..models.local import LocalModelConfig
     from .common import CommandError, prepare_out_dir, write_json
     from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
 
@@ -259,6 +261,10 @@ def run_autorotation(cfg: dict) -> dict:
     bad = [r for r in want if r not in ROWS]
     if bad:
         raise CommandError(f"rows: unknown {bad}; expected some of {list(ROWS)}")
+    lm_cfg = dict(cfg.get("local_models") or {})
+    fields = sorted(LocalModelConfig.__dataclass_fields__)
+    if set(lm_cfg) - set(fields):
+        raise CommandError(f"local_models: unknown {sorted(set(lm_cfg) - set(fields))}; expected some of {fields}")
     dtype = torch.float64
     torch.set_num_threads(int(cfg.get("threads") or 1))
     out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
@@ -298,9 +304,8 @@ def run_autorotation(cfg: dict) -> dict:
     Q14 = torch.block_diag(w["Q"], torch.tensor([[rw]], dtype=dtype))
     w14 = {**w, "Q": Q14, "Q_terminal": 10 * Q14}
     dur = (x14.shape[0] - 1) * dt_c
-    local = {}
-    if any(r in want for r in ("rotor_local", "local_13d")):
-        local = _local_models(L, demos, tau, crude, model14, t_cut, dict(cfg.get("local_models") or {}))
+    dims = tuple(n for n, r in ((14, "rotor_local"), (13, "local_13d")) if r in want)
+    local = _local_models(L, demos, tau, crude, model14, t_cut, LocalModelConfig(**lm_cfg), dims) if dims else {}
     for name in want:
         rotor_state = name in ("rotor_local", "rotor_model")
         model = {"rotor_local": local.get(14), "rotor_model": model14, "local_13d": local.get(13), "crude_13d": crude}[name]
@@ -327,8 +332,8 @@ def run_autorotation(cfg: dict) -> dict:
         "engine_cut_control_step": t_cut,
         "engine_cut_frames": cut,
         "identification": str(ident_root) if ident_root else str(root),
-        "rotor_params": {n: float(ident.params[n]) for n in ("D_5", "C_5", "E_5", "F_5", "G_5", "H_5")},
-        "rotor_stderr": {n: float(ident.stderr[n]) for n in ("D_5", "C_5", "E_5", "F_5", "G_5", "H_5")},
+        "rotor_params": {n: float(ident.params[n]) for n in ROTOR_PARAM_NAMES},
+        "rotor_stderr": {n: float(ident.stderr[n]) for n in ROTOR_PARAM_NAMES},
         "rotor_weight": rw,
         "rotor_scale": str(cfg.get("rotor_scale", "all")),
         "rotor_fit_rows": str(cfg.get("rotor_fit_rows", "rotor+thrust")),
