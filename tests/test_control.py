@@ -732,3 +732,20 @@ def test_a_failed_re_solve_falls_back_to_the_full_solution_policy():
     want = (f.u[1, 0] + f.K[1, 0] @ boxminus(x[1], f.x[1, 0])).clamp(-1, 1)
     assert torch.allclose(u[1], want, atol=1e-12)
     assert torch.allclose(u[0], clean.act(x, 0)[0], atol=1e-12)
+
+
+def test_fast_kernel_is_reused_and_rebuilt_when_theta_changes():
+    from heli_torch.dynamics.fast import fast_kernel
+
+    model = CrudeModel(dtype=torch.float64)
+    k = fast_kernel(model)
+    assert fast_kernel(model) is k and fast_kernel(model, torch.float32) is not k
+    x, u = hover_state((2,), 10.0), torch.full((2, 4), 0.1, dtype=torch.float64)
+    with torch.no_grad():
+        model.theta.mul_(1.5)  # in place: the cached kernel must not be used
+    k2 = fast_kernel(model)
+    assert k2 is not k
+    assert torch.allclose(k2.step(x, u, 0.05), model.step(x, u, 0.05), rtol=1e-12, atol=1e-12)
+    model.theta = model.theta * 0.5  # replaced
+    k3 = fast_kernel(model)
+    assert k3 is not k2 and torch.allclose(k3.step(x, u, 0.05), model.step(x, u, 0.05), rtol=1e-12, atol=1e-12)

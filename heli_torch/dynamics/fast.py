@@ -44,6 +44,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import weakref
 import warnings
 from pathlib import Path
 
@@ -315,7 +316,19 @@ def fast_kernel(model, dtype: torch.dtype | None = None, device=None) -> CrudeKe
         return None
     if model.theta.requires_grad and torch.is_grad_enabled():
         return None
-    return CrudeKernel(model, dtype, device)
+    # one kernel per model, dtype and device, rebuilt when theta changes (in place: its
+    # version counter; replaced: its storage): the controller asks for it at every step
+    # and building it costs ~0.2 ms for a long time-varying model
+    th = model.theta
+    key = (dtype or th.dtype, torch.device(device) if device is not None else th.device, th.data_ptr(), th._version, tuple(th.shape))
+    cached = _KERNELS.get(model)
+    if cached is None or cached[0] != key:
+        cached = (key, CrudeKernel(model, dtype, device))
+        _KERNELS[model] = cached
+    return cached[1]
+
+
+_KERNELS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDictionary()
 
 
 # ----------------------------------------------------------------------------- native code
