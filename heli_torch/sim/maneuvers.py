@@ -350,6 +350,25 @@ class _Program:
         Sd = (30 * x * x * (1 - x) ** 2 / (n * self.dt))[:, None]
         return self._push(name, Sd * d, self._held(n))
 
+    def turn(self, T: float, angle: float, climb: float = 0.0, name: str = "turn"):
+        """Level-speed turn of ``angle`` rad (positive: to the right) over ``T`` s in
+        forward flight: the heading and the horizontal velocity turn together,
+        ``psi(tau) = psi_0 + angle S(tau)`` (the smooth rate profile of
+        :func:`_plateau_fraction`), at the current horizontal speed; the vertical speed
+        follows a smooth bump ``climb sin^2(pi tau / T)`` (m/s up), so the turn climbs
+        (or dips) and ends at the height rate it started with. The flat attitude banks
+        into the turn (it points the rotor along the needed force)."""
+        fwd, _ = _heading_dirs(self.psi)
+        V = float(self.v @ fwd)
+        if V < 0.5:
+            raise ValueError(f"turn '{name}' needs forward speed, got {V:.2f} m/s")
+        n = self._n(T)
+        tau = self._tau(n)
+        psi = self.psi + angle * _plateau_fraction(n, T / 2, self.dt)
+        vz = self.v[2] - climb * torch.sin(math.pi * tau / (n * self.dt)) ** 2
+        vel = torch.stack((V * torch.cos(psi), V * torch.sin(psi), vz), -1)
+        return self._push(name, vel, self._held(n), psi=psi)
+
     def pirouette(self, T: float, turns: float = 1.0, name: str = "pirouette"):
         """Yaw ``turns`` x 360 deg in hover (flat attitude follows the heading)."""
         n = self._n(T)
@@ -664,6 +683,26 @@ def autorotation(altitude: float = 60.0, speed: float = 9.0, sink: float = 5.0, 
     return p.build("autorotation", "engine-off autorotation, flare and touchdown")
 
 
+def racetrack(speed: float = 8.0, turn_time: float = 5.0, straight: float = 3.0, climb: float = 2.0, altitude: float = 25.0) -> Maneuver:
+    """About 30 s of forward flight around an oval: from hover, accelerate north to
+    ``speed`` m/s, a 180 deg right turn of ``turn_time`` s that climbs (peak ``climb``
+    m/s up), a straight leg south, a 180 deg right turn that dips (peak ``climb`` m/s
+    down), a straight leg north, then decelerate to hover. Timing shows in the states
+    through the turns (bank, yaw rate, velocity direction) and hardly on the straights:
+    a maneuver where demos' time warps are long and only partly observable."""
+    p = _Program(pos=(0.0, 0.0, -altitude))
+    p.hover(1.5)
+    p.accelerate(4.0, speed)
+    p.cruise(straight)
+    p.turn(turn_time, math.pi, climb=climb, name="turn_climb")
+    p.cruise(straight)
+    p.turn(turn_time, math.pi, climb=-climb, name="turn_dip")
+    p.cruise(straight)
+    p.accelerate(4.0, 0.0, name="decelerate")
+    p.hover(1.5)
+    return p.build("racetrack", f"oval at {speed} m/s: a climbing and a dipping 180 deg turn")
+
+
 def airshow(altitude: float = 40.0) -> Maneuver:
     """About two minutes, flown back and forth along the north axis: split-S,
     stall-turn, two loops, flips, rolls, tic-toc, inverted hover, pirouette, an axial
@@ -735,6 +774,7 @@ MANEUVERS: dict[str, Callable[..., Maneuver]] = {
     "roll": roll,
     "tictoc": tictoc,
     "loop": loop,
+    "racetrack": racetrack,
     "autorotation": autorotation,
     "airshow": airshow,
 }

@@ -184,7 +184,10 @@ class HumanPilot:
             lasts ``duration / tempo`` give or take (0.07: +-15 % at the extremes, about
             +-20 % with the local variation).
         local_tempo: amplitude of the smooth within-maneuver rate variation (log-rate,
-            three random sinusoids with periods 2-8 s).
+            three random sinusoids with periods drawn in ``tempo_periods``).
+        tempo_periods: range (s) of those periods. Slow variations (periods of the
+            maneuver's length) move the demo far from a linear stretch of nominal time
+            (a sinusoid of amplitude a and period P shifts it by up to ~a P / pi).
         delay: range (s) of the reaction delay.
         anticipation: range of the fraction of the delay the pilot extrapolates over.
         skill: translational gains relative to the perfect pilot's.
@@ -192,6 +195,10 @@ class HumanPilot:
         stick_noise: std of the colored stick noise per control, correlation ``noise_tau`` s.
         drift: typical setpoint wander (m) reached by the end of the maneuver
             (horizontal; a third of it vertically), an integrated OU velocity.
+        drift_rate: the wander's random-walk intensity instead (m/sqrt(s), horizontal;
+            a third of it vertically), whatever the maneuver's length: the integrated
+            OU velocity of std ``drift_rate / sqrt(2 drift_tau)`` has
+            ``Var delta(t) -> drift_rate^2 t`` for ``t >> drift_tau``. None: ``drift``.
         base_gains: the gains the multipliers apply to.
     """
 
@@ -200,6 +207,7 @@ class HumanPilot:
         seed: int,
         tempo_spread: float = 0.07,
         local_tempo: float = 0.05,
+        tempo_periods: tuple[float, float] = (2.0, 8.0),
         delay: tuple[float, float] = (0.1, 0.2),
         anticipation: tuple[float, float] = (0.3, 0.7),
         skill: float = 0.6,
@@ -208,16 +216,23 @@ class HumanPilot:
         noise_tau: float = 0.3,
         drift: float = 1.3,
         drift_tau: float = 2.0,
+        drift_rate: float | None = None,
         base_gains: PilotGains | None = None,
     ):
         if delay[0] < 0 or delay[1] < delay[0]:
             raise ValueError(f"delay must be a range (lo, hi) with 0 <= lo <= hi, got {delay}")
         self.seed = int(seed)
         self.tempo_spread, self.local_tempo = float(tempo_spread), float(local_tempo)
+        if not 0 < tempo_periods[0] <= tempo_periods[1]:
+            raise ValueError(f"tempo_periods must be a range (lo, hi) with 0 < lo <= hi (s), got {tempo_periods}")
+        self.tempo_periods = (float(tempo_periods[0]), float(tempo_periods[1]))
         self.delay, self.anticipation = tuple(delay), tuple(anticipation)
         self.skill, self.gain_spread = float(skill), float(gain_spread)
         self.stick_noise, self.noise_tau = tuple(stick_noise), float(noise_tau)
         self.drift, self.drift_tau = float(drift), float(drift_tau)
+        if drift_rate is not None and not drift_rate >= 0:
+            raise ValueError(f"drift_rate must be >= 0 (m/sqrt(s)) or None, got {drift_rate}")
+        self.drift_rate = None if drift_rate is None else float(drift_rate)
         self.base_gains = base_gains or PilotGains()
 
     def __repr__(self) -> str:
@@ -233,7 +248,8 @@ class HumanPilot:
         # tempo: log-rate = overall + sum of 3 sinusoids -> s(t) = int_0^t rate
         z = float(torch.randn((), generator=gen, dtype=torch.float64).clamp(-2, 2))
         tempo = math.exp(self.tempo_spread * z)
-        periods = [2.0 + 6.0 * u() for _ in range(3)]
+        lo, hi = self.tempo_periods
+        periods = [lo + (hi - lo) * u() for _ in range(3)]
         phases = [2 * math.pi * u() for _ in range(3)]
         amps = [self.local_tempo * (0.5 + u()) / 1.5 for _ in range(3)]
         n_grid = int(math.ceil(D / (tempo * math.exp(-sum(amps))) * fps)) + 2
@@ -263,7 +279,10 @@ class HumanPilot:
         g = g * mult
         noise = _ou(gen, N, 4, torch.tensor(self.stick_noise), self.noise_tau, dt)
         # drift: integrated OU velocity, sized to reach ~drift m by the end
-        sig_v = self.drift / math.sqrt(2 * self.drift_tau * max(D, 1.0))
+        if self.drift_rate is None:
+            sig_v = self.drift / math.sqrt(2 * self.drift_tau * max(D, 1.0))
+        else:  # a random walk of intensity drift_rate beyond drift_tau
+            sig_v = self.drift_rate / math.sqrt(2 * self.drift_tau)
         vd = _ou(gen, N, 3, torch.tensor([sig_v, sig_v, sig_v / 3]), self.drift_tau, dt)
         drift = torch.cat((vd.new_zeros(1, 3), torch.cumsum(vd[:-1] * dt, 0)))
         params = {
@@ -276,7 +295,8 @@ class HumanPilot:
             "anticipation": antic,
             "gains": dict(zip(PilotGains.names(), g.tolist())),
             "stick_noise": list(self.stick_noise),
-            "drift_m": self.drift,
+            "drift_m": self.drift if self.drift_rate is None else self.drift_rate * math.sqrt(D),
+            "drift_rate_m_per_sqrt_s": self.drift_rate,
             "duration_s": (length - 1) / fps,
         }
         return PilotPlan(s, s_dot, s_ddot, length, delay, antic, g, noise, drift, params)
