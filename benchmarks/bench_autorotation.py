@@ -95,10 +95,10 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     demos, sysid = a.data / "autorotation", a.data / "autorotation_sysid"
     if not (demos / "meta" / "info.json").exists():
-        _sh(["-m", "heli_torch.data.make_demos", "maneuver=autorotation", f"n_demos={a.n_demos}", f"root={demos}", f"seed={a.seed}"],
+        _sh(["-m", "heli_torch.workflows.make_demos", "maneuver=autorotation", f"n_demos={a.n_demos}", f"root={demos}", f"seed={a.seed}"],
             a.out / "make_demos.log")  # fmt: skip
     if not (sysid / "meta" / "info.json").exists():
-        _sh(["-m", "heli_torch.data.make_demos", "maneuver=autorotation", "n_demos=6", f"root={sysid}", f"seed={a.seed + 1}",
+        _sh(["-m", "heli_torch.workflows.make_demos", "maneuver=autorotation", "n_demos=6", f"root={sysid}", f"seed={a.seed + 1}",
              "pilot.stick_noise=[0.05,0.05,0.03,0.15]"], a.out / "make_sysid.log")  # fmt: skip
     d = load_demos(demos)
     keep = crash_free_episodes(d.state.double(), d.lengths)

@@ -62,7 +62,7 @@ def main() -> None:
         work.mkdir(parents=True, exist_ok=True)
         tm = {}
         if not (demos / "meta" / "info.json").exists():
-            tm["make_demos_s"] = _run(["-m", "heli_torch.data.make_demos", f"maneuver={m}", f"n_demos={a.n_demos}",
+            tm["make_demos_s"] = _run(["-m", "heli_torch.workflows.make_demos", f"maneuver={m}", f"n_demos={a.n_demos}",
                                        f"root={demos}", f"seed={a.seed}"], work / "make_demos.log")  # fmt: skip
         if not (work / "learned" / "summary.json").exists():
             tm["train_s"] = _run(["train.py", f"dataset.root={demos}", f"out_dir={work / 'learned'}", "progress=false",

@@ -311,7 +311,7 @@ def test_short_flip_demos_are_realistic():
 def test_make_demos_writes_demos_and_truth(monkeypatch, tmp_path):
     import heli_torch.data.io as io
     import heli_torch.sim.maneuvers as mans
-    from heli_torch.data.make_demos import make_demos
+    from heli_torch.workflows.make_demos import make_demos
 
     got = {}
     monkeypatch.setattr(io, "write_dataset", lambda root, episodes, fps=50, overwrite=False: got.update(root=root, episodes=episodes, fps=fps))
@@ -332,7 +332,7 @@ def test_make_demos_writes_demos_and_truth(monkeypatch, tmp_path):
 
 
 def test_make_demos_command_errors_are_one_line(capsys, tmp_path):
-    from heli_torch.data.make_demos import main
+    from heli_torch.workflows.make_demos import main
 
     for argv in (["maneuver=barrel_roll", f"root={tmp_path / 'a'}"], ["n_demos"], ["maneuver=flip"], [f"root={tmp_path}"]):
         assert main(argv) == 2

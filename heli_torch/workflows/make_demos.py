@@ -8,7 +8,7 @@ demo's true time warp and true states, the world and the pilots; never read by l
 
 Command line (key=value overrides, composed with Hydra from ``conf/make_demos.yaml``)::
 
-    python -m heli_torch.data.make_demos maneuver=flip n_demos=5 root=DIR seed=0 \\
+    python -m heli_torch.workflows.make_demos maneuver=flip n_demos=5 root=DIR seed=0 \\
         [fps=50] [overwrite=false] [sim.wind.enabled=false] ...
 
 Errors print one line and exit with status 2.
@@ -64,7 +64,7 @@ def make_demos(
     from ..sim.fly import fly, intended_trajectory, position_rms, quiet_config
     from ..sim.maneuvers import get_maneuver
     from ..sim.pilot import HumanPilot
-    from .io import write_dataset, write_ground_truth
+    from ..data.io import write_dataset, write_ground_truth
 
     if int(n_demos) < 1:
         raise ValueError(f"n_demos must be >= 1, got {n_demos}")
