@@ -33,6 +33,8 @@ if [ ! -x .venv/bin/uv ]; then
   .venv/bin/python -m pip --version >/dev/null 2>&1 || .venv/bin/python -m ensurepip --upgrade >/dev/null
   .venv/bin/python -m pip install --quiet --disable-pip-version-check uv
 fi
-.venv/bin/uv pip install --quiet --python .venv/bin/python -e '.[dev,bench]'
+# --compile-bytecode: the commands import torch, lerobot and datasets; where PYTHONDONTWRITEBYTECODE is set
+# (CI images often set it) every import would compile them again (about 10 s of CPU per command)
+.venv/bin/uv pip install --quiet --compile-bytecode --python .venv/bin/python -e '.[dev,bench]'
 echo "$want" > "$stamp"
 echo "setup: .venv ready ($(.venv/bin/python --version))"
