@@ -3,8 +3,8 @@
 :func:`aligned_error` compares two trajectories of the same maneuver that may run at
 different rates and timings: the reference is time-aligned onto the estimate by the
 same dynamic programming as trajectory learning (steps 1..3 on an estimate resampled
-to twice the reference's resolution), then the RMS position error (m) and the RMS
-attitude angle (deg) are taken over the aligned pairs.
+to twice the reference's resolution), then the RMS position error (m), velocity
+error (m/s) and attitude angle (deg) are taken over the aligned pairs.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from torch import Tensor
 from .geometry import quat_angle_between, quat_normalize
 from .state import QUAT
 
-__all__ = ["resample", "aligned_error", "rms_position_error", "position_spread"]
+__all__ = ["resample", "aligned_error", "timing_disagreement", "rms_position_error", "position_spread"]
 
 
 def resample(x: Tensor, n: int) -> Tensor:
@@ -64,7 +64,7 @@ def aligned_error(
     ``w_a = attitude_weight_m_per_rad`` and ``w_w = rate_weight_m_s_per_rad``; terms
     with weight 0 are skipped. The cost is built ``rows`` reference frames at a time
     (memory ``T2 x M`` for ``C``, not ``T2 x M x 4``). The RMS errors are always the
-    position and attitude errors over the aligned pairs, whatever the weights.
+    position, velocity and attitude errors over the aligned pairs, whatever the weights.
 
     ``band``: optional half-width ``W = band x M`` of a band around the diagonal
     ``m = 2 i``: the cost is computed, and the DP run, only on ``|m - 2 i| <= W``; when
@@ -72,8 +72,8 @@ def aligned_error(
     alignment redone (as in trajectory learning's banded alignment step), so the result
     is the full DP's unless a better path leaves the band and comes back.
 
-    Returns ``{"rms_pos": m, "rms_att_deg": deg, "tau": (T2,) indices into the resampled
-    estimate, "per_frame_pos": (T2,)}``.
+    Returns ``{"rms_pos": m, "rms_vel": m/s, "rms_att_deg": deg, "tau": (T2,) indices
+    into the resampled estimate, "per_frame_pos": (T2,)}``.
 
     Raises:
         ValueError: a weight is negative, or all are 0.
@@ -116,12 +116,41 @@ def aligned_error(
         W = min(2 * W, M)
     e_pos = (est[tau, 0:3] - ref[:, 0:3]).norm(dim=-1)
     e_att = quat_angle_between(est[tau, QUAT], ref[:, QUAT])
+    e_vel = (est[tau, 3:6] - ref[:, 3:6]).norm(dim=-1)
     return {
         "rms_pos": float(e_pos.pow(2).mean().sqrt()),
+        "rms_vel": float(e_vel.pow(2).mean().sqrt()),
         "rms_att_deg": float(e_att.pow(2).mean().sqrt() * 180 / math.pi),
         "tau": tau,
         "per_frame_pos": e_pos,
     }
+
+
+def timing_disagreement(times: list, true_times: list, margin_s: float = 0.5, n_grid: int = 400) -> tuple[float, float]:
+    """How far apart frames flown at the same true maneuver time land on an estimated
+    time axis: ``(median, worst)`` in seconds.
+
+    ``times[k] (N_k,)`` is the estimated time (s) of every frame of demo k (e.g. its
+    ``tau / hidden_fps``), ``true_times[k] (N_k,)`` the true nominal maneuver time each
+    frame was flown at (monotone). On a grid of ``n_grid`` true times ``s_g`` from the
+    latest start + ``margin_s`` to the earliest end - ``margin_s``, ``T_k(s_g)`` is
+    interpolated linearly and the deviations ``|T_k(s_g) - mean_l T_l(s_g)|`` over demos
+    and grid points are summarised. Whatever the estimated axis's own clock, frames of
+    equal true time should map to one point of it; a constant per-demo offset counts
+    (a pilot's lag is part of what an alignment must find)."""
+    import numpy as np
+
+    ts = [np.asarray(t, dtype=np.float64) for t in times]
+    ss = [np.asarray(s, dtype=np.float64) for s in true_times]
+    if len(ts) != len(ss) or len(ts) < 2 or any(t.shape != s.shape for t, s in zip(ts, ss)):
+        raise ValueError("timing_disagreement: need >= 2 demos, with one time per frame in both lists")
+    lo, hi = max(s[0] for s in ss) + margin_s, min(s[-1] for s in ss) - margin_s
+    if not hi > lo:
+        raise ValueError(f"timing_disagreement: the demos share no true time beyond the margins ({lo:.2f} >= {hi:.2f} s)")
+    g = np.linspace(lo, hi, n_grid)
+    T = np.stack([np.interp(g, s, t) for s, t in zip(ss, ts)])
+    dev = np.abs(T - T.mean(0, keepdims=True))
+    return float(np.median(dev)), float(dev.max())
 
 
 def rms_position_error(a: Tensor, b: Tensor) -> float:

@@ -86,3 +86,43 @@ def make_synthetic(
         A[k, : lens[k]] = acts[k]
         Wp[k, : lens[k]] = warps[k]
     return SyntheticDemos(S, A, torch.tensor(lens), fps, X, u, dt_f, Wp)
+
+
+def make_lagging_demo_set(duration: float = 6.0, n_demos: int = 4, fps: float = 50.0, lag_s: float = 0.6,
+                          offset_m: tuple[float, float, float] = (2.0, -1.0, 0.0), seed: int = 0) -> SyntheticDemos:
+    """Demos where a drift term could absorb a misalignment: as :func:`make_synthetic`
+    (no random warps), but demo 0 falls ``lag_s`` behind nominal time in mid-maneuver
+    (``s(t) = t - lag_s sin^2(pi t / D)``, same start and end, so a linear stretch is
+    ``lag_s`` off in the middle) and its recorded positions are offset by ``offset_m``;
+    the per-demo drift random walk could follow the position error a wrong alignment
+    leaves. ``warp`` holds every frame's true nominal time."""
+    base = make_synthetic(duration=duration, n_demos=n_demos, fps=fps, warp_amp=0.0, seed=seed)
+    X, dt_f = base.truth_state, base.truth_dt
+    Tn = X.shape[0]
+    D_s = (Tn - 1) * dt_f
+    N = int(round(D_s * fps)) + 1
+    tt = torch.arange(N, dtype=D) / fps
+    s = (tt - lag_s * torch.sin(math.pi * tt / D_s) ** 2).clamp(0, D_s)
+    idx = s / dt_f
+    i0 = idx.floor().long().clamp(max=Tn - 2)
+    w = (idx - i0)[:, None]
+    g = torch.Generator().manual_seed(seed + 100)
+    xs = X[i0] * (1 - w) + X[i0 + 1] * w
+    xs[:, 6:10] = xs[:, 6:10] / xs[:, 6:10].norm(dim=-1, keepdim=True)
+    xs[:, 0:3] += torch.tensor(offset_m, dtype=D) + 0.05 * torch.randn(N, 3, generator=g, dtype=D)
+    xs[:, 3:6] += 0.05 * torch.randn(N, 3, generator=g, dtype=D)
+    xs[:, 10:13] += 0.02 * torch.randn(N, 3, generator=g, dtype=D)
+    us = base.truth_action[i0] + 0.01 * torch.randn(N, 4, generator=g, dtype=D)
+    Nmax = max(N, base.state.shape[1])
+    S = torch.zeros(n_demos, Nmax, 13, dtype=D)
+    S[..., 6] = 1
+    A = torch.zeros(n_demos, Nmax, 4, dtype=D)
+    Wp = torch.full((n_demos, Nmax), -1.0, dtype=D)
+    n0 = base.state.shape[1]
+    S[:, :n0], A[:, :n0], Wp[:, :n0] = base.state, base.action, base.warp
+    S[0], A[0], Wp[0] = 0.0, 0.0, -1.0
+    S[0, :, 6] = 1
+    S[0, :N], A[0, :N], Wp[0, :N] = xs, us, s
+    lengths = base.lengths.clone()
+    lengths[0] = N
+    return SyntheticDemos(S, A, lengths, fps, X, base.truth_action, dt_f, Wp)

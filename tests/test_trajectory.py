@@ -251,3 +251,28 @@ def test_bad_inputs_raise_clear_errors():
         Prior("hover_here")
     with pytest.raises(ValueError, match="unknown field"):
         prior_from_dict({"kind": "plane", "normal": [0, 1, 0], "colour": "red"})
+
+
+def test_drift_cannot_hold_a_misalignment():
+    """Demo 0 runs 2 s behind nominal time in mid-maneuver and is offset 2 m: from the
+    linear stretch, the paper's alignment (against z at its mean, drift included) lets
+    the drift walk metres to follow the wrong alignment and keeps it (the trap); the
+    default alignment, which scores positions only against each demo's mean drift
+    (``alignment_drift="centered"``), recovers the timing of every frame."""
+    from heli_torch.metrics import timing_disagreement
+
+    from synthetic import make_lagging_demo_set
+
+    s = make_lagging_demo_set(lag_s=2.0)
+    true = [s.warp[k, : int(s.lengths[k])].numpy() for k in range(len(s.lengths))]
+    out = {}
+    for mode in ("centered", "estimate"):
+        res = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(alignment_drift=mode))
+        times = [res.tau[k, : int(s.lengths[k])].double().numpy() * res.dt for k in range(len(s.lengths))]
+        north = res.drift[0, :, 0]
+        out[mode] = timing_disagreement(times, true) + (float(north.max() - north.min()),)
+    med, worst, _ = out["centered"]
+    assert med < 0.1 and worst < 0.4, out
+    # the scenario is a real trap: with the drift estimate in the alignment cost the
+    # drift absorbs metres of position error and the alignment stays wrong
+    assert out["estimate"][1] > 0.6 and out["estimate"][2] > 3.0, out

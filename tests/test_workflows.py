@@ -88,3 +88,157 @@ def test_train_accepts_an_augmented_model_from_diagnose(dataset, tmp_path):
     summary = run_train(_cfg(root, tmp_path / "out", model={"params": str(path)}))
     assert summary["model"]["kind"] == "AugmentedModel"
     assert (tmp_path / "out" / "trajectory" / "meta" / "info.json").exists()
+
+
+def _demos(dataset):
+    root, _ = dataset
+    return load_demos(root)
+
+
+def _write_params(path, scale):
+    from heli_torch.dynamics import DEFAULT_PARAMS
+
+    p = {k: v * scale.get(k, 1.0) for k, v in DEFAULT_PARAMS.items()}
+    path.write_text(json.dumps({"params": p}))
+    return path
+
+
+WRONG = {"C_1": 3.0, "C_2": 3.0, "C_3": 0.3, "B_x": 0.3, "B_y": 0.3, "A_z": 3.0}
+
+
+def _physical_demos(n: int = 4, duration: float = 3.0, fps: float = 50.0, seed: int = 0):
+    """Flights of the crude model itself (XCell defaults) under smooth random controls about
+    hover, recorded with white noise: data that model explains exactly (no warp, no drift)."""
+    import math
+
+    from heli_torch.data.reader import Demos
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.state import hover_state
+
+    m = CrudeModel()
+    g = torch.Generator().manual_seed(seed)
+    N = int(duration * fps)
+    t = torch.arange(N, dtype=torch.float64)[:, None] / fps
+    X, U = [], []
+    for _ in range(n):
+        ph = 2 * math.pi * torch.rand(3, 4, generator=g, dtype=torch.float64)
+        per = torch.tensor([1.3, 2.1, 3.4], dtype=torch.float64)[:, None, None]
+        u = (0.06 * torch.sin(2 * math.pi * t[None] / per + ph[:, None])).sum(0)
+        u[:, 3] += m.hover_collective()
+        x = m.rollout(hover_state((), 20.0), u[:-1], 1 / fps)
+        x = x + torch.cat((0.02 * torch.randn(N, 6, generator=g, dtype=torch.float64), torch.zeros(N, 4, dtype=torch.float64),
+                           0.01 * torch.randn(N, 3, generator=g, dtype=torch.float64)), -1)  # fmt: skip
+        X.append(x)
+        U.append(u)
+    S, A = torch.stack(X), torch.stack(U)
+    L = torch.full((n,), N)
+    return Demos(S, A, None, L, torch.ones(n, N, dtype=torch.bool), t.T.expand(n, N).clone(), fps, ["sim"] * n, list(range(n)))
+
+
+def test_auto_model_prefers_the_exact_model_and_rejects_a_wrong_one(tmp_path):
+    """On flights of the crude model itself the exact model, given as the project's
+    default, out-predicts one identified on them (it has no estimation error), while a
+    wrong default loses to the identified one."""
+    from heli_torch.workflows.train import select_model
+
+    demos = _physical_demos()
+    exact = _write_params(tmp_path / "exact.json", {})
+    model, rep = select_model({"params": "auto"}, demos, torch.float64, exact)
+    assert rep["chosen"] == "default", rep["candidates"]
+    wrong = _write_params(tmp_path / "wrong.json", WRONG)
+    model, rep = select_model({"params": "auto"}, demos, torch.float64, wrong)
+    assert rep["chosen"] == "identified"
+    c = rep["candidates"]
+    assert c["identified"]["prediction_1s"]["pos_m"] < c["default"]["prediction_1s"]["pos_m"]
+
+
+def test_a_given_model_that_predicts_badly_is_named(dataset, tmp_path):
+    from heli_torch.workflows.train import select_model
+
+    demos = _demos(dataset)
+    wrong = _write_params(tmp_path / "wrong.json", WRONG)
+    _, rep = select_model({"params": str(wrong)}, demos, torch.float64)
+    assert rep["chosen"] == "given" and rep["ratio_to_identified"] >= 3.0
+    assert "model.params=auto" in rep["warning"] and str(wrong) in rep["warning"]
+    _, rep = select_model({"params": None}, demos, torch.float64)  # the exact (XCell) model: no warning
+    assert rep["warning"] is None and rep["ratio_to_identified"] < 3.0
+
+
+def test_model_options_are_refused_with_a_reason(dataset, tmp_path):
+    from heli_torch.workflows.train import select_model
+
+    demos = _demos(dataset)
+    with pytest.raises(CommandError, match="rotor_speed"):
+        select_model({"params": "auto", "rotor": True}, demos, torch.float64)
+    with pytest.raises(CommandError, match="ident_root"):
+        select_model({"params": None, "ident_root": str(tmp_path)}, demos, torch.float64)
+
+
+def test_train_auto_model_writes_model_json_and_reports_the_demos(dataset, tmp_path):
+    root, _ = dataset
+    wrong = _write_params(tmp_path / "wrong.json", WRONG)
+    import heli_torch.workflows.train as tr
+
+    orig = tr.DEFAULT_PARAMS
+    tr.DEFAULT_PARAMS = wrong
+    try:
+        summary = run_train(_cfg(root, tmp_path / "out", model={"params": "auto"}))
+    finally:
+        tr.DEFAULT_PARAMS = orig
+    assert summary["model"]["chosen"] == "identified" and summary["model"]["used"] == "model.json"
+    saved = json.loads((tmp_path / "out" / "model.json").read_text())
+    assert saved["params"] == summary["model"]["identified_params"]
+    assert [d["episode_index"] for d in summary["demos"]] == [0, 1, 2]
+    assert all(d["fit_ratio"] > 0 and not d["poor"] for d in summary["demos"])
+
+
+def _noisy_demo_set(seed=4, factor=3.0):
+    """4 synthetic demos; demo 3 recorded with ``factor`` x the others' white noise on every
+    state and control channel (a badly flown or badly recorded demo)."""
+    s = make_synthetic(duration=2.0, n_demos=4, seed=seed)
+    g = torch.Generator().manual_seed(seed + 7)
+    n = int(s.lengths[3])
+    extra = (factor**2 - 1) ** 0.5
+    base = torch.tensor([0.05] * 3 + [0.05] * 3 + [0.0] * 4 + [0.02] * 3, dtype=torch.float64)
+    s.state[3, :n] += extra * base * torch.randn(n, 13, generator=g, dtype=torch.float64)
+    q = s.state[3, :n, 6:10]
+    s.state[3, :n, 6:10] = q / q.norm(dim=-1, keepdim=True)
+    s.action[3, :n] += extra * 0.01 * torch.randn(n, 4, generator=g, dtype=torch.float64)
+    return s
+
+
+def test_per_demo_noise_finds_the_noisy_demo():
+    """Ground truth: demo 3's noise variance is 9x the others'; its learned scale s_3 is
+    several times the others' (model error and drift dilute the ratio), and trusting it
+    less brings the learned trajectory closer to the truth than the shared noise does."""
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.inference.em import learn_trajectory
+    from heli_torch.inference.trajectory import TrajectoryLearningConfig
+    from heli_torch.metrics import aligned_error
+
+    s = _noisy_demo_set()
+    err, scales = {}, None
+    for mode in ("shared", "per_demo"):
+        res = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(demo_noise=mode))
+        err[mode] = aligned_error(res.state, s.truth_state)["rms_pos"]
+        if mode == "per_demo":
+            scales = res.demo_scale
+    others = scales[:3]
+    assert scales[3] > 3 * others.max() and scales[3] < 12 * others.min(), scales
+    assert abs(float(scales.log().mean())) < 1e-9  # geometric mean 1: Sigma^(y) holds the common scale
+    assert err["per_demo"] < err["shared"], err
+
+
+def test_keep_best_leaves_the_worst_demo_out(tmp_path):
+    s = _noisy_demo_set(factor=6.0)
+    root = tmp_path / "demos"
+    write_dataset(root, [dict(state=s.state[k, : s.lengths[k]].float().numpy(), action=s.action[k, : s.lengths[k]].float().numpy(),
+                              task="synthetic") for k in range(4)], fps=50)  # fmt: skip
+    summary = run_train(_cfg(root, tmp_path / "out", dataset={"root": str(root), "keep_best": 3}))
+    assert [d["episode_index"] for d in summary["left_out"]] == [3]
+    assert summary["left_out"][0]["poor"] and summary["n_demos"] == 3
+    assert [d["episode_index"] for d in summary["demos"]] == [0, 1, 2]
+    al = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert [d["episode_index"] for d in al["demos"]] == [0, 1, 2]
+    with pytest.raises(CommandError, match="keep_best"):
+        run_train(_cfg(root, tmp_path / "o2", dataset={"root": str(root), "keep_best": 0}))

@@ -75,6 +75,22 @@ class Demos:
     def __len__(self) -> int:
         return len(self.tasks)
 
+    def select(self, indices) -> "Demos":
+        """The demos at ``indices`` (positions in this batch, in that order), padded to the
+        longest of them."""
+        idx = [int(i) for i in indices]
+        if not idx or any(not 0 <= i < len(self) for i in idx):
+            raise ValueError(f"Demos.select: indices must be a non-empty list in 0..{len(self) - 1}, got {idx}")
+        t = torch.as_tensor(idx, device=self.lengths.device)
+        n = int(self.lengths[t].max())
+        pick = lambda x: None if x is None else x[t][:, :n]  # noqa: E731
+        return Demos(
+            state=pick(self.state), action=pick(self.action), rotor_speed=pick(self.rotor_speed), lengths=self.lengths[t],
+            mask=pick(self.mask), timestamps=pick(self.timestamps), fps=self.fps, tasks=[self.tasks[i] for i in idx],
+            episode_index=[self.episode_index[i] for i in idx], root=self.root,
+            extra={k: v[t][:, :n] for k, v in self.extra.items()}, extra_names=dict(self.extra_names),
+        )  # fmt: skip
+
     def episode(self, k: int) -> dict:
         """Unpadded episode ``k``: dict(state (N,13), action (N,4), timestamps (N,), task,
         episode_index[, rotor_speed (N,)][, extra {key: (N,k)}]), accepted by ``write_dataset``."""

@@ -48,6 +48,8 @@ from .trajectory import (
     _process_second_moment,
     _tie,
     alignment_cost,
+    demo_fit,
+    demo_noise_scales,
     alignment_cost_banded,
     build_observations,
     compress_information,
@@ -171,6 +173,8 @@ def learn_trajectory(
     times = torch.arange(T, device=dev, dtype=dtype) * dt_h
     priors = _resolve_priors(cfg.priors, times, state, tau, dt_h)
 
+    per_demo = cfg.demo_noise == "per_demo"
+    scale = state.new_ones(K)  # s_k of Sigma^(y)_k = s_k Sigma^(y) (1 unless demo_noise="per_demo")
     objective: list[float] = []
     history: list[dict] = []
     start_it = 0
@@ -179,6 +183,7 @@ def learn_trajectory(
             raise ValueError(f"resume: checkpoint is for K={resume.get('K')}, T={resume.get('T')}; these demos give K={K}, T={T}")
         z = HiddenTrajectory(*(resume["z"][k].to(state) for k in ("state", "action", "bias", "drift")))
         tau, log_d, Q, Sigma_y = (resume[k].to(dev) for k in ("tau", "log_d", "Q", "Sigma_y"))
+        scale = resume.get("demo_scale", scale).to(scale)
         objective, history = list(resume["objective"]), list(resume["history"])
         start_it = cfg.max_iters if resume.get("converged") else int(resume["iteration"]) + 1
     band = None if cfg.band is None else max(int(round(cfg.band * T)), 2 * S)
@@ -224,6 +229,8 @@ def learn_trajectory(
             if occupancy is None
             else slots_from_occupancy(state, action, gamma, occupancy)
         )
+        if per_demo:
+            slots.w = slots.w / scale[None, :]
         passes = 1 + (cfg.relinearize_first if it == 0 else 0)
         for p in range(passes):
             F, c, obs, sm, corr = e_step(z, slots)
@@ -239,19 +246,22 @@ def learn_trajectory(
                 for k in range(K):
                     Q_new[layout.D(k), layout.D(k)] = Q[layout.D(k), layout.D(k)]
             Q = Q_new
-            Sy, cnt = _observation_second_moment(obs, sm.mean, sm.cov, rows)
+            Sy, cnt = _observation_second_moment(obs, sm.mean, sm.cov, rows, scale if per_demo else None)
             Sy = Sy / cnt.clamp(min=1)
             Sy = 0.5 * (Sy + Sy.T)
             if cfg.covariance != "full":
                 Sy = torch.diag(torch.diagonal(Sy))
             Sigma_y = Sy + torch.diag((y_floor - torch.diagonal(Sy)).clamp(min=0))
+            if per_demo:
+                scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows)
         z = z.boxplus(sm.mean, layout)
         timings["mstep"] += time.perf_counter() - t0
         # ---------------- alignment step and closed-form d
         t0 = time.perf_counter()
         log_d_term = _log_d_term(tau, lengths, log_d) if occupancy is None else float("nan")
+        z_al, var_al = _alignment_view(z, torch.diagonal(Sigma_y), Q, layout, cfg.alignment_drift)
         if cfg.alignment == "hard":
-            res = _hard_alignment_step(z, state, action, gamma, torch.diagonal(Sigma_y), layout, tau, log_d, lengths, band_now)
+            res = _hard_alignment_step(z_al, state, action, gamma, var_al, layout, tau, log_d, lengths, band_now, 1.0 / scale)
             changed = int((res.tau != tau).sum())
             if band is not None and cfg.band_adapt:
                 # next band: a margin around this step's largest move (the touch test widens it if needed)
@@ -260,7 +270,7 @@ def learn_trajectory(
             tau = res.tau
             log_d = estimate_step_probs(tau, lengths, num_steps=S).to(dtype)
         elif cfg.alignment == "soft":
-            C = alignment_cost(z, state, action, gamma, torch.diagonal(Sigma_y), layout)
+            C = alignment_cost(z_al, state, action, gamma, var_al, layout) / scale[:, None, None]
             center = tau.clamp(min=0)
             post = soft_alignment_posterior(C, log_d, lengths, gamma=cfg.gamma, start="fixed", end="fixed", band=band, band_center=center)
             occupancy = post.occupancy
@@ -283,7 +293,7 @@ def learn_trajectory(
             ckpt = {
                 "z": {"state": z.state, "action": z.action, "bias": z.bias, "drift": z.drift},
                 "tau": tau, "log_d": log_d, "Q": Q, "Sigma_y": Sigma_y, "iteration": it,
-                "objective": objective, "history": history, "T": T, "K": K, "converged": converged,
+                "objective": objective, "history": history, "T": T, "K": K, "converged": converged, "demo_scale": scale,
             }  # fmt: skip
             callback(it, {**rec, "z": z, "tau": tau, "sigma_y": torch.diagonal(Sigma_y).sqrt(), "checkpoint": ckpt})
         if converged:
@@ -298,10 +308,45 @@ def learn_trajectory(
     return LearnedTrajectory(
         state=z.state, action=z.action, bias=z.bias, drift=z.drift, state_std=std[:, layout.S], dt=dt_h,
         tau=tau, log_d=log_d, noise=noise, objective=objective, history=history, observed_bias=gamma, timings=timings,
+        demo_scale=scale, demo_fit=demo_fit(z, state, action, gamma, tau, layout),
     )  # fmt: skip
 
 
-def _hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, lengths, band):
+def _alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layout, mode: str):
+    """The trajectory and observation variances the alignment step scores the demos
+    against: ``(z', var')`` for :func:`alignment_cost`.
+
+    Deviation from the paper, which aligns against z at its posterior mean, drift
+    included (``mode="estimate"``). The drift estimate delta^k_t was smoothed under the
+    previous alignment, so it has already absorbed whatever position error that
+    alignment left: a demo flown 1 s late at 8 m/s is 8 m off, the drift walks there,
+    and against ``zbar + deltabar`` the wrong alignment then looks right (and the learned
+    position noise collapses to the sensor's, so positions outweigh every drift-free
+    quantity). ``mode="centered"`` (default) keeps only the part of the drift that no
+    alignment can move, each demo's mean ``mean_t deltabar^k_t``, and treats the rest as
+    unknown under its prior: for the random walk ``delta_{t+1} = delta_t + eps``, eps ~
+    N(0, q), the deviation from its time average has variance ``q (t^2/T - t + T/3)``
+    at step t, on average ``q T / 6``, added to the position variance (frames treated as
+    independent, as the DP needs). So positions inform the alignment only at the scale
+    the drift model allows, and velocities, attitude, rates, controls and observed bias
+    (drift-free) are weighed by their learned noise. ``mode="none"`` leaves positions
+    out of the alignment cost (an ablation)."""
+    if mode == "estimate" or not layout.drift:
+        return z, obs_var
+    var = obs_var.clone()
+    if mode == "none":
+        var[0:3] = math.inf
+        return z, var
+    if mode != "centered":
+        raise ValueError(f"alignment_drift must be 'centered', 'estimate' or 'none', got {mode!r}")
+    T = z.state.shape[0]
+    q = torch.diagonal(Q)[layout.D(0)]  # the drift block, shared by the demos (_tie)
+    var[0:3] = var[0:3] + q * T / 6.0
+    drift = z.drift.mean(1, keepdim=True).expand_as(z.drift)
+    return HiddenTrajectory(z.state, z.action, z.bias, drift), var
+
+
+def _hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, lengths, band, weight=None):
     """The hard alignment step ``tau = argmin_tau J(tau)`` against ``z`` with the cost
     evaluated only on a band of ``W = 2 band + 1`` cells per frame around the previous
     alignment (:func:`alignment_cost_banded`; memory ``K x N x W``, not ``K x N x T``).
@@ -310,7 +355,8 @@ def _hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, l
     full DP's optimum whenever that lies in the band. When the best banded path touches
     an edge of the band that is not an edge of the grid (where a better path might have
     left it), or holds no path at all, the band is doubled and the step redone;
-    ``band=None`` is the full DP.
+    ``band=None`` is the full DP. ``weight (K,)``: each demo's cost is multiplied by it
+    (``1 / s_k``, its observation noise scale).
     """
     T = z.state.shape[0]
     center = tau.cummax(1).values.clamp(min=0)  # padded frames keep their demo's last step
@@ -318,10 +364,14 @@ def _hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, l
     while True:
         if band is None or 2 * band + 1 >= T:
             C = alignment_cost(z, state, action, gamma, obs_var, layout)
+            if weight is not None:
+                C = C * weight[:, None, None]
             return hard_align(C, log_d, lengths, start="fixed", end="fixed")
         W = 2 * band + 1
         start = (center - band).clamp(0, T - W)
         C = alignment_cost_banded(z, state, action, gamma, obs_var, layout, start, W)
+        if weight is not None:
+            C = C._replace(values=C.values * weight[:, None, None])
         try:
             res = hard_align(C, log_d, lengths, start="fixed", end="fixed")
         except ValueError:  # no path inside the band (cannot happen around a previous alignment)

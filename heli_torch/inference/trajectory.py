@@ -45,6 +45,7 @@ from .priors import Prior
 
 __all__ = [
     "TrajectoryLearningConfig",
+    "demo_fit",
     "HiddenTrajectory",
     "LearnedTrajectory",
     "Layout",
@@ -68,6 +69,16 @@ class TrajectoryLearningConfig:
     tol: float = 1e-5  # relative change of the objective
     relinearize_first: int = 3  # extra smoother passes on the first iteration
     alignment: str = "hard"  # "hard" | "soft"
+    # What the alignment step compares the demos' positions with (em._alignment_view):
+    # "centered" = the hidden positions plus each demo's mean drift, with the drift's
+    # prior spread about its mean added to the position variance (default: the drift
+    # estimate of the last E-step cannot hold a misalignment in place); "estimate" = the
+    # paper's, z at its posterior mean including the drift; "none" = no positions.
+    alignment_drift: str = "centered"
+    # Observation noise of the demos: "shared" (the paper's one Sigma^(y)) or "per_demo"
+    # (Sigma^(y)_k = s_k Sigma^(y), s_k learned: a demo flown worse than the others,
+    # crashed or aborted, is trusted less; trajectory.demo_noise_scales).
+    demo_noise: str = "shared"
     gamma: float = 1.0  # soft-DTW temperature
     band: float | None = 0.15  # DP band: +- this fraction of T around the previous tau (None = full)
     # After the first alignment step the band shrinks to 4x the largest move of tau in the
@@ -103,6 +114,21 @@ class TrajectoryLearningConfig:
     # by eigendecomposition, then the associative-scan smoother; fewer launches on
     # accelerators), "auto" = information on CPU, parallel elsewhere.
     smoother: str = "auto"
+
+    _CHOICES = {
+        "alignment": ("hard", "soft"),
+        "alignment_drift": ("centered", "estimate", "none"),
+        "demo_noise": ("shared", "per_demo"),
+        "covariance": ("diag", "full"),
+        "smoother": ("auto", "information", "parallel"),
+    }
+
+    def __post_init__(self):
+        for name, allowed in self._CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
+        if int(self.factor) < 1 or int(self.max_step) < 1:
+            raise ValueError(f"factor and max_step must be integers >= 1, got {self.factor}, {self.max_step}")
 
 
 @dataclass
@@ -173,6 +199,8 @@ class LearnedTrajectory:
     history: list[dict]
     observed_bias: Tensor  # (K, N_max, 6) gamma^k_j
     timings: dict[str, float]
+    demo_scale: Tensor | None = None  # (K,) s_k, the demos' learned noise scales (1: demo_noise="shared")
+    demo_fit: list | None = None  # per demo: RMS residuals against the learned trajectory (:func:`demo_fit`)
 
     @property
     def fps(self) -> float:
@@ -335,6 +363,7 @@ class Observations:
     slot_t: Tensor
     slot_w: Tensor
     slot_cols: Tensor
+    slot_k: Tensor  # (M,) the demo of each slot
     logdet_R: Tensor  # scalar: sum over observed rows of log det of their noise covariance
 
 
@@ -438,6 +467,35 @@ def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
     return r, H, tt, kk, slots.w[tt, kk], cols
 
 
+def demo_fit(z: HiddenTrajectory, demo_state, demo_action, gamma, tau, layout: Layout) -> list[dict]:
+    """How well each demo agrees with the trajectory ``z`` at its alignment ``tau``: RMS
+    over its frames of the residuals of :func:`build_observations` (position with its
+    drift, m; velocity m/s; attitude deg; rates rad/s; controls), the position residual
+    without its drift (m), the drift's largest excursion (m) and the demo's mean time
+    rate (hidden steps per frame / factor: 1 = nominal tempo)."""
+    T = z.state.shape[0]
+    slots = slots_from_tau(demo_state, demo_action, gamma, tau, T)
+    r, _, tt, kk, _, _ = _demo_residuals(z, slots, layout)
+    K = tau.shape[0]
+    out = []
+    for k in range(K):
+        m = kk == k
+        rk = r[m]
+        rms = lambda a: float(a.pow(2).sum(-1).mean().sqrt()) if a.numel() else float("nan")  # noqa: E731
+        n = int((tau[k] >= 0).sum())
+        tk = tau[k, :n]
+        no_drift = rk[:, 0:3] + (z.drift[k, tt[m]] if layout.drift else 0.0)
+        out.append({
+            "frames": n,
+            "pos_m": rms(rk[:, 0:3]), "vel_m_s": rms(rk[:, 3:6]), "att_deg": math.degrees(rms(rk[:, 6:9])),
+            "rate_rad_s": rms(rk[:, 9:12]), "control": rms(rk[:, 12:16]),
+            "pos_without_drift_m": rms(no_drift),
+            "drift_max_m": float(z.drift[k].norm(dim=-1).max()) if layout.drift else 0.0,
+            "time_rate": float((tk[-1] - tk[0]) / max(n - 1, 1)),
+        })  # fmt: skip
+    return out
+
+
 def _prior_rows(z: HiddenTrajectory, priors: list[tuple[Prior, Tensor, Tensor]], layout: Layout):
     """Rows of the prior observations ``rho = kappa(z_t) + omega`` linearised at ``z``:
     residual ``rho - kappa(sbar_t)`` and ``H = d kappa(sbar [+] ds) / d ds``, whitened by
@@ -502,7 +560,7 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     logdet = 2 * torch.log(torch.diagonal(obs_chol)).sum() * tt.numel() - rows * torch.log(w).sum()
     for (p, v, _), m in zip(priors, _split_prior_masks(pm, priors)):
         logdet = logdet + 2 * math.log(p.sigma) * m.sum()
-    return Observations(J, h, nrows, yy, r, H, tt, w, cols, logdet)
+    return Observations(J, h, nrows, yy, r, H, tt, w, cols, kk, logdet)
 
 
 def _split_prior_masks(pm: Tensor, priors) -> list[Tensor]:
@@ -544,18 +602,45 @@ def _process_second_moment(F, c, mean, cov, cross, dyn_rows: int | None = None) 
     FC[:r] = (Fs @ Ct).sum(0)
     S = res.T @ res + cov[1:].sum(0) - FC - FC.T + FPF
     return S
-def _observation_second_moment(obs: Observations, mean, cov, rows: int) -> tuple[Tensor, Tensor]:
-    """``sum_slots w E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
-    ``sum w``. (With soft alignment the scatter of the frames around their slot mean is
-    not included: a slight underestimate of the observation noise.)"""
+def _slot_second_moments(obs: Observations, mean, cov, rows: int) -> Tensor:
+    """``E[(r0 - H dz)(.)^T]`` of every observed slot under the smoothed posterior,
+    ``(M, rows, rows)``. (With soft alignment the scatter of the frames around their slot
+    mean is not included: a slight underestimate of the observation noise.)"""
     Hm = obs.slot_H[:, :rows]  # (M, rows, c) on the columns obs.slot_cols (M, c)
-    tt, w, cols = obs.slot_t, obs.slot_w, obs.slot_cols
+    tt, cols = obs.slot_t, obs.slot_cols
     c = cols.shape[1]
     mean_c = mean[tt[:, None], cols]  # (M, c)
     cov_c = cov[tt[:, None, None].expand(-1, c, c), cols[:, :, None].expand(-1, c, c), cols[:, None, :].expand(-1, c, c)]
     res = obs.slot_r[:, :rows] - (Hm @ mean_c[:, :, None])[..., 0]
-    S = res[:, :, None] * res[:, None, :] + Hm @ cov_c @ Hm.transpose(-1, -2)
-    return (S * w[:, None, None]).sum(0), w.sum()
+    return res[:, :, None] * res[:, None, :] + Hm @ cov_c @ Hm.transpose(-1, -2)
+
+
+def _observation_second_moment(obs: Observations, mean, cov, rows: int, demo_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """``sum_slots (w / s_k) E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
+    the slot count ``sum w`` (``obs.slot_w`` already carries ``1 / s_k``, the per-demo
+    noise scale of :func:`demo_noise_scales`, when ``demo_scale`` is given): the M-step
+    ``Sigma^(y) = (1 / n) sum_slots E[r r^T] / s_k`` of ``Sigma^(y)_k = s_k Sigma^(y)``."""
+    S = _slot_second_moments(obs, mean, cov, rows)
+    w = obs.slot_w
+    n = w.sum() if demo_scale is None else (w * demo_scale[obs.slot_k]).sum()
+    return (S * w[:, None, None]).sum(0), n
+
+
+def demo_noise_scales(obs: Observations, mean, cov, Sigma_y: Tensor, demo_scale: Tensor, rows: int) -> Tensor:
+    """M-step of the per-demo observation noise scale ``s_k`` in ``Sigma^(y)_k = s_k
+    Sigma^(y)`` (a demo flown worse than the others is trusted less):
+    ``s_k = sum_{slots of k} w tr(Sigma^(y)^-1 E[r r^T]) / (rows sum w)``, then divided by
+    their geometric mean (``Sigma^(y)`` holds the common scale). ``(K,)``."""
+    S = _slot_second_moments(obs, mean, cov, rows)
+    Li = torch.linalg.inv(torch.linalg.cholesky(Sigma_y[:rows, :rows]))
+    e = (Li @ S @ Li.T).diagonal(dim1=-2, dim2=-1).sum(-1)  # tr(Sigma^-1 E[r r^T]) per slot
+    w = obs.slot_w * demo_scale[obs.slot_k]  # the alignment's weights (without 1/s_k)
+    K = demo_scale.shape[0]
+    num = torch.zeros(K, dtype=e.dtype, device=e.device).index_add_(0, obs.slot_k, w * e)
+    den = torch.zeros(K, dtype=e.dtype, device=e.device).index_add_(0, obs.slot_k, w) * rows
+    s = num / den.clamp(min=1e-12)
+    s = torch.where(den > 0, s, torch.ones_like(s)).clamp(min=1e-6)
+    return s / s.log().mean().exp()
 
 
 def _blocks(layout: Layout) -> list[tuple[str, list[slice]]]:
@@ -591,23 +676,25 @@ def _tie(S: Tensor, count: float, layout: Layout, full: bool, floor: dict[str, T
 def _alignment_features(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout):
     """Feature vectors ``fy (K, N, D)`` of the demo frames and ``fz (K, T, D)`` of the
     hidden steps (per demo: with its drift) with ``C = 1/2 |fy_j - fz_t|^2``
-    (see :func:`alignment_cost`)."""
+    (see :func:`alignment_cost`). ``obs_var``: ``(22,)`` variances shared by the demos, or
+    ``(K, 22)`` per demo."""
     sd = obs_var.sqrt()
+    sd = sd[:, None, :] if sd.ndim == 2 else sd  # (K, 1, 22) broadcasts over frames / steps
     rows = OBS_DIM if layout.bias else 16
 
     def feats(state, action, gam, pos):
         q = state[..., QUAT]
         qq = (q[..., :, None] * q[..., None, :]).flatten(-2)
-        rot_sd = sd[6:9].pow(2).mean().sqrt()
+        rot_sd = sd[..., 6:9].pow(2).mean(-1, keepdim=True).sqrt()
         parts = [
-            pos / sd[0:3],
-            state[..., 3:6] / sd[3:6],
-            state[..., RATE] / sd[9:12],
-            action / sd[12:16],
+            pos / sd[..., 0:3],
+            state[..., 3:6] / sd[..., 3:6],
+            state[..., RATE] / sd[..., 9:12],
+            action / sd[..., 12:16],
             qq * (math.sqrt(2.0) / rot_sd),
         ]
         if layout.bias:
-            parts.append(gam / sd[16:rows])
+            parts.append(gam / sd[..., 16:rows])
         return torch.cat(parts, -1)
 
     fy = feats(demo_state, demo_action, gamma, demo_state[..., 0:3])  # (K, N, D)

@@ -224,7 +224,10 @@ class Learned:
         from ..dynamics import CrudeModel
         from .train import load_dynamics
 
-        params = (self.summary.get("model") or {}).get("params")
+        m = self.summary.get("model") or {}
+        params = m.get("used", m.get("params"))  # the parameter file train.py learned with (model.params=auto: resolved)
+        if params and not Path(params).is_absolute():
+            params = str(self.root / params)
         return load_dynamics({"params": params}, dtype) if params else CrudeModel(dtype=dtype)
 
     def demos_root(self) -> Path | None:

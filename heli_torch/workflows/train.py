@@ -25,9 +25,21 @@ from ..inference.priors import prior_from_dict
 from ..inference.trajectory import TrajectoryLearningConfig
 from .common import CommandError, prepare_out_dir, write_json
 
-__all__ = ["run_train", "load_dynamics", "learning_config", "load_prior_sets", "resolve_priors"]
+__all__ = ["run_train", "load_dynamics", "select_model", "learning_config", "load_prior_sets", "resolve_priors"]
 
 CHECKPOINT = "checkpoint.pt"
+# the project's default crude model: identified on 20 x 60 s excitation flights of its simulator
+DEFAULT_PARAMS = Path(__file__).resolve().parents[2] / "conf" / "identified" / "sim_crude.json"
+
+
+def _print_model(rep: dict) -> None:
+    p = rep["prediction_1s"]
+    alt = ", ".join(f"{k} {c['prediction_1s']['pos_m']:.2f} m / {c['prediction_1s']['vel_m_s']:.2f} m/s"
+                    for k, c in rep["candidates"].items() if k != rep["chosen"])  # fmt: skip
+    print(f"train: model {rep['chosen']} ({rep['source']}): held-out 1 s prediction on {rep['held_out']}: pos {p['pos_m']:.2f} m, "
+          f"vel {p['vel_m_s']:.2f} m/s, att {p['att_deg']:.1f} deg, rates {p['rate_rad_s']:.2f} rad/s" + (f" (other: {alt})" if alt else ""))
+    if rep.get("warning"):
+        print(f"train: warning: {rep['warning']}")
 
 
 def learning_config(d: dict | None, priors: list | None, dtype: torch.dtype) -> TrajectoryLearningConfig:
@@ -78,6 +90,126 @@ def load_dynamics(spec: dict, dtype: torch.dtype):
     return CrudeModel(load_params(p), rotor=bool(spec.get("rotor", False)), dtype=dtype)
 
 
+def _prediction(model, states, actions, dt: float, lengths) -> dict:
+    """Open-loop 1 s prediction error (RMS at the horizon) of ``model`` on recorded flights."""
+    from ..dynamics.prediction import multistep_prediction_error
+
+    p = multistep_prediction_error(model, states, actions, dt, 1.0, lengths)
+    return {k: p[k] for k in ("pos_m", "vel_m_s", "att_deg", "rate_rad_s", "n_rollouts")}
+
+
+def _ratio(a: dict, b: dict) -> float:
+    """Geometric mean over position, velocity, attitude and rates of ``a / b`` (1 s errors)."""
+    import math
+
+    keys = ("pos_m", "vel_m_s", "att_deg", "rate_rad_s")
+    return math.exp(sum(math.log(max(a[k], 1e-12) / max(b[k], 1e-12)) for k in keys) / len(keys))
+
+
+def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Path | None = None, warn_ratio: float = 3.0):
+    """The dynamics model f that trajectory learning uses, and a report of how well it
+    predicts the demos: ``(model, report)``.
+
+    ``spec["params"]``:
+
+    * ``"auto"``: the crude model identified by least squares
+      (:func:`heli_torch.dynamics.identify.fit_and_score`) on the demos themselves, or on
+      identification flights ``spec["ident_root"]`` when given, is compared with the
+      project's default model (``default_params``, identified on this project's
+      simulator) by their held-out open-loop 1 s prediction error on the demos (the last
+      ``round(0.2 K)`` demos, or the last 20 % of a single one, held out of the fit); the
+      one that predicts better is used. Why this is the default: a dataset of another
+      helicopter is predicted badly by a model of ours (the independent helicopter of
+      ../shared/foreign: 39 % off in rate damping and control gains), while on our own
+      simulator's demos the default model, fitted on 20 minutes of excitation flights,
+      can beat a fit on a few seconds of closed-loop demos; the held-out error decides
+      without knowing where the data came from.
+    * a path (``python -m heli_torch.identify`` output, or diagnose.py's
+      ``augmented_model.json``), or null (the XCell defaults): that model, used as
+      given; it is still compared with one identified on the demos, and when it
+      predicts them ``warn_ratio`` times worse (geometric mean of the position,
+      velocity, attitude and rate errors) the report says so (``report["warning"]``).
+
+    The report: ``{"params", "chosen", "prediction_1s" (of the chosen), "candidates"
+    {name: {"prediction_1s", ...}}, "identified_params", "warning"}``.
+    """
+    from ..dynamics import CrudeModel
+    from ..dynamics.identify import fit_and_score
+
+    spec = dict(spec)
+    params = spec.get("params")
+    rotor = bool(spec.get("rotor", False))
+    states = demos.state
+    if rotor:
+        if demos.rotor_speed is None:
+            raise CommandError("model.rotor=true needs the demos' rotor speed (observation.rotor_speed); this dataset has none")
+        states = torch.cat((states, demos.rotor_speed[..., None].to(states)), -1)
+    ident_root = spec.get("ident_root")
+    if ident_root is not None and params != "auto":
+        raise CommandError(f"model.ident_root is used by model.params=auto only (model.params is {params!r})")
+    # the model identified on the demos (or on the identification flights)
+    if ident_root is not None:
+        from ..data import load_demos
+
+        ident = load_demos(Path(ident_root).expanduser(), dtype=dtype, device=states.device)
+        istates = ident.state
+        if rotor:
+            if ident.rotor_speed is None:
+                raise CommandError(f"model.rotor=true needs observation.rotor_speed in model.ident_root {ident_root}")
+            istates = torch.cat((istates, ident.rotor_speed[..., None].to(istates)), -1)
+        res, _ = fit_and_score(istates, ident.action, ident.dt, ident.lengths, rotor=rotor)
+        test = slice(None)  # independent flights: every demo is held out
+        source = f"identified on {ident_root}"
+    else:
+        res, fit = fit_and_score(states, demos.action, demos.dt, demos.lengths, rotor=rotor)
+        test = fit["test_episodes"] if not fit["in_sample"] else slice(None)
+        source = "identified on the demos"
+    K = states.shape[0]
+    if K >= 2:
+        sel = torch.arange(K)[test]
+        held = (states[sel], demos.action[sel], demos.dt, demos.lengths[sel])
+    else:  # one demo: score on its held-out tail (fit_and_score fitted the rest)
+        n = int(demos.lengths[0])
+        cut = int(round(0.8 * n))
+        held = (states[:, cut:n], demos.action[:, cut:n], demos.dt, torch.tensor([n - cut]))
+    identified = res.model.to(dtype=dtype, device=states.device)
+    cands = {"identified": {"model": identified, "source": source}}
+    if params == "auto":
+        if default_params is not None and Path(default_params).exists():
+            cands["default"] = {"model": load_dynamics({"params": str(default_params), "rotor": rotor}, dtype).to(states.device),
+                                "source": str(default_params)}  # fmt: skip
+    else:
+        cands["given"] = {"model": load_dynamics(spec, dtype).to(states.device), "source": str(params) if params else "XCell defaults"}
+    for c in cands.values():
+        c["prediction_1s"] = _prediction(c["model"], *held)
+    if params == "auto":
+        chosen = min(cands, key=lambda k: _ratio(cands[k]["prediction_1s"], cands["identified"]["prediction_1s"]))
+    else:
+        chosen = "given"
+    report = {
+        "params": params,
+        "chosen": chosen,
+        "source": cands[chosen]["source"],
+        "prediction_1s": cands[chosen]["prediction_1s"],
+        "held_out": "every demo" if ident_root is not None else ("demos " + str(list(torch.arange(K)[test].tolist())) if K >= 2 else "the last 20 % of the demo"),
+        "candidates": {k: {"source": c["source"], "prediction_1s": c["prediction_1s"]} for k, c in cands.items()},
+        "identified_params": res.params,
+        "identified_stderr": res.stderr,
+        "warning": None,
+    }
+    if chosen == "given":
+        r = _ratio(cands["given"]["prediction_1s"], cands["identified"]["prediction_1s"])
+        report["ratio_to_identified"] = r
+        if r >= warn_ratio:
+            a, b = cands["given"]["prediction_1s"], cands["identified"]["prediction_1s"]
+            report["warning"] = (
+                f"model.params={params} predicts these demos {r:.1f}x worse over 1 s than a crude model identified on them "
+                f"(pos {a['pos_m']:.2f} vs {b['pos_m']:.2f} m, vel {a['vel_m_s']:.2f} vs {b['vel_m_s']:.2f} m/s, "
+                f"att {a['att_deg']:.1f} vs {b['att_deg']:.1f} deg): use model.params=auto"
+            )
+    return cands[chosen]["model"], report
+
+
 def load_prior_sets(directory: str | Path) -> dict:
     """The named prior sets of ``conf/prior_sets/*.yaml``: ``{name: [prior dicts]}``."""
     import yaml
@@ -99,8 +231,35 @@ def resolve_priors(spec, tasks: list[str], library: dict) -> list:
     return list(spec)
 
 
+POOR_FIT = 2.0  # a demo whose residuals are this many times the median demo's is reported as poorly flown
+
+
+def _demo_report(demos, learned) -> list[dict]:
+    """Per demo: its fit to the learned trajectory (:func:`heli_torch.inference.trajectory.demo_fit`),
+    ``fit_ratio`` (geometric mean over position, velocity, attitude and rates of its RMS
+    residuals over the median demo's; position without its drift, so that a demo that
+    wandered off is not excused by its drift), its learned noise scale, and ``poor`` when
+    the ratio is at least :data:`POOR_FIT`; poorly fitting demos are printed."""
+    import math
+    import statistics
+
+    keys = ("pos_without_drift_m", "vel_m_s", "att_deg", "rate_rad_s")
+    fits = [dict(f) for f in learned.demo_fit]
+    med = {k: statistics.median(f[k] for f in fits) for k in keys}
+    for k, f in enumerate(fits):
+        f["episode_index"] = demos.episode_index[k]
+        f["fit_ratio"] = math.exp(sum(math.log(max(f[q], 1e-12) / max(med[q], 1e-12)) for q in keys) / len(keys))
+        f["noise_scale"] = float(learned.demo_scale[k]) if learned.demo_scale is not None else 1.0
+        f["poor"] = f["fit_ratio"] >= POOR_FIT
+        if f["poor"]:
+            print(f"train: episode {f['episode_index']} fits {f['fit_ratio']:.1f}x worse than the median demo (pos {f['pos_without_drift_m']:.2f} m, "
+                  f"vel {f['vel_m_s']:.2f} m/s, att {f['att_deg']:.1f} deg): badly flown, crashed or aborted? "
+                  "learning.demo_noise=per_demo trusts it less, dataset.keep_best=N leaves the worst out")  # fmt: skip
+    return fits
+
+
 def _make_default_demos(root: Path, ds: dict) -> None:
-    from ..data.make_demos import make_demos
+    from .make_demos import make_demos
 
     print(f"train: no dataset.root given: flying {ds.get('n_demos', 5)} '{ds.get('maneuver', 'flip')}' demos into {root}")
     make_demos(
@@ -141,7 +300,9 @@ def run_train(cfg: dict) -> dict:
                        dtype=dtype, device=device)  # fmt: skip
     t_load = time.perf_counter() - t0
     tasks = sorted(set(demos.tasks))
-    model = load_dynamics(dict(cfg.get("model") or {}), dtype).to(device)
+    model, model_report = select_model(dict(cfg.get("model") or {}), demos, dtype, DEFAULT_PARAMS)
+    model = model.to(device)
+    _print_model(model_report)
     priors = resolve_priors(cfg.get("priors"), tasks, cfg.get("priors_library") or {})
     lcfg = learning_config(cfg.get("learning"), priors, dtype)
 
@@ -164,13 +325,30 @@ def run_train(cfg: dict) -> dict:
         torch.save(rec["checkpoint"], tmp)
         tmp.replace(ckpt_path)
 
-    K = len(demos)
+    keep_best = ds.get("keep_best")
+    if keep_best is not None and (isinstance(keep_best, bool) or not isinstance(keep_best, int) or not 1 <= keep_best):
+        raise CommandError(f"dataset.keep_best must be null or a positive number of demos, got {keep_best!r}")
+    if keep_best is not None and resume:
+        raise CommandError("dataset.keep_best and resume=true do not go together (the checkpoint holds the second run's demos)")
     t0 = time.perf_counter()
     learned = learn_trajectory(
         demos.state, demos.action, demos.lengths, demos.dt, model, lcfg, callback=callback, resume=resume_state
     )
+    fits = _demo_report(demos, learned)
+    dropped = []
+    if keep_best is not None and keep_best < len(demos):
+        # the paper learned from the pilot's best 5 of 10: rank by fit, learn again from the best
+        order = sorted(range(len(demos)), key=lambda k: fits[k]["fit_ratio"])
+        keep = sorted(order[:keep_best])
+        dropped = [fits[k] for k in order[keep_best:]]
+        print(f"train: keeping the {keep_best} best-fitting demos; leaving out episodes {[f['episode_index'] for f in dropped]}")
+        demos = demos.select(keep)
+        bar.reset()
+        learned = learn_trajectory(demos.state, demos.action, demos.lengths, demos.dt, model, lcfg, callback=callback)
+        fits = _demo_report(demos, learned)
     t_learn = time.perf_counter() - t0
     bar.close()
+    K = len(demos)
 
     fps = demos.fps * lcfg.factor
     if abs(fps - round(fps)) > 1e-6:
@@ -232,17 +410,25 @@ def run_train(cfg: dict) -> dict:
         "hidden_steps": int(learned.state.shape[0]),
         "hidden_fps": fps,
         "iterations": len(learned.objective),
+        "demos": fits,
+        "left_out": dropped,
         "objective": learned.objective,
         "history": learned.history,
         "timings_s": {"load": t_load, "learn": t_learn, **learned.timings, **({"local_models": t_local} if local is not None else {})},
         "local_models": None if local is None else {"sigma_s": local.sigma_s, "ridge": local.ridge, "steps": int(local.theta.shape[0])},
-        "model": {"params": (cfg.get("model") or {}).get("params"), "kind": type(model).__name__,
-                  "names": list(getattr(model, "param_names", ()))},
+        "model": {**model_report, "kind": type(model).__name__, "names": list(getattr(model, "param_names", ())),
+                  # the parameter file of the model used (eval.py flies the crude rows with it); model.json is in out_dir
+                  "used": {"identified": "model.json", "default": str(DEFAULT_PARAMS)}.get(model_report["chosen"],
+                                                                                         (cfg.get("model") or {}).get("params"))},
         "priors": priors,
         "device": str(device),
         "dtype": str(dtype),
     }
     write_json(out / "summary.json", summary)
+    if model_report["chosen"] == "identified":  # the model learning used, in identify's format (train.py model.params=OUT/model.json)
+        write_json(out / "model.json", {"params": model_report["identified_params"], "stderr": model_report["identified_stderr"],
+                                        "fit": {"prediction": model_report["prediction_1s"], "held_out": model_report["held_out"]},
+                                        "dataset": {"root": str(root), "source": model_report["source"]}})  # fmt: skip
     if logger is not None:
         tau0 = initial_alignment(demos.lengths, learned.state.shape[0], demos.state.shape[1])
         logger.log_final(demos, learned, tau0)
