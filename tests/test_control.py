@@ -672,7 +672,6 @@ def test_fast_ilqr_equals_all_torch_ilqr_with_active_bounds(kind, monkeypatch):
     """The fast paths (native forward pass, native backward pass with box QPs, native
     central differences) give the iterates of the all-torch solver, and so does the
     torch fallback where no native code can run."""
-    from heli_torch.dynamics import fast
 
     model, omega = _fast_models()[kind]
     H = 12
@@ -697,7 +696,7 @@ def test_fast_ilqr_equals_all_torch_ilqr_with_active_bounds(kind, monkeypatch):
         a, b = getattr(res, f), getattr(ref, f)
         assert torch.allclose(a, b, atol=1e-7 * max(1.0, float(b.abs().max())), rtol=0), f
     assert (res.status == ref.status).all() and (res.iterations == ref.iterations).all()
-    monkeypatch.setattr(fast, "_LIBS", {"crude": None, "lqr": None})  # no compiler
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "crude=torch,lqr=torch")  # as without a compiler
     res2 = ilqr(model, xs, u, cost, DT, **kw)
     assert torch.allclose(res2.u, res.u, atol=1e-10) and torch.allclose(res2.K, res.K, atol=1e-8)
 

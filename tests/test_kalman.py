@@ -148,11 +148,8 @@ def test_linear_smoother_equals_dense_posterior(method, B, masked):
 
 @pytest.fixture
 def native_disabled(monkeypatch):
-    """``HELI_TORCH_NATIVE=0`` for this test (the loaded native libraries forgotten)."""
-    from heli_torch.dynamics import fast
-
+    """``HELI_TORCH_NATIVE=0`` for this test (read at every call)."""
     monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
-    monkeypatch.setattr(fast, "_LIBS", {})
 
 
 def _native_kalman_or_skip():
@@ -280,7 +277,6 @@ def test_information_smoother_not_positive_definite_gives_not_ok(where):
 def test_information_smoother_dispatch(monkeypatch):
     """Inputs that need autograd, or HELI_TORCH_NATIVE=0, run the torch code (bit for
     bit the reference; gradients flow)."""
-    from heli_torch.dynamics import fast
     from heli_torch.inference.kalman import _information_smoother_torch
 
     args = _information_problem(5, 4, seed=1)
@@ -289,7 +285,6 @@ def test_information_smoother_dispatch(monkeypatch):
     res.log_likelihood.backward()
     assert h.grad is not None and torch.isfinite(h.grad).all()
     monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
-    monkeypatch.setattr(fast, "_LIBS", {})
     a, b = information_smoother(*args), _information_smoother_torch(*args)
     for x, z in zip(a, b):
         assert torch.equal(x, z)

@@ -19,14 +19,15 @@ quaternion renormalised after it (:meth:`CrudeKernel.torch_step`). ``M(theta)`` 
 built once per parameter table (``(T, 15, 6)`` for the time-varying local models).
 
 On the CPU the loops run in a small C library written out from the same equations in
-the same order of operations (:data:`_C_SOURCE`; compiled with the system C compiler on
-first use, ~1 s, cached by its hash; loaded with ctypes): :meth:`CrudeKernel.step`, the
+the same order of operations (``heli_torch/native/src/crude.c``, built by
+:mod:`heli_torch.native` on first use, ~1 s, in its private verified cache; loaded
+with ctypes): :meth:`CrudeKernel.step`, the
 tangent-space central differences of :meth:`CrudeKernel.linearize_fd` (as
 :func:`heli_torch.control.linearize_fd`), and :meth:`CrudeKernel.closed_loop_rollout`,
 the whole feedback rollout of the iLQR forward pass for every line-search step in one
 call. Deviation from writing everything in torch, for speed (~20x per control step):
 anything the C code cannot run (another device, autograd, no compiler,
-``HELI_TORCH_NATIVE=0``) falls back to the torch code, which gives the same results to
+``HELI_TORCH_NATIVE=0``, or the native step measured slower than torch here) falls back to the torch code, which gives the same results to
 rounding (the tests compare them).
 
 :func:`fast_kernel` returns the kernel of a :class:`CrudeModel` or
@@ -37,16 +38,7 @@ kernel reads ``model.theta`` when it is built: build it again after changing the
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import sys
-import tempfile
-import threading
 import weakref
-import warnings
-from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -332,293 +324,62 @@ _KERNELS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDic
 
 
 # ----------------------------------------------------------------------------- native code
-
-_C_SOURCE = r"""
-/* heli_torch crude-model closed-loop rollout; the equations of heli_torch.dynamics.crude,
-   .base (RK4, zero-order hold, quaternion renormalised) and heli_torch.state.boxminus,
-   written out in the same order of operations as the torch code. */
-#include <math.h>
-#include <stdint.h>
-
-#define GRAV 9.80665
-
-#define DEFINE_ROLLOUT(REAL, SUFFIX)                                                        \
-static void accel_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,         \
-                           REAL omega0, REAL *a) {                                          \
-    REAL qw = x[6], ux = -x[7], uy = -x[8], uz = -x[9];     /* R(q)^T v = rot(conj q) v */  \
-    REAL vx = x[3], vy = x[4], vz = x[5];                                                   \
-    REAL tx = 2 * (uy * vz - uz * vy), ty = 2 * (uz * vx - ux * vz), tz = 2 * (ux * vy - uy * vx); \
-    REAL ub = vx + qw * tx + (uy * tz - uz * ty);                                           \
-    REAL vb = vy + qw * ty + (uz * tx - ux * tz);                                           \
-    REAL wb = vz + qw * tz + (ux * ty - uy * tx);                                           \
-    REAL p = x[10], q = x[11], r = x[12], s = 1;                                            \
-    if (rotor) { REAL o = x[13] / omega0; s = o * o; }                                      \
-    a[0] = th[0] * ub;                                                                      \
-    a[1] = th[1] * vb + th[10];                                                             \
-    a[2] = th[2] * wb + th[9] * (u[3] * s) + th[14] * s;                                    \
-    a[3] = th[3] * p + th[6] * (u[0] * s) + th[11] + th[15] * (q * r);                      \
-    a[4] = th[4] * q + th[7] * (u[1] * s) + th[12] + th[16] * (p * r);                      \
-    a[5] = th[5] * r + th[8] * (u[2] * s) + th[13] + th[17] * (p * q);                      \
-    if (rotor)                                                                              \
-        a[6] = th[18] + th[19] * x[13] + th[20] * u[3]                                      \
-             + th[21] * (REAL)sqrt(ub * ub + vb * vb + (REAL)1e-12)                         \
-             + th[22] * (u[0] * u[0] + u[1] * u[1]) + th[23] * wb;                          \
-}                                                                                           \
-static void deriv_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,         \
-                           REAL omega0, REAL *xd) {                                         \
-    REAL a[7];                                                                              \
-    accel_##SUFFIX(x, u, th, rotor, omega0, a);                                             \
-    REAL qw = x[6], qx = x[7], qy = x[8], qz = x[9], p = x[10], q = x[11], r = x[12];       \
-    REAL tx = 2 * (qy * a[2] - qz * a[1]), ty = 2 * (qz * a[0] - qx * a[2]), tz = 2 * (qx * a[1] - qy * a[0]); \
-    xd[0] = x[3]; xd[1] = x[4]; xd[2] = x[5];                                               \
-    xd[3] = a[0] + qw * tx + (qy * tz - qz * ty);                                           \
-    xd[4] = a[1] + qw * ty + (qz * tx - qx * tz);                                           \
-    xd[5] = a[2] + qw * tz + (qx * ty - qy * tx) + (REAL)GRAV;                              \
-    xd[6] = (REAL)0.5 * (-(qx * p + qy * q + qz * r));                                      \
-    xd[7] = (REAL)0.5 * (qw * p + (qy * r - qz * q));                                       \
-    xd[8] = (REAL)0.5 * (qw * q + (qz * p - qx * r));                                       \
-    xd[9] = (REAL)0.5 * (qw * r + (qx * q - qy * p));                                       \
-    xd[10] = a[3]; xd[11] = a[4]; xd[12] = a[5];                                            \
-    if (rotor) xd[13] = a[6];                                                               \
-}                                                                                           \
-static void rk4_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,           \
-                         REAL omega0, int n, REAL dt, REAL *out) {                          \
-    REAL k1[14], k2[14], k3[14], k4[14], xs[14];                                            \
-    REAL h2 = (REAL)0.5 * dt, h6 = dt / (REAL)6.0;                                          \
-    int i;                                                                                  \
-    deriv_##SUFFIX(x, u, th, rotor, omega0, k1);                                            \
-    for (i = 0; i < n; i++) xs[i] = x[i] + h2 * k1[i];                                      \
-    deriv_##SUFFIX(xs, u, th, rotor, omega0, k2);                                           \
-    for (i = 0; i < n; i++) xs[i] = x[i] + h2 * k2[i];                                      \
-    deriv_##SUFFIX(xs, u, th, rotor, omega0, k3);                                           \
-    for (i = 0; i < n; i++) xs[i] = x[i] + dt * k3[i];                                      \
-    deriv_##SUFFIX(xs, u, th, rotor, omega0, k4);                                           \
-    for (i = 0; i < n; i++) out[i] = x[i] + h6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);   \
-    REAL nq = (REAL)sqrt(out[6] * out[6] + out[7] * out[7] + out[8] * out[8] + out[9] * out[9]); \
-    for (i = 6; i < 10; i++) out[i] = out[i] / nq;                                          \
-}                                                                                           \
-static void boxminus_##SUFFIX(const REAL *x1, const REAL *x0, int n, REAL *d) {             \
-    int i;                                                                                  \
-    for (i = 0; i < 6; i++) d[i] = x1[i] - x0[i];                                           \
-    REAL w1 = x0[6], a1 = -x0[7], b1 = -x0[8], c1 = -x0[9];   /* conj(q0) * q1 */           \
-    REAL w2 = x1[6], a2 = x1[7], b2 = x1[8], c2 = x1[9];                                    \
-    REAL qw = w1 * w2 - a1 * a2 - b1 * b2 - c1 * c2;                                        \
-    REAL qx = w1 * a2 + a1 * w2 + b1 * c2 - c1 * b2;                                        \
-    REAL qy = w1 * b2 - a1 * c2 + b1 * w2 + c1 * a2;                                        \
-    REAL qz = w1 * c2 + a1 * b2 - b1 * a2 + c1 * w2;                                        \
-    if (qw < 0) { qw = -qw; qx = -qx; qy = -qy; qz = -qz; }   /* quat_canonical */          \
-    REAL n2 = qx * qx + qy * qy + qz * qz, k;                                               \
-    if (n2 < (REAL)1e-10) k = (REAL)2.0 / qw * (1 - n2 / (3 * qw * qw));                    \
-    else { REAL nn = (REAL)sqrt(n2); k = (REAL)2.0 * (REAL)atan2(nn, qw) / nn; }            \
-    d[6] = k * qx; d[7] = k * qy; d[8] = k * qz;                                            \
-    for (i = 10; i < n; i++) d[i - 1] = x1[i] - x0[i];                                      \
-}                                                                                           \
-void rollout_##SUFFIX(int B, int A, int H, int n, int m, int T, int P, int rotor,          \
-                      double omega0, double dt, const REAL *theta, const int64_t *tau,      \
-                      const REAL *x0, const REAL *up0, const REAL *xbar, const REAL *ubar,  \
-                      const REAL *K, const REAL *kff, const REAL *alphas, const REAL *lo,   \
-                      const REAL *hi, REAL *xs, REAL *us) {                                 \
-    int d = n - 1, D = d + m, b, a, k, i, j;                                                \
-    REAL dz[32], up[8];                                                                     \
-    for (b = 0; b < B; b++)                                                                 \
-        for (a = 0; a < A; a++) {                                                           \
-            REAL *xo = xs + (int64_t)(b * A + a) * (H + 1) * n;                             \
-            REAL *uo = us + (int64_t)(b * A + a) * H * m;                                   \
-            REAL alpha = alphas[a];                                                         \
-            for (i = 0; i < n; i++) xo[i] = x0[b * n + i];                                  \
-            for (j = 0; j < m; j++) up[j] = up0[b * m + j];                                 \
-            for (k = 0; k < H; k++) {                                                       \
-                const REAL *xk = xo + k * n;                                                \
-                const REAL *ubp = k == 0 ? up0 + b * m : ubar + ((int64_t)b * H + k - 1) * m; \
-                const REAL *ub = ubar + ((int64_t)b * H + k) * m;                           \
-                const REAL *Kk = K + ((int64_t)b * H + k) * m * D;                          \
-                const REAL *kk = kff + ((int64_t)b * H + k) * m;                            \
-                const REAL *lk = lo + ((int64_t)b * H + k) * m, *hk = hi + ((int64_t)b * H + k) * m; \
-                boxminus_##SUFFIX(xk, xbar + ((int64_t)b * (H + 1) + k) * n, n, dz);        \
-                for (j = 0; j < m; j++) dz[d + j] = up[j] - ubp[j];                         \
-                for (i = 0; i < m; i++) {                                                   \
-                    REAL s = 0;                                                             \
-                    for (j = 0; j < D; j++) s += Kk[i * D + j] * dz[j];                     \
-                    REAL v = ub[i] + alpha * kk[i] + s;                                     \
-                    v = v < lk[i] ? lk[i] : v;                                              \
-                    v = v > hk[i] ? hk[i] : v;                                              \
-                    uo[k * m + i] = v;                                                      \
-                    up[i] = v;                                                              \
-                }                                                                           \
-                int64_t t = tau[(int64_t)b * H + k];                                        \
-                t = t < 0 ? 0 : (t > T - 1 ? T - 1 : t);                                    \
-                rk4_##SUFFIX(xk, uo + k * m, theta + t * P, rotor, (REAL)omega0, n, (REAL)dt, \
-                             xo + (k + 1) * n);                                             \
-            }                                                                               \
-        }                                                                                   \
-}
-
-#define DEFINE_LINEARIZE(REAL, SUFFIX)                                                      \
-static void boxplus_##SUFFIX(const REAL *x, const REAL *dx, int n, REAL *y) {               \
-    int i;                                                                                  \
-    for (i = 0; i < 6; i++) y[i] = x[i] + dx[i];                                            \
-    REAL px = dx[6], py = dx[7], pz = dx[8];                  /* quat_exp */                \
-    REAL th2 = px * px + py * py + pz * pz, w2, k;                                          \
-    if (th2 < (REAL)1e-10) { w2 = 1 - th2 / 8; k = (REAL)0.5 - th2 / 48; }                  \
-    else { REAL th = (REAL)sqrt(th2); w2 = (REAL)cos((REAL)0.5 * th); k = (REAL)sin((REAL)0.5 * th) / th; } \
-    REAL a2 = k * px, b2 = k * py, c2 = k * pz;                                             \
-    REAL w1 = x[6], a1 = x[7], b1 = x[8], c1 = x[9];          /* q * exp(dphi) */           \
-    y[6] = w1 * w2 - a1 * a2 - b1 * b2 - c1 * c2;                                           \
-    y[7] = w1 * a2 + a1 * w2 + b1 * c2 - c1 * b2;                                           \
-    y[8] = w1 * b2 - a1 * c2 + b1 * w2 + c1 * a2;                                           \
-    y[9] = w1 * c2 + a1 * b2 - b1 * a2 + c1 * w2;                                           \
-    for (i = 10; i < n; i++) y[i] = x[i] + dx[i - 1];                                       \
-}                                                                                           \
-void linearize_##SUFFIX(int N, int n, int m, int T, int P, int rotor, double omega0,        \
-                        double dt, double h, const REAL *theta, const int64_t *tau,         \
-                        const REAL *x, const REAL *u, REAL *xn, REAL *A, REAL *Bm) {        \
-    int d = n - 1, D = d + m, r, j, i, sgn;                                                 \
-    REAL dx[16], xp[14], up[8], yp[14], e[2][16];                                           \
-    for (r = 0; r < N; r++) {                                                               \
-        const REAL *xr = x + (int64_t)r * n, *ur = u + (int64_t)r * m;                      \
-        int64_t t = tau[r];                                                                 \
-        t = t < 0 ? 0 : (t > T - 1 ? T - 1 : t);                                            \
-        const REAL *th = theta + t * P;                                                     \
-        REAL *xo = xn + (int64_t)r * n;                                                     \
-        rk4_##SUFFIX(xr, ur, th, rotor, (REAL)omega0, n, (REAL)dt, xo);                     \
-        for (j = 0; j < D; j++) {                                                           \
-            for (sgn = 0; sgn < 2; sgn++) {                                                 \
-                REAL hs = sgn == 0 ? (REAL)h : -(REAL)h;                                    \
-                for (i = 0; i < d; i++) dx[i] = 0;                                          \
-                for (i = 0; i < m; i++) up[i] = ur[i];                                      \
-                if (j < d) dx[j] = hs; else up[j - d] = ur[j - d] + hs;                     \
-                boxplus_##SUFFIX(xr, dx, n, xp);                                            \
-                rk4_##SUFFIX(xp, up, th, rotor, (REAL)omega0, n, (REAL)dt, yp);             \
-                boxminus_##SUFFIX(yp, xo, n, e[sgn]);                                       \
-            }                                                                               \
-            for (i = 0; i < d; i++) {                                                       \
-                REAL v = (e[0][i] - e[1][i]) / (2 * (REAL)h);                               \
-                if (j < d) A[((int64_t)r * d + i) * d + j] = v;                             \
-                else Bm[((int64_t)r * d + i) * m + (j - d)] = v;                            \
-            }                                                                               \
-        }                                                                                   \
-    }                                                                                       \
-}
-
-#define DEFINE_STEP(REAL, SUFFIX)                                                           \
-void step_##SUFFIX(int N, int n, int T, int P, int rotor, double omega0, double dt,         \
-                   const REAL *theta, const int64_t *tau, const REAL *x, const REAL *u,     \
-                   REAL *out) {                                                             \
-    int r;                                                                                  \
-    for (r = 0; r < N; r++) {                                                               \
-        int64_t t = tau ? tau[r] : 0;                                                       \
-        t = t < 0 ? 0 : (t > T - 1 ? T - 1 : t);                                            \
-        rk4_##SUFFIX(x + (int64_t)r * n, u + (int64_t)r * 4, theta + t * P, rotor,          \
-                     (REAL)omega0, n, (REAL)dt, out + (int64_t)r * n);                      \
-    }                                                                                       \
-}
-
-DEFINE_ROLLOUT(double, f64)
-DEFINE_ROLLOUT(float, f32)
-DEFINE_STEP(double, f64)
-DEFINE_STEP(float, f32)
-DEFINE_LINEARIZE(double, f64)
-DEFINE_LINEARIZE(float, f32)
-"""
-
-_LIBS: dict[str, ctypes.CDLL | None] = {}
-_LOCK = threading.Lock()
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("HELI_TORCH_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "heli_torch")
-    try:
-        Path(root).mkdir(parents=True, exist_ok=True)
-        if os.access(root, os.W_OK):
-            return Path(root)
-    except OSError:
-        pass
-    return Path(tempfile.gettempdir())
-
-
-def _machine_tag() -> str:
-    """What identifies this CPU for a library built with ``-march=native`` (the cache may
-    be a shared home directory): the model name and feature flags of /proc/cpuinfo, else
-    what :mod:`platform` knows."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            info = [ln for ln in f.read().split("\n\n")[0].splitlines() if ln.startswith(("model name", "flags"))]
-        if info:
-            return "\n".join(info)
-    except OSError:
-        pass
-    import platform
-
-    return platform.machine() + platform.processor()
-
-
-def _build(name: str, source: str, signatures: dict, flags: tuple[str, ...] | None = None) -> ctypes.CDLL | None:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if cc is None:
-        return None
-    # default -ffp-contract=off: no fused multiply-adds, the rounding of the torch code
-    flags = ["-O2", "-fPIC", "-shared", "-ffp-contract=off"] if flags is None else ["-fPIC", "-shared", *flags]
-    key = source + cc + sys.platform + " ".join(flags)
-    if any(f.startswith(("-march=native", "-mcpu=native", "-mtune=native")) for f in flags):
-        key += _machine_tag()  # the library only runs on this kind of CPU
-    tag = hashlib.sha256(key.encode()).hexdigest()[:16]
-    out = _cache_dir() / f"heli_torch_{name}_{tag}.so"
-    if not out.exists():
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / f"{name}.c"
-            src.write_text(source)
-            so = Path(tmp) / f"{name}.so"
-            cmd = [cc, *flags, "-o", str(so), str(src), "-lm"]
-            res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-            if res.returncode != 0:
-                warnings.warn(f"heli_torch: native {name} not built ({cc}): {res.stderr.strip()[:500]}")
-                return None
-            tmp_out = out.with_suffix(f".{os.getpid()}.tmp")
-            shutil.copyfile(so, tmp_out)
-            os.replace(tmp_out, out)
-    lib = ctypes.CDLL(str(out))
-    for fname, argtypes in signatures.items():
-        fn = getattr(lib, fname)
-        fn.restype = None
-        fn.argtypes = argtypes
-    return lib
+# The C source is heli_torch/native/src/crude.c, built by heli_torch.native (one build,
+# cache and switch for every kernel).
 
 
 def load_native(name: str, source: str, signatures: dict, flags: tuple[str, ...] | None = None) -> ctypes.CDLL | None:
-    """Compile C ``source`` with the system compiler (once; cached by its hash under
-    ``$HELI_TORCH_CACHE`` or ``~/.cache/heli_torch``) and load it with ctypes, the
-    functions typed by ``signatures {name: argtypes}``. None where it cannot be built
-    or ``HELI_TORCH_NATIVE=0``: callers then run their torch code. ``flags``: compiler
-    options instead of the default ``-O2 -ffp-contract=off`` (part of the cache key,
-    with the CPU's identity where they hold ``-march=native``); ``name`` keys the
-    loaded library for the process, so one name is built with one set of flags."""
-    if name in _LIBS:
-        return _LIBS[name]
-    with _LOCK:
-        if name not in _LIBS:
-            lib = None
-            if os.environ.get("HELI_TORCH_NATIVE", "1") not in ("0", "false", "False", "no"):
-                try:
-                    lib = _build(name, source, signatures, None if flags is None else tuple(flags))
-                except (OSError, subprocess.SubprocessError, AttributeError) as e:
-                    warnings.warn(f"heli_torch: native {name} unavailable ({e}); using torch")
-            _LIBS[name] = lib
-    return _LIBS[name]
+    """Compile C ``source`` (a string) and load it with ctypes, the functions typed by
+    ``signatures {name: argtypes}``, through :mod:`heli_torch.native` (its private
+    verified cache, compile timeout and ``HELI_TORCH_NATIVE`` switch); None where it
+    cannot be built or native code is off: callers then run their torch code.
+    ``flags``: compiler options instead of the default ``-O2 -ffp-contract=off``. The
+    library kernels of heli_torch are C files of :mod:`heli_torch.native` instead."""
+    from .. import native
 
-
-_I, _D, _P = ctypes.c_int, ctypes.c_double, ctypes.c_void_p
-_SIGNATURES = {
-    **{f"rollout_{s}": [_I] * 8 + [_D] * 2 + [_P] * 13 for s in ("f64", "f32")},
-    **{f"linearize_{s}": [_I] * 6 + [_D] * 3 + [_P] * 7 for s in ("f64", "f32")},
-    **{f"step_{s}": [_I] * 5 + [_D] * 2 + [_P] * 5 for s in ("f64", "f32")},
-}
+    return native.load_source(name, source, signatures, flags)
 
 
 def _native() -> ctypes.CDLL | None:
-    """The compiled crude-model library (None: disabled or no compiler)."""
-    return load_native("crude", _C_SOURCE, _SIGNATURES)
+    """The compiled crude-model library to use (None: native code off, no compiler, or
+    measured slower than :meth:`CrudeKernel.torch_step` here)."""
+    from .. import native
+
+    return native.get("crude")
 
 
 def native_available() -> bool:
     """Whether :meth:`CrudeKernel.closed_loop_rollout` runs natively here."""
     return _native() is not None
+
+
+def _probe() -> tuple[float, float]:
+    """Seconds of :meth:`CrudeKernel.step` natively and in torch, 64 states of the
+    default crude model (the controller's batch of line-search rollouts is of that
+    order), the best of 5."""
+    import time
+
+    model = CrudeModel()
+    kern = CrudeKernel(model, torch.float64)
+    g = torch.Generator().manual_seed(0)
+    x = torch.zeros(64, 13, dtype=torch.float64)
+    x[:, 6] = 1.0
+    x[:, 3:6] = torch.randn(64, 3, generator=g, dtype=torch.float64)
+    u = 0.3 * torch.randn(64, 4, generator=g, dtype=torch.float64)
+    best = [float("inf"), float("inf")]
+    for _ in range(5):
+        for i, f in enumerate((kern.step, kern.torch_step)):
+            t0 = time.perf_counter()
+            for _ in range(4):
+                f(x, u, 0.05)
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best[0], best[1]
+
+
+def _register() -> None:
+    from .. import native
+
+    native.register_probe("crude", _probe)
+
+
+_register()

@@ -3,284 +3,55 @@
 The alignment recursions run over the demo frame ``j``; each row ``R[j, :]`` depends
 only on the previous row, so the loop over hidden steps ``t`` has no carried
 dependence and vectorises (SIMD, with glibc's vector ``exp``/``log`` where present).
-The kernels are plain C, compiled lazily with the system C compiler on first use
-(about a second), cached under ``$HELI_TORCH_BUILD_DIR`` (default
-``~/.cache/heli_torch/kernels``), and called through ``ctypes`` on raw tensor
-pointers; ctypes releases the GIL, so demos run in parallel threads.
-``HELI_TORCH_NO_KERNELS=1`` disables them. When no compiler is available,
-:func:`load` returns ``None`` and the pure-torch path is used (the tests check the
-two paths agree).
+The kernels are the C file ``heli_torch/native/src/align.c`` (with ``align_impl.h``),
+built on first use by :mod:`heli_torch.native` (its one build, private verified cache
+and ``HELI_TORCH_NATIVE`` switch; the former ``HELI_TORCH_NO_KERNELS=1`` still turns
+all native code off) and called through ``ctypes`` on raw tensor pointers; ctypes
+releases the GIL, so demos run in parallel threads. When they cannot run (no
+compiler, native code off, or measured slower than the torch path on this machine),
+:func:`load` returns ``None`` and the pure-torch path is used (the tests check the two
+paths agree).
 
 One kernel call handles one demo: cost rows ``C (n, T)`` with row stride ``ldc`` (the
 hard DP also takes banded rows, ``C[j, t]`` stored at ``j ldc + t - coff[j]``),
 negative log step probabilities ``nl (S,)`` (``nl[s-1] = -log d_s``), the cells of
-row ``j`` restricted to ``[lo[j], hi[j])`` (every other cell is +inf).
+row ``j`` restricted to ``[lo[j], hi[j])`` (every other cell is +inf); the recursions
+are written at the top of each function in ``align_impl.h``.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import platform
-import subprocess
-import tempfile
-import threading
-import warnings
-from pathlib import Path
 
-# ``real``, ``SFX``, ``EXP``, ``LOG``, ``XMIN`` are substituted per dtype.
-# Weights exp(x) are evaluated as exp(max(x, XMIN)): a weight below exp(-100) (double)
-# or exp(-80) (float) relative to the largest one, far below the rounding of the sums
-# it enters, comes out as that floor instead of its true value; this keeps the vector
-# exp off its slow path for large negative arguments (about 10x slower). The clamp is
-# applied to the candidate (a = min(a, m + |XMIN| gamma)), not to x, because gcc turns
-# exp(max(x, c)) back into a blend of exp(x). Unreachable cells (+inf) are masked
-# separately and stay exact zeros / infinities.
-_TEMPLATE = r"""
-/* hard_dp: R[j,t] = C[j,t] + min_s (R[j-1,t-s] + nl[s-1]), row 0: C[0,t] + b0[t];
-   choice[j*T+t] = the minimising s (smallest on ties); end: argmin_t R[n-1,t] + bend[t]
-   (first on ties); backtrack into tau. buf: 2*(S+T) reals. Returns the path cost
-   (+inf when no path exists; tau is then left as -1).
-   Banded storage: with coff != NULL, row j of C and of choice holds t = coff[j] + w
-   (row strides ldc and ldch), i.e. C[j,t] = C[j*ldc + t - coff[j]]; dense: coff = NULL. */
-real hard_dp_SFX(const real* C, int64_t ldc, const int64_t* coff, int64_t n, int64_t T, int64_t S,
-                 const real* nl, const real* b0, const real* bend,
-                 const int64_t* lo, const int64_t* hi,
-                 real* buf, int8_t* choice, int64_t ldch, int64_t* tau)
-{
-    const real inf = (real)INFINITY;
-    for (int64_t i = 0; i < 2 * (S + T); i++) buf[i] = inf;
-    real* prev = buf + S;             /* left pad of S infs: R[j-1, t-s] for t-s < 0 */
-    real* cur = buf + (S + T) + S;
-    int64_t plo = lo[0], phi = hi[0]; /* range written in prev */
-    int64_t clo = 0, chi = 0;         /* range written in cur (stale, to reset) */
-    const real* C0 = C - (coff ? coff[0] : 0);
-    for (int64_t t = plo; t < phi; t++) prev[t] = C0[t] + b0[t];
-    for (int64_t j = 1; j < n; j++) {
-        for (int64_t t = clo; t < chi; t++) cur[t] = inf;
-        const int64_t l = lo[j], h = hi[j];
-        const int64_t oj = coff ? coff[j] : 0;
-        const real* restrict Cj = C + j * ldc - oj;
-        const real* restrict pv = prev;
-        real* restrict cu = cur;
-        int8_t* restrict ch = choice + j * ldch - oj;
-        const real nl0 = nl[0];
-        for (int64_t t = l; t < h; t++) { cu[t] = pv[t - 1] + nl0; ch[t] = 1; }
-        for (int64_t s = 2; s <= S; s++) {
-            const real nls = nl[s - 1];
-            const int8_t si = (int8_t)s;
-            for (int64_t t = l; t < h; t++) {
-                const real c = pv[t - s] + nls;
-                const int take = c < cu[t];
-                cu[t] = take ? c : cu[t];
-                ch[t] = take ? si : ch[t];
-            }
-        }
-        for (int64_t t = l; t < h; t++) cu[t] += Cj[t];
-        real* tmp = prev; prev = cur; cur = tmp;
-        clo = plo; chi = phi; plo = l; phi = h;
-    }
-    real best = inf;
-    int64_t arg = -1;
-    for (int64_t t = plo; t < phi; t++) {
-        const real c = prev[t] + bend[t];
-        if (c < best) { best = c; arg = t; }
-    }
-    for (int64_t j = 0; j < n; j++) tau[j] = -1;
-    if (arg < 0) return inf;
-    tau[n - 1] = arg;
-    for (int64_t j = n - 1; j > 0; j--) tau[j - 1] = tau[j] - choice[j * ldch + tau[j] - (coff ? coff[j] : 0)];
-    return best;
-}
-
-/* soft_forward: R[j,t] = C[j,t] + softmin_gamma_s (R[j-1,t-s] + nl[s-1]),
-   softmin_gamma(a) = m - gamma log sum_s exp(-(a_s - m)/gamma), m = min_s a_s.
-   Each row is stored shifted by its minimum, Rs[j,t] = R[j,t] - O_j with
-   O_j = O_{j-1} + delta[j] (so float32 keeps the local precision of long demos).
-   Rs: n rows of stride ldr (= T + 2S), data at offset S, pre-filled with +inf.
-   delta: n reals out. work: 2*T reals. */
-void soft_forward_SFX(const real* C, int64_t ldc, int64_t n, int64_t T, int64_t S,
-                      const real* nl, const real* b0, real gamma,
-                      const int64_t* lo, const int64_t* hi, real* R, int64_t ldr,
-                      real* delta, real* work)
-{
-    const real inf = (real)INFINITY;
-    const real ig = (real)1 / gamma;
-    const real cap_off = -(real)XMIN * gamma;
-    real* restrict m = work;
-    real* restrict acc = work + T;
-    for (int64_t j = 0; j < n; j++) {
-        const int64_t l = lo[j], h = hi[j];
-        real* restrict Rc = R + j * ldr + S;
-        const real* restrict Cj = C + j * ldc;
-        if (j == 0) {
-            for (int64_t t = l; t < h; t++) Rc[t] = Cj[t] + b0[t];
-        } else {
-            const real* restrict Rp = R + (j - 1) * ldr + S;
-            for (int64_t t = l; t < h; t++) m[t] = Rp[t - 1] + nl[0];
-            for (int64_t s = 2; s <= S; s++) {
-                const real nls = nl[s - 1];
-                for (int64_t t = l; t < h; t++) { const real c = Rp[t - s] + nls; m[t] = c < m[t] ? c : m[t]; }
-            }
-            /* an unreachable cell (m = +inf) is flagged by acc < 0 and gets R = +inf */
-            for (int64_t t = l; t < h; t++) { acc[t] = m[t] == inf ? (real)-1 : (real)0; m[t] = m[t] == inf ? (real)0 : m[t]; }
-            for (int64_t s = 1; s <= S; s++) {
-                const real nls = nl[s - 1];
-                if (nls == inf) continue;  /* a forbidden step (d_s = 0) has exactly zero weight */
-                #pragma omp simd
-                for (int64_t t = l; t < h; t++) {
-                    const real a = Rp[t - s] + nls, cap = m[t] + cap_off;  /* exp argument >= XMIN */
-                    acc[t] += EXP((m[t] - (a < cap ? a : cap)) * ig);
-                }
-            }
-            #pragma omp simd
-            for (int64_t t = l; t < h; t++) Rc[t] = acc[t] < (real)0 ? inf : Cj[t] + m[t] - gamma * LOG(acc[t]);
-        }
-        real mn = inf;
-        #pragma omp simd reduction(min:mn)
-        for (int64_t t = l; t < h; t++) mn = Rc[t] < mn ? Rc[t] : mn;
-        mn = mn == inf ? (real)0 : mn;
-        for (int64_t t = l; t < h; t++) Rc[t] -= mn;
-        delta[j] = mn;
-    }
-}
-
-/* soft_backward: E[j-1,t] = sum_s E[j,t+s] exp((R[j,t+s] - C[j,t+s] - R[j-1,t] - nl[s-1])/gamma),
-   the posterior occupancy propagated back (Cuturi & Blondel's E matrix for this step set),
-   with R[j] - R[j-1] = Rs[j] - Rs[j-1] + delta[j]; cnt[s-1] += the expected number of
-   steps of size s. E: same layout as R, pre-filled with 0, row n-1 set by the caller.
-   work: T + S reals. */
-void soft_backward_SFX(const real* C, int64_t ldc, int64_t n, int64_t T, int64_t S,
-                       const real* nl, real gamma, const int64_t* lo, const int64_t* hi,
-                       const real* R, const real* delta, real* E, int64_t ldr, real* cnt, real* work)
-{
-    const real inf = (real)INFINITY;
-    const real ig = (real)1 / gamma;
-    const real cap_off = -(real)XMIN * gamma;
-    real* v = work;
-    for (int64_t t = 0; t < T + S; t++) v[t] = 0;
-    for (int64_t j = n - 1; j > 0; j--) {
-        const int64_t l = lo[j], h = hi[j], lp = lo[j - 1], hp = hi[j - 1];
-        const real* Rc = R + j * ldr + S;
-        const real* Rp = R + (j - 1) * ldr + S;
-        const real* Ec = E + j * ldr + S;
-        real* Ep = E + (j - 1) * ldr + S;
-        const real* Cj = C + j * ldc;
-        const real dj = delta[j];
-        for (int64_t t = l; t < h; t++) v[t] = Rc[t] + dj - Cj[t];
-        for (int64_t s = 1; s <= S; s++) {
-            const real nls = nl[s - 1];
-            if (nls == inf) continue;  /* a forbidden step (d_s = 0) has exactly zero weight */
-            const real* es = Ec + s;
-            const real* vs = v + s;
-            real total = 0;
-            #pragma omp simd reduction(+:total)
-            for (int64_t t = lp; t < hp; t++) {
-                const real a = Rp[t] + nls, cap = vs[t] + cap_off;  /* exp argument >= XMIN */
-                const real w = es[t] * EXP((vs[t] - (a < cap ? a : cap)) * ig);
-                const real term = (es[t] > (real)0) & (Rp[t] < inf) ? w : (real)0;
-                Ep[t] += term;
-                total += term;
-            }
-            cnt[s - 1] += total;
-        }
-        for (int64_t t = l; t < h; t++) v[t] = 0;
-    }
-}
-"""
-
-_HEADER_VEC = (
-    "/* Only so that glibc's <math.h> declares the SIMD variants of exp/log (libmvec):\n"
-    "   the code is NOT compiled with -ffast-math and keeps IEEE infinities. */\n"
-    "#define __FAST_MATH__ 1\n#include <math.h>\n#undef __FAST_MATH__\n"
-)
-_HEADER_SCALAR = "#include <math.h>\n"
-_COMMON = "#include <stdint.h>\n"
-
-_FLAGS_VEC = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"]
-_FLAGS_SCALAR = ["-O3", "-fno-math-errno", "-fno-trapping-math"]
-
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_tried = False
-
-
-def _source(vector: bool) -> str:
-    body = ""
-    for real, sfx, exp, log, xmin in (("double", "f64", "exp", "log", "-100.0"), ("float", "f32", "expf", "logf", "-80.0f")):
-        body += _TEMPLATE.replace("real", real).replace("SFX", sfx).replace("EXP", exp).replace("LOG", log).replace("XMIN", xmin)
-    return (_HEADER_VEC if vector else _HEADER_SCALAR) + _COMMON + body
-
-
-def _cpu_key() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((ln for ln in f if ln.startswith("flags")), "")
-    except OSError:
-        flags = ""
-    return platform.machine() + platform.system() + flags
-
-
-def _build_dir() -> Path:
-    root = os.environ.get("HELI_TORCH_BUILD_DIR")
-    if root:
-        return Path(root)
-    cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(cache) / "heli_torch" / "kernels"
-
-
-def _compile(vector: bool) -> ctypes.CDLL | None:
-    cc = os.environ.get("CC", "cc")
-    src = _source(vector)
-    flags = (_FLAGS_VEC if vector else _FLAGS_SCALAR) + ["-fPIC", "-shared"]
-    libs = ["-lm"] + (["-lmvec"] if vector else [])
-    key = hashlib.sha256((src + " ".join(flags + libs) + cc + _cpu_key()).encode()).hexdigest()[:16]
-    out = _build_dir() / f"align_{key}.so"
-    if not out.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-            c_file = Path(tmp) / "align.c"
-            c_file.write_text(src)
-            so_tmp = Path(tmp) / "align.so"
-            res = subprocess.run([cc, *flags, str(c_file), "-o", str(so_tmp), *libs], capture_output=True, text=True)
-            if res.returncode != 0:
-                raise RuntimeError(res.stderr[-2000:])
-            os.replace(so_tmp, out)  # atomic: concurrent builders race harmlessly
-    lib = ctypes.CDLL(str(out))
-    _declare(lib)
-    return lib
-
-
-def _declare(lib: ctypes.CDLL) -> None:
-    P, I = ctypes.c_void_p, ctypes.c_int64
-    for sfx, real in (("f64", ctypes.c_double), ("f32", ctypes.c_float)):
-        f = getattr(lib, f"hard_dp_{sfx}")
-        f.argtypes = [P, I, P, I, I, I, P, P, P, P, P, P, P, I, P]
-        f.restype = real
-        f = getattr(lib, f"soft_forward_{sfx}")
-        f.argtypes = [P, I, I, I, I, P, P, real, P, P, P, I, P, P]
-        f.restype = None
-        f = getattr(lib, f"soft_backward_{sfx}")
-        f.argtypes = [P, I, I, I, I, P, real, P, P, P, P, P, I, P, P]
-        f.restype = None
+from .. import native
 
 
 def load() -> ctypes.CDLL | None:
-    """The compiled kernel library, built on first call; ``None`` when unavailable."""
-    global _lib, _tried
-    with _lock:
-        if _tried:
-            return _lib
-        _tried = True
-        if os.environ.get("HELI_TORCH_NO_KERNELS", "") not in ("", "0"):
-            return None
-        errors = []
-        for vector in (True, False):  # vector build first; plain C99 if libmvec/-march fail
-            try:
-                _lib = _compile(vector)
-                return _lib
-            except (OSError, RuntimeError) as err:
-                errors.append(str(err))
-        warnings.warn("heli_torch alignment kernels could not be compiled; using the torch path. " + errors[-1][:500])
-        return None
+    """The compiled kernel library to use, built on first call; ``None`` when unavailable."""
+    return native.get("align")
+
+
+def _probe() -> tuple[float, float]:
+    """Seconds of one hard and one soft alignment (value and posterior) of 2 demos x 150
+    frames onto 400 hidden steps, kernel and torch path, the best of 3."""
+    import time
+
+    import torch
+
+    from .alignment import hard_align, soft_alignment_posterior
+
+    g = torch.Generator().manual_seed(0)
+    C = torch.rand(2, 150, 400, generator=g, dtype=torch.float64) * 10
+    log_step = torch.log(torch.tensor([0.25, 0.5, 0.25], dtype=torch.float64))
+    lengths = torch.tensor([150, 140])
+    best = [float("inf"), float("inf")]
+    for _ in range(3):
+        for i, backend in enumerate(("kernel", "torch")):
+            t0 = time.perf_counter()
+            hard_align(C, log_step, lengths, backend=backend)
+            soft_alignment_posterior(C, log_step, lengths, gamma=1.0, backend=backend)
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best[0], best[1]
+
+
+native.register_probe("align", _probe)
