@@ -2,6 +2,9 @@
 
 Runs, in one process and interleaved per repeat (so that machine load hits all alike):
 
+- ours E-step: ``information_smoother`` exactly as the E-step of trajectory learning
+  calls it (one shared Q; the native dispatcher's pick for this machine: native code
+  where it was measured faster than the torch loop, else the torch loop);
 - ours: ``extended_smoother`` (linearised around a nominal, all t at once) with the
   parallel (associative scan) and the sequential (RTS) linear smoother, the classic
   EKF-RTS (``linearization="filter"``), and the linear smoothers alone on the
@@ -18,12 +21,14 @@ Prints microseconds per time step (the fastest of ``--repeats``) and the ratio t
 dynamax's extended smoother, and checks that the linear smoothers agree.
 
 Usage: python benchmarks/bench_smoother.py [--T 1000 6000] [--threads 1] [--repeats 3]
+       [--targets x86-64-v2 x86-64-v3 native]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
 import sys
 import time
 
@@ -37,6 +42,9 @@ def _parse():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ekf-max-T", type=int, default=1000, help="skip our per-step EKF-RTS above this T")
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--targets", nargs="*", default=None,
+                    help="native build targets timed side by side (default: x86-64-v2 x86-64-v3 native on x86-64, "
+                         "else native); the E-step row uses the one in force (HELI_TORCH_NATIVE_TARGET)")  # fmt: skip
     return ap.parse_args()
 
 
@@ -50,6 +58,7 @@ if ARGS.threads == 1:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from heli_torch import native  # noqa: E402
 from heli_torch.inference.extended import extended_smoother, linearize  # noqa: E402
 from heli_torch.inference.kalman import (  # noqa: E402
     _information_smoother_torch,
@@ -114,9 +123,17 @@ def main() -> None:
             peers["pykalman"] = pykalman
         except ImportError:
             print("# pykalman not available; pip install pykalman")
-    from heli_torch.inference._kalman_native import _lib
-
-    print(f"# ours information native: {'compiled C loops' if _lib() is not None else 'NOT AVAILABLE (torch fallback)'}")
+    targets = ARGS.targets
+    if targets is None:
+        targets = ["x86-64-v2", "x86-64-v3", "native"] if platform.machine() in ("x86_64", "AMD64") else ["native"]
+    print(f"# CPU: {_cpu()}; load average {os.getloadavg()[0]:.1f}")
+    for tgt in targets:
+        lib = native.library("kalman", tgt)
+        vb = lib.kalman_vector_bytes() if lib is not None else None
+        print(f"# ours information native [{tgt}]: " + (f"compiled, SIMD {vb} bytes" if lib is not None else
+              f"NOT AVAILABLE ({native.status()['failed'].get(('kalman', tgt), 'native code off')})"))  # fmt: skip
+    pick = native.choice("kalman")
+    print(f"# ours E-step: target {native.target()}, dispatcher picks {pick['use']} ({pick['why']})")
     rows = []
     for T in ARGS.T:
         n, k = ARGS.n, ARGS.k
@@ -141,7 +158,18 @@ def main() -> None:
         yw = torch.linalg.solve_triangular(Lr, (yt - model.e.expand(T, k))[..., None], upper=False)[..., 0]
         info = (model.F, model.c, model.Q.expand(1, n, n) if model.Q.ndim == 2 else model.Q, Hw.mT @ Hw,
                 (Hw.mT @ yw[..., None])[..., 0], model.m0, model.P0, float((yw * yw).sum()), T * k)  # fmt: skip
-        cases["ours information native"] = lambda: information_smoother(*info)
+        cases["ours E-step"] = lambda: information_smoother(*info)
+
+        def on_target(tgt):
+            def run():
+                with native.override(target=tgt, mode="on"):
+                    return information_smoother(*info)
+
+            return run
+
+        for tgt in targets:
+            if native.library("kalman", tgt) is not None:
+                cases[f"ours information native [{tgt}]"] = on_target(tgt)
         cases["ours information torch"] = lambda: _information_smoother_torch(*info)
         if T <= ARGS.ekf_max_T:
             cases["ours EKF-RTS (filter lin.)"] = lambda: extended_smoother(
@@ -196,8 +224,8 @@ def main() -> None:
                 results[name] = r
         # agreement of the linear smoothers on the same linearised model
         ours = results["ours linear parallel"]
-        checks = {name: results[name].mean.numpy()
-                  for name in ("ours linear sequential", "ours information native", "ours information torch")}
+        checks = {name: results[name].mean.numpy() for name in results
+                  if name.startswith(("ours linear sequential", "ours information", "ours E-step"))}
         if "dynamax linear serial (jit)" in results:
             checks["dynamax linear serial (jit)"] = np.asarray(results["dynamax linear serial (jit)"].smoothed_means)
             checks["dynamax linear parallel (jit)"] = np.asarray(
@@ -209,12 +237,29 @@ def main() -> None:
         base = best.get("dynamax EKS (jit, serial)")
         for name, dt in best.items():
             rows.append((T, name, dt / T * 1e6, None if base is None else dt / base, diffs.get(name)))
-    print(f"{'T':>6}  {'method':<32} {'us/step':>10} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
+    print(f"{'T':>6}  {'method':<40} {'us/step':>10} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
     for T, name, us, ratio, diff in rows:
         r = "" if ratio is None else f"{ratio:.2f}"
         d = "" if diff is None else f"{diff:.1e}"
-        print(f"{T:>6}  {name:<32} {us:>10.1f} {r:>14} {d:>15}")
+        print(f"{T:>6}  {name:<40} {us:>10.1f} {r:>14} {d:>15}")
+    print(f"# load average at the end {os.getloadavg()[0]:.1f}")
     sys.stdout.flush()
+
+
+def _cpu() -> str:
+    name, flags = platform.processor() or platform.machine(), ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for ln in f:
+                if ln.startswith("model name") and name == (platform.processor() or platform.machine()):
+                    name = ln.split(":", 1)[1].strip()
+                elif ln.startswith("flags"):
+                    flags = ln
+                    break
+    except OSError:
+        pass
+    isa = [x for x in ("avx2", "fma", "avx512f") if f" {x} " in f" {flags} "]
+    return f"{name} ({', '.join(isa) or 'no AVX2'}), {os.cpu_count()} cores"
 
 
 if __name__ == "__main__":

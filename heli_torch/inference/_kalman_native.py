@@ -23,12 +23,13 @@ them to 1e-10). Per step, with ``U_p^T U_p = P_{t|t-1}``, ``U_s^T U_s = S_t``:
              quad_t = -2 h_t^T m_{t|t-1} + m_{t|t-1}^T J_t m_{t|t-1} - v^T P_t v  (= |X v|^2),
              logdet_t = 2 sum_i log U_s[i, i]
     backward m^s_t = m_t + G_t (m^s_{t+1} - m_{t+1|t})
-             P^s_t = P_t + G_t (P^s_{t+1} - P_{t+1|t}) G_t^T (lower triangle),
-             Cov(dx_{t+1}, dx_t | y) = P^s_{t+1} G_t^T
+             Cov(dx_{t+1}, dx_t | y) = Y = P^s_{t+1} G_t^T
+             P^s_t = P_t + G_t (P^s_{t+1} - P_{t+1|t}) G_t^T = P_t + G_t (Y - F_t P_t)  (lower)
 
-No workspace in time beyond the outputs: the forward pass keeps ``m_{t+1|t}`` in
-``mean[t]``, ``P_{t+1|t}`` in ``cov[t]`` and ``G_t^T`` in ``cross[t]``, which the backward
-pass reads just before it overwrites them. A Cholesky factorisation fails where a pivot
+(the last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3`` product less
+than the first, which the torch code uses). No workspace in time beyond the outputs:
+the forward pass keeps ``m_{t+1|t}`` in ``mean[t]``, ``F_t P_t`` in ``cov[t]`` and
+``G_t^T`` in ``cross[t]``, which the backward pass reads just before it overwrites them. A Cholesky factorisation fails where a pivot
 is not > 0 (NaN included), like LAPACK's ``potrf``; its count is returned and the loop
 goes on (the outputs are then not to be trusted, as with the torch code).
 """

@@ -126,13 +126,10 @@ static void SUF(solve_ut)(int n, int ld, const REAL *restrict U, REAL *restrict 
         const REAL d0 = U[i * ld + i], d1 = U[(i + 1) * ld + i + 1];
         const REAL d2 = U[(i + 2) * ld + i + 2], d3 = U[(i + 3) * ld + i + 3];
         REAL *x = X + i * ld;
-        for (int j = 0; j < ld; j += VL) {
+        /* the sums over k < i: two vectors per row at a time (8 sums in registers) */
+        SUF(rowsum4)(ld, 0, ld, 0, i, u, ld, 1, -1, X, x, x);
+        for (int j = 0; j < ld; j += VL) {  /* then the 4 x 4 triangle */
             VEC a0 = LDV(x + j), a1 = LDV(x + ld + j), a2 = LDV(x + 2 * ld + j), a3 = LDV(x + 3 * ld + j);
-            for (int k = 0; k < i; k++) {
-                const VEC b = LDV(X + k * ld + j);
-                const REAL *uk = u + k * ld;
-                a0 -= uk[0] * b; a1 -= uk[1] * b; a2 -= uk[2] * b; a3 -= uk[3] * b;
-            }
             a0 /= d0;
             a1 -= u[i * ld + 1] * a0; a1 /= d1;
             a2 -= u[i * ld + 2] * a0; a2 -= u[(i + 1) * ld + 2] * a1; a2 /= d2;
@@ -153,12 +150,9 @@ static void SUF(solve_u)(int n, int ld, const REAL *restrict U, REAL *restrict X
         const REAL *u0 = U + i0 * ld, *u1 = u0 + ld, *u2 = u1 + ld, *u3 = u2 + ld;
         const REAL d0 = u0[i0], d1 = u1[i0 + 1], d2 = u2[i0 + 2], d3 = u3[i0 + 3];
         REAL *x = X + i0 * ld;
-        for (int j = 0; j < ld; j += VL) {
+        SUF(rowsum4)(ld, 0, ld, i + 1, n, u0, 1, ld, -1, X, x, x);  /* the sums over k > i */
+        for (int j = 0; j < ld; j += VL) {  /* then the 4 x 4 triangle */
             VEC a0 = LDV(x + j), a1 = LDV(x + ld + j), a2 = LDV(x + 2 * ld + j), a3 = LDV(x + 3 * ld + j);
-            for (int k = i + 1; k < n; k++) {
-                const VEC b = LDV(X + k * ld + j);
-                a0 -= u0[k] * b; a1 -= u1[k] * b; a2 -= u2[k] * b; a3 -= u3[k] * b;
-            }
             a3 /= d3;
             a2 -= u2[i] * a3; a2 /= d2;
             a1 -= u1[i] * a3; a1 -= u1[i - 1] * a2; a1 /= d1;
@@ -194,12 +188,19 @@ static void SUF(vm)(int n, int ld, const REAL *restrict x, const REAL *restrict 
     }
 }
 
+/* copy n elements (a row; not a memcpy call: ~300 of them per step, each a libc call) */
+static inline void SUF(copy_row)(int n, const REAL *restrict src, REAL *restrict dst) {
+    int j = 0;
+    for (; j + VL <= n; j += VL) STV(dst + j, LDV(src + j));
+    for (; j < n; j++) dst[j] = src[j];
+}
+
 static void SUF(load)(int n, int ld, const REAL *restrict src, REAL *restrict dst) {  /* unpadded -> padded */
-    for (int i = 0; i < n; i++) memcpy(dst + i * ld, src + (int64_t)i * n, sizeof(REAL) * n);
+    for (int i = 0; i < n; i++) SUF(copy_row)(n, src + (int64_t)i * n, dst + i * ld);
 }
 
 static void SUF(store)(int n, int ld, const REAL *restrict src, REAL *restrict dst) {  /* padded -> unpadded */
-    for (int i = 0; i < n; i++) memcpy(dst + (int64_t)i * n, src + i * ld, sizeof(REAL) * n);
+    for (int i = 0; i < n; i++) SUF(copy_row)(n, src + i * ld, dst + (int64_t)i * n);
 }
 
 /* the whole filter and smoother: *status = the number of failed factorisations, or -1
@@ -239,7 +240,7 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, 0, n, W + i * ld, 1, ld, 1, Ft, Qp + i * ld, Pp + i * ld);
             for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, 0, n, W + i * ld, 1, 1, Ft, Qp + i * ld, 1, Pp + i * ld);
             SUF(mirror_upper)(n, ld, Pp);
-            SUF(store)(n, ld, Pp, cov + (t - 1) * nn);
+            SUF(store)(n, ld, W, cov + (t - 1) * nn);    /* F_{t-1} P_{t-1}, for the backward pass */
             fails += SUF(chol_upper)(n, ld, Pp, Up) != 0;
             memcpy(G, W, sizeof(REAL) * mm);
             SUF(solve_ut)(n, ld, Up, G);               /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
@@ -290,14 +291,19 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             for (int i = 0; i < n; i++) mp[i] += a * gk[i];
         }
         for (int i = 0; i < n; i++) ms[i] = mp[i];
-        for (int i = 0; i < n; i++)                   /* D = P^s_{t+1} - P_{t+1|t} */
-            for (int j = 0; j < n; j++) D[i * ld + j] = Psn[i * ld + j] - cov[t * nn + i * n + j];
-        SUF(mm)(n, ld, D, ld, G, Y);                   /* Y = D G^T */
-        SUF(load)(n, ld, fcov + t * nn, X);
-        SUF(atb_lower)(n, ld, G, Y, X, Z);             /* P_t + G D G^T */
-        SUF(mirror_lower)(n, ld, Z);
-        SUF(mm)(n, ld, Psn, ld, G, Y);                 /* P^s_{t+1} G^T */
+        SUF(mm)(n, ld, Psn, ld, G, Y);                 /* Y = P^s_{t+1} G_t^T, the cross-covariance */
         SUF(store)(n, ld, Y, cross + t * nn);
+        /* D = (P^s_{t+1} - P_{t+1|t}) G_t^T = Y - F_t P_t, as P_{t+1|t} G_t^T = F_t P_t (the
+           forward pass left F_t P_t in cov[t]): one n^3 product less than forming the
+           difference first */
+        for (int i = 0; i < n; i++) {
+            const REAL *w = cov + t * nn + i * n;
+            for (int j = 0; j < n; j++) D[i * ld + j] = Y[i * ld + j] - w[j];
+            for (int j = n; j < ld; j++) D[i * ld + j] = 0;
+        }
+        SUF(load)(n, ld, fcov + t * nn, X);
+        SUF(atb_lower)(n, ld, G, D, X, Z);             /* P^s_t = P_t + G_t D */
+        SUF(mirror_lower)(n, ld, Z);
         SUF(store)(n, ld, Z, cov + t * nn);
         REAL *tmp = Psn; Psn = Z; Z = tmp;
     }
