@@ -1,0 +1,300 @@
+"""The native layer (heli_torch.native): the private cache, the verification of cached
+libraries before they are opened, the one switch, compile timeouts, the dispatcher,
+and every build target against the torch reference."""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import stat
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+from heli_torch import native
+
+HAS_CC = native.compiler() is not None
+needs_cc = pytest.mark.skipif(not HAS_CC, reason="no C compiler")
+
+
+@pytest.fixture
+def fresh(monkeypatch, tmp_path):
+    """A cache under tmp_path (HELI_TORCH_CACHE) and a process state that forgets what
+    was loaded, chosen and found; restored afterwards."""
+    monkeypatch.setenv("HELI_TORCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("HELI_TORCH_NATIVE", raising=False)
+    monkeypatch.delenv("HELI_TORCH_NO_KERNELS", raising=False)
+    monkeypatch.delenv("HELI_TORCH_NATIVE_TARGET", raising=False)
+    native._forget()
+    monkeypatch.setattr(native, "_private", [])
+    yield tmp_path
+    native._forget()
+
+
+def _mode(path: Path) -> int:
+    return stat.S_IMODE(os.lstat(path).st_mode)
+
+
+def _libfile(name: str, directory: Path) -> tuple[Path, Path]:
+    spec = native._spec(native.KERNELS[name], native.target(), 0, native.compiler())
+    return native._paths(spec, directory)
+
+
+# ----------------------------------------------------------------------------- the cache
+
+
+@needs_cc
+def test_cache_is_private_and_libraries_carry_a_manifest(fresh):
+    lib = native.library("lqr")
+    assert lib is not None
+    d = native.cache_dir()
+    assert d == fresh / "cache" / "native"
+    assert _mode(d) == 0o700 and _mode(d.parent) == 0o700 and os.lstat(d).st_uid == os.geteuid()
+    so, manifest = _libfile("lqr", d)
+    assert so.is_file() and not _mode(so) & 0o077 and not _mode(manifest) & 0o077
+    m = json.loads(manifest.read_text())
+    assert m["so_sha256"] == native._sha256_file(so)
+    assert m["compiler"] == native.compiler()[0] and m["target"] == native.target() and m["flags"]
+    assert list((d).glob(".build-*")) == []  # no build leftovers
+
+
+@needs_cc
+def test_an_existing_group_writable_or_foreign_cache_is_not_used(fresh, monkeypatch):
+    root = fresh / "cache"
+    (root / "native").mkdir(parents=True)
+    os.chmod(root / "native", 0o777)  # anyone could have planted files in it
+    d = native.cache_dir()
+    assert d is not None and d != root / "native"
+    assert d.name.startswith("heli_torch_native_") and _mode(d) == 0o700  # a private directory of this process
+    assert native.library("lqr") is not None and next(d.glob("lqr-*.so"))
+    native._forget()
+    # our own directory that nobody else can write is tightened to 0700 and used
+    os.chmod(root / "native", 0o755)
+    assert native.cache_dir() == root / "native" and _mode(root / "native") == 0o700
+    if os.geteuid() == 0:  # owned by someone else: refused, whatever its mode
+        native._forget()
+        os.chown(root / "native", 65534, 65534)
+        assert native.cache_dir() != root / "native"
+
+
+def test_no_writable_home_gives_a_private_directory_not_a_shared_path(fresh, monkeypatch):
+    monkeypatch.delenv("HELI_TORCH_CACHE")
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", "/dev/null")
+    d = native.cache_dir()
+    assert d is not None and d.name.startswith("heli_torch_native_")
+    assert _mode(d) == 0o700 and os.lstat(d).st_uid == os.geteuid()
+    assert native.cache_dir() == d  # one per process
+
+
+@needs_cc
+@pytest.mark.parametrize("attack", ["planted", "corrupt", "manifest", "symlink", "writable"])
+def test_a_planted_or_corrupt_library_is_refused(fresh, attack):
+    """A library that is not what this process built is never opened (its constructor
+    would run): it is rebuilt, with a warning naming it."""
+    d = native.cache_dir()
+    spec = native._spec(native.KERNELS["lqr"], native.target(), 0, native.compiler())
+    # built with its manifest but not opened in this process (dlopen would hand back an
+    # already loaded library of the same path without reading the file again)
+    so = native._compile(native.KERNELS["lqr"], spec, d)
+    so, manifest = native._paths(spec, d)
+    assert native._verified(so, manifest, spec) == (True, "")
+    marker = fresh / "constructor_ran"
+    evil = fresh / "evil.c"
+    evil.write_text(
+        '#include <stdio.h>\n'
+        f'__attribute__((constructor)) static void run(void) {{ FILE *f = fopen("{marker}", "w"); if (f) fclose(f); }}\n'
+        "void backward_f64(void) {}\nvoid backward_f32(void) {}\n"
+    )
+    evil_so = fresh / "evil.so"
+    subprocess.run([native.compiler()[0], "-shared", "-fPIC", "-o", str(evil_so), str(evil)], check=True)
+    if attack == "planted":  # another library in its place, no manifest
+        manifest.unlink()
+        os.replace(evil_so, so)
+    elif attack == "corrupt":  # flipped bytes, manifest unchanged
+        data = bytearray(so.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (fresh / "corrupt.so").write_bytes(bytes(data))
+        os.chmod(fresh / "corrupt.so", 0o700)
+        os.replace(fresh / "corrupt.so", so)
+    elif attack == "manifest":  # a planted library with a manifest claiming it
+        os.replace(evil_so, so)
+        m = json.loads(manifest.read_text())
+        m["so_sha256"] = "0" * 64
+        manifest.write_text(json.dumps(m))
+    elif attack == "symlink":  # a link to a library elsewhere
+        so.unlink()
+        so.symlink_to(evil_so)
+    else:  # a library anyone may rewrite
+        os.chmod(so, 0o666)
+    native._forget()
+    with pytest.warns(UserWarning, match="refused"):
+        lib = native.library("lqr")
+    assert lib is not None and not marker.exists()  # never opened
+    assert not so.is_symlink() and native._verified(so, manifest, spec) == (True, "")  # rebuilt in its place
+
+
+# ----------------------------------------------------------------------------- the switch, timeouts
+
+
+def test_one_switch_turns_every_kernel_off(fresh, monkeypatch):
+    from heli_torch.control._native import _lib as lqr_lib
+    from heli_torch.dynamics.fast import native_available
+    from heli_torch.inference import _align_kernels, _kalman_native
+
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
+    assert not native.enabled()
+    assert _align_kernels.load() is None and _kalman_native._lib() is None and lqr_lib() is None
+    assert not native_available()
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "auto")
+    monkeypatch.setenv("HELI_TORCH_NO_KERNELS", "1")  # the alignment kernels' former switch: all off too
+    assert not native.enabled() and _kalman_native._lib() is None
+    monkeypatch.delenv("HELI_TORCH_NO_KERNELS")
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "kalman=torch")
+    assert native.mode("kalman") == "off" and native.mode("align") == "auto"
+    assert _kalman_native._lib() is None
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "kalman=fast")
+    with pytest.raises(ValueError, match="HELI_TORCH_NATIVE"):
+        native.mode()
+
+
+def test_a_compile_that_hangs_times_out_and_torch_runs(fresh, monkeypatch):
+    cc = fresh / "slowcc"
+    cc.write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then echo slowcc 1.0; exit 0; fi\nsleep 30\n")
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setenv("HELI_TORCH_NATIVE_TIMEOUT", "1")
+    with pytest.warns(UserWarning, match="timed out"):
+        assert native.library("kalman", "generic") is None
+    assert native.library("kalman", "generic") is None  # not retried in this process
+    assert native.choice("kalman", "generic")["use"] == "torch"
+
+
+def test_a_failed_build_warns_once_and_torch_runs(fresh, monkeypatch):
+    cc = fresh / "badcc"
+    cc.write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then echo badcc 1.0; exit 0; fi\necho 'no such thing' >&2; exit 1\n")
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    from heli_torch.inference.kalman import _information_smoother_torch, information_smoother
+    from heli_torch.inference._kalman_native import probe_problem
+
+    args = probe_problem(4, 3, 2)
+    with pytest.warns(UserWarning, match="no such thing"):
+        res = information_smoother(*args)
+    ref = _information_smoother_torch(*args)
+    assert all(torch.equal(a, b) for a, b in zip(res, ref))
+
+
+# ----------------------------------------------------------------------------- the dispatcher
+
+
+@needs_cc
+def test_the_dispatcher_measures_once_caches_and_can_be_overridden(fresh, monkeypatch):
+    calls = []
+
+    def slow_native():
+        calls.append(1)
+        return 2.0, 1.0  # native measured slower
+
+    monkeypatch.setitem(native._probes, "lqr", slow_native)
+    from heli_torch.control._native import _lib
+
+    assert native.library("lqr") is not None
+    assert _lib() is None and native.choice("lqr")["use"] == "torch"
+    assert _lib() is None and len(calls) == 1  # measured once
+    saved = json.loads((native.cache_dir() / "choices.json").read_text())
+    assert [v["use"] for k, v in saved.items() if k.startswith("lqr:")] == ["torch"]
+    native._forget()
+    assert _lib() is None and len(calls) == 1  # once per machine: read back from the cache
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "lqr=on")  # overridden: native without measuring
+    assert _lib() is not None
+
+
+@needs_cc
+def test_native_is_picked_where_it_is_faster(fresh):
+    """The real probes on this machine: each kernel is measured against its torch code
+    (the kernels are several times faster here; a loaded machine could flip a close call,
+    which is what the dispatcher is for)."""
+    for name in ("crude", "kalman"):
+        c = native.choice(name)
+        assert c["use"] in ("native", "torch") and c["native_s"] > 0 and c["torch_s"] > 0
+        assert (c["use"] == "native") == (c["native_s"] <= c["torch_s"])
+
+
+# ----------------------------------------------------------------------------- the targets
+
+
+def _targets():
+    import platform
+
+    return ["x86-64-v2", "x86-64-v3", "native"] if platform.machine() == "x86_64" else ["native"]
+
+
+def _cpu_has(flags: tuple[str, ...]) -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            line = next(ln for ln in f if ln.startswith("flags"))
+    except (OSError, StopIteration):
+        return False
+    return all(f" {x}" in line for x in flags)
+
+
+_RUNS = {"x86-64-v2": ("sse4_2", "popcnt"), "x86-64-v3": ("avx2", "fma", "bmi2"), "native": ()}
+
+
+@needs_cc
+@pytest.mark.parametrize("tgt", _targets())
+def test_every_target_builds_and_agrees_with_torch(tgt):
+    """The smoother and the alignment kernels (the ones whose code depends on the
+    target's vector width) built for each target give the torch results."""
+    if not _cpu_has(_RUNS[tgt]):
+        pytest.skip(f"this CPU cannot run {tgt}")
+    from heli_torch.inference._kalman_native import probe_problem
+    from heli_torch.inference.alignment import hard_align, soft_alignment_posterior
+    from heli_torch.inference.kalman import _information_smoother_torch, information_smoother
+
+    lib = native.library("kalman", tgt)
+    assert lib is not None
+    vb = lib.kalman_vector_bytes()
+    want = {"x86-64-v2": 16, "x86-64-v3": 32}.get(tgt, 64 if _cpu_has(("avx512f",)) else 32 if _cpu_has(("avx",)) else 16)
+    assert vb == want  # the SIMD width of the target, not a fixed 512 bits
+    args = probe_problem(9, 37, 17, seed=3)
+    ref = _information_smoother_torch(*args)
+    with native.override(target=tgt, mode="on"):
+        res = information_smoother(*args)
+        for a, b in zip(res, ref):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+        g = torch.Generator().manual_seed(5)
+        C = torch.rand(3, 20, 45, generator=g, dtype=torch.float64) * 10
+        log_step = torch.log(torch.tensor([0.2, 0.5, 0.3], dtype=torch.float64))
+        lengths = torch.tensor([20, 17, 12])
+        a = hard_align(C, log_step, lengths, backend="kernel")
+        b = hard_align(C, log_step, lengths, backend="torch")
+        assert torch.equal(a.tau, b.tau) and torch.allclose(a.cost, b.cost, rtol=1e-13, atol=0)
+        p = soft_alignment_posterior(C, log_step, lengths, gamma=0.5, backend="kernel")
+        q = soft_alignment_posterior(C, log_step, lengths, gamma=0.5, backend="torch")
+        assert torch.allclose(p.value, q.value, rtol=1e-12, atol=0)
+        assert torch.allclose(p.occupancy, q.occupancy, atol=1e-12)
+
+
+def test_load_native_keeps_its_signature_over_the_one_build(fresh, monkeypatch):
+    """``heli_torch.dynamics.fast.load_native`` (C source as a string) builds through
+    the same cache and switch."""
+    from heli_torch.dynamics.fast import load_native
+
+    src = "void twice(int n, double *x) { for (int i = 0; i < n; i++) x[i] *= 2; }\n"
+    sig = {"twice": [ctypes.c_int, ctypes.c_void_p]}
+    if not HAS_CC:
+        assert load_native("probe_twice", src, sig) is None
+        return
+    lib = load_native("probe_twice", src, sig)
+    x = torch.arange(3, dtype=torch.float64)
+    lib.twice(3, ctypes.c_void_p(x.data_ptr()))
+    assert x.tolist() == [0.0, 2.0, 4.0]
+    assert list(native.cache_dir().glob("src-probe_twice-*.json"))
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
+    native._forget()
+    assert load_native("probe_twice", src, sig) is None
