@@ -14,6 +14,10 @@ Sizes: flip (5 demos x 500 frames x 1000 hidden steps x 13 features) and airshow
 
     .venv/bin/python benchmarks/bench_alignment.py                # both sizes
     .venv/bin/python benchmarks/bench_alignment.py --sizes flip   # quick (~1 min)
+
+Rows ``[x86-64-v2]``, ``[x86-64-v3]``, ``[native]``: our kernel built for that target
+(``--targets``), timed in the same run; the rows marked * run what trajectory learning
+runs (the target in force, the dispatcher's pick).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import time
 import numpy as np
 import torch
 
+from heli_torch import native
 from heli_torch.inference import _align_kernels
 from heli_torch.inference.alignment import _prepare, gaussian_nll_cost, hard_align, soft_align
 
@@ -89,7 +94,7 @@ class Table:
         print("ns/cell: CPU ns per grid cell. ours/peer = ns/cell of the row marked * / the peer's: < 1 means ours is faster.")
 
 
-def bench_size(name, K, N, T, D, repeat, table, soft_demos, peers, band):
+def bench_size(name, K, N, T, D, repeat, table, soft_demos, peers, band, targets=()):
     print(f"\n[{name}] K={K} N={N} T={T} D={D}, float64, torch threads={torch.get_num_threads()}", flush=True)
     y, z, var, tau = make_data(K, N, T, D, seed=1)
     lengths = torch.full((K,), N)
@@ -105,6 +110,10 @@ def bench_size(name, K, N, T, D, repeat, table, soft_demos, peers, band):
     table.add(name, "hard", "ours: DP + backtrack only (kernel)", t_dp, cells, vis)
     t_ours = best_time(lambda: hard_align(gaussian_nll_cost(y, z, var=var), log_step, lengths), repeat)
     table.add(name, "hard", "ours*: cost + DP + path (kernel)", t_ours, cells, vis, ref=True)
+    for tgt in targets:  # the kernel built for each target, in this run
+        with native.override(target=tgt, mode="on"):
+            t_tgt = best_time(lambda: hard_align(gaussian_nll_cost(y, z, var=var), log_step, lengths, backend="kernel"), repeat)
+        table.add(name, "hard", f"ours: cost + DP + path [{tgt}]", t_tgt, cells, vis)
     res = hard_align(C, log_step, lengths)
     print(f"        (mean |tau - planted tau| = {(res.tau - tau).abs().double().mean().item():.2f} hidden steps)")
     if band:
@@ -155,6 +164,10 @@ def bench_size(name, K, N, T, D, repeat, table, soft_demos, peers, band):
 
     vis_s = visited_cells(torch.empty(Ks, N, T, dtype=torch.float64), log_step, ls)
     table.add(name, "soft", "ours*: cost + soft_align fwd+bwd (kernel)", best_time(ours_soft, repeat), cells_s, vis_s, note, ref=True)
+    for tgt in targets:
+        with native.override(target=tgt, mode="on"):
+            t_tgt = best_time(lambda: ours_soft(backend="kernel"), repeat)
+        table.add(name, "soft", f"ours: cost + soft fwd+bwd [{tgt}]", t_tgt, cells_s, vis_s, note)
     with torch.no_grad():
         Cs = gaussian_nll_cost(ys, z, var=var)
         table.add(name, "soft", "ours: soft_align forward only (kernel)", best_time(lambda: soft_align(Cs, log_step, ls), repeat), cells_s, vis_s, note)
@@ -193,7 +206,13 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="torch.set_num_threads; ours runs demos in this many threads (default 1: on a busy 2-core machine every OpenMP barrier of torch waits for a descheduled thread, which makes multi-threaded timings meaningless)")
     ap.add_argument("--airshow-soft-demos", type=int, default=2, help="demos in the airshow soft rows (memory: ~3 x 0.6 GB per demo for ours, more for pysdtw)")
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--targets", nargs="*", default=None,
+                    help="native build targets timed side by side (default: x86-64-v2 x86-64-v3 native on x86-64); "
+                         "the rows marked * use the one in force with the dispatcher's pick")  # fmt: skip
     args = ap.parse_args()
+    targets = args.targets
+    if targets is None:
+        targets = ["x86-64-v2", "x86-64-v3", "native"] if platform.machine() in ("x86_64", "AMD64") else ["native"]
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -212,12 +231,14 @@ def main():
     except (OSError, StopIteration):
         pass
     print(f"CPU: {cpu}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; torch {torch.__version__}, numpy {np.__version__}")
-    print(f"kernel: {'compiled' if _align_kernels.load() is not None else 'UNAVAILABLE (torch path)'}; peers: {', '.join(peers) or 'none'}")
+    pick = native.choice("align")
+    print(f"kernel: {'compiled' if _align_kernels.load() is not None else 'UNAVAILABLE (torch path)'} (target {native.target()}, "
+          f"dispatcher picks {pick['use']}: {pick['why']}); targets timed: {', '.join(targets) or 'none'}; peers: {', '.join(peers) or 'none'}")
     table = Table()
     for name in args.sizes:
         K, N, T, D = SIZES[name]
         bench_size(name, K, N, T, D, args.repeat, table, args.airshow_soft_demos if name == "airshow" else K, peers,
-                   band=50 if name == "flip" else 200)  # fmt: skip
+                   band=50 if name == "flip" else 200, targets=targets)  # fmt: skip
     table.print()
     print(f"load average at the end {os.getloadavg()[0]:.1f} (other processes on this machine inflate all rows alike)")
 

@@ -20,7 +20,11 @@ period (0.05 s) / time per step.
 The floor rows time 41 sequential model steps (torch ``CrudeModel.step``). Methods run
 round robin, so that a busy machine slows each alike; medians and minima are printed.
 
-Run: ``.venv/bin/python benchmarks/bench_control.py [--steps 30] [--slow-steps 4] [--skip-peers]``
+Rows ``native [x86-64-v2]`` etc.: the local models with the native kernels built for that
+target (``--targets``), in the same round robin.
+
+Run: ``.venv/bin/python benchmarks/bench_control.py [--steps 30] [--slow-steps 4] [--skip-peers]
+[--targets x86-64-v2 x86-64-v3 native]``
 Missing peers are reported and skipped.
 """
 
@@ -30,12 +34,14 @@ import argparse
 import gc
 import math
 import os
+import platform
 import statistics
 import time
 import warnings
 
 import torch
 
+from heli_torch import native
 from heli_torch.control import RecedingHorizonController
 from heli_torch.dynamics import NOMINAL_ROTOR_SPEED, CrudeModel, TimeVaryingCrudeModel
 from heli_torch.dynamics.fast import native_available
@@ -192,6 +198,16 @@ def make_crocoddyl():
     return step
 
 
+def on_target(step, tgt):
+    """``step`` with the native kernels built for ``tgt`` (used unconditionally)."""
+
+    def run(t):
+        with native.override(target=tgt, mode="on"):
+            return step(t)
+
+    return run
+
+
 def _row(name, times, base=None):
     """Median and minimum time per step (the minimum is robust to preemption on a busy
     machine), real-time factors, and the ratio to ours (median)."""
@@ -206,7 +222,13 @@ def main():
     ap.add_argument("--steps", type=int, default=30, help="timed control steps per method")
     ap.add_argument("--slow-steps", type=int, default=4, help="timed steps for mpc.pytorch (seconds each)")
     ap.add_argument("--skip-peers", action="store_true")
+    ap.add_argument("--targets", nargs="*", default=None,
+                    help="native build targets timed side by side on the local models (default: x86-64-v2 x86-64-v3 "
+                         "native on x86-64); the other rows use the one in force with the dispatcher's pick")  # fmt: skip
     args = ap.parse_args()
+    targets = args.targets
+    if targets is None:
+        targets = ["x86-64-v2", "x86-64-v3", "native"] if platform.machine() in ("x86_64", "AMD64") else ["native"]
 
     model = CrudeModel()
     T = args.steps + H + 10
@@ -222,6 +244,8 @@ def main():
     runners = {}  # name -> (step function, number of timed steps)
     runners["heli_torch crude model, 1 flight, 1 thread"] = (make_ours(model, xr, ur, 1, 1), args.steps)
     runners["heli_torch local models (time-varying), 1 flight"] = (make_ours(local, xl, ul, 1, 1), args.steps)
+    for tgt in targets:
+        runners[f"heli_torch local models, native [{tgt}]"] = (on_target(make_ours(local, xl, ul, 1, 1), tgt), args.steps)
     runners["heli_torch crude model, 1 flight, 2 threads"] = (make_ours(model, xr, ur, 1, 2), args.steps)
     runners["heli_torch crude model, 8 flights batched"] = (make_ours(model, xr, ur, 8, 1), args.steps)
     runners["heli_torch local models, 8 flights batched"] = (make_ours(local, xl, ul, 8, 1), args.steps)
@@ -253,7 +277,8 @@ def main():
     torch.set_num_threads(1)
 
     print(f"horizon {H} steps x {DT} s, 1 iteration per step, 13-D state, float64 unless noted; torch {torch.__version__}; "
-          f"{args.steps} timed steps, round robin; native code: {native_available()}")  # fmt: skip
+          f"{args.steps} timed steps, round robin; native code: {native_available()} (target {native.target()}, "
+          f"dispatcher: crude {native.choice('crude')['use']}, lqr {native.choice('lqr')['use']})")  # fmt: skip
     print(f"full-horizon solve over {T - 1} steps (crude model, fd): {t_full:.2f} s; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")  # fmt: skip
     print(f"{'method':58s} {'ms med':>9s} {'ms min':>9s} {'RT med':>9s} {'RT min':>9s} {'vs ours':>9s}")
