@@ -17,8 +17,9 @@ Runs, in one process and interleaved per repeat (so that machine load hits all a
   on the same linearised model;
 - pykalman: its (numpy) Kalman smoother on the same linearised model.
 
-Prints microseconds per time step (the fastest of ``--repeats``) and the ratio to
-dynamax's extended smoother, and checks that the linear smoothers agree.
+Prints CPU microseconds per time step (the fastest of ``--repeats``; wall-clock beside
+it) and the ratio to dynamax's extended smoother, and checks that the linear smoothers
+agree.
 
 Usage: python benchmarks/bench_smoother.py [--T 1000 6000] [--threads 1] [--repeats 3]
        [--targets x86-64-v2 x86-64-v3 native]
@@ -42,6 +43,8 @@ def _parse():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ekf-max-T", type=int, default=1000, help="skip our per-step EKF-RTS above this T")
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--no-dynamax-parallel", action="store_true",
+                    help="skip dynamax's parallel linear smoother (its jit compile takes minutes)")
     ap.add_argument("--targets", nargs="*", default=None,
                     help="native build targets timed side by side (default: x86-64-v2 x86-64-v3 native on x86-64, "
                          "else native); the E-step row uses the one in force (HELI_TORCH_NATIVE_TARGET)")  # fmt: skip
@@ -94,9 +97,12 @@ def torch_fns(A, H):
 
 
 def timed(fn, sync=lambda r: r):
-    t0 = time.perf_counter()
+    """(CPU seconds of this process, wall seconds, result): CPU time is the measure, as
+    on a shared machine wall time mostly measures the other tenants (every peer runs on
+    one thread here, so the two agree on a quiet machine)."""
+    c0, t0 = time.process_time(), time.perf_counter()
     r = sync(fn())
-    return time.perf_counter() - t0, r
+    return time.process_time() - c0, time.perf_counter() - t0, r
 
 
 def main() -> None:
@@ -200,8 +206,10 @@ def main() -> None:
             lin_ser = jax.jit(lambda yy: dlin.lgssm_smoother(lparams, yy))
             lin_par = jax.jit(lambda yy: dpar.lgssm_smoother(lparams, yy))
             block = lambda r: jax.block_until_ready(r)  # noqa: E731
-            for name, fn in (("dynamax EKS (jit, serial)", eks_jit), ("dynamax linear serial (jit)", lin_ser),
-                             ("dynamax linear parallel (jit)", lin_par)):  # fmt: skip
+            jitted = [("dynamax EKS (jit, serial)", eks_jit), ("dynamax linear serial (jit)", lin_ser)]
+            if not ARGS.no_dynamax_parallel:
+                jitted.append(("dynamax linear parallel (jit)", lin_par))
+            for name, fn in jitted:
                 t0 = time.perf_counter()
                 block(fn(yj))  # compile
                 print(f"# {name}: compiled in {time.perf_counter() - t0:.1f} s (T={T})")
@@ -216,11 +224,13 @@ def main() -> None:
             )  # fmt: skip
             cases["pykalman linear (numpy)"] = lambda: kf.smooth(y)
         best = {name: float("inf") for name in cases}
+        wall = dict(best)
         results = {}
         for _ in range(ARGS.repeats):
             for name, fn in cases.items():
-                dt, r = timed(fn, sync.get(name, lambda r: r))
+                dt, dw, r = timed(fn, sync.get(name, lambda r: r))
                 best[name] = min(best[name], dt)
+                wall[name] = min(wall[name], dw)
                 results[name] = r
         # agreement of the linear smoothers on the same linearised model
         ours = results["ours linear parallel"]
@@ -236,12 +246,13 @@ def main() -> None:
         diffs = {name: float(np.abs(v - ours.mean.numpy()).max()) for name, v in checks.items()}
         base = best.get("dynamax EKS (jit, serial)")
         for name, dt in best.items():
-            rows.append((T, name, dt / T * 1e6, None if base is None else dt / base, diffs.get(name)))
-    print(f"{'T':>6}  {'method':<40} {'us/step':>10} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
-    for T, name, us, ratio, diff in rows:
+            rows.append((T, name, dt / T * 1e6, wall[name] / T * 1e6, None if base is None else dt / base, diffs.get(name)))
+    print(f"{'T':>6}  {'method':<40} {'us/step':>10} {'(wall)':>8} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
+    for T, name, us, uw, ratio, diff in rows:
         r = "" if ratio is None else f"{ratio:.2f}"
         d = "" if diff is None else f"{diff:.1e}"
-        print(f"{T:>6}  {name:<40} {us:>10.1f} {r:>14} {d:>15}")
+        print(f"{T:>6}  {name:<40} {us:>10.1f} {uw:>8.1f} {r:>14} {d:>15}")
+    print("# us/step: CPU microseconds per step, the best of --repeats; (wall): wall-clock, the best")
     print(f"# load average at the end {os.getloadavg()[0]:.1f}")
     sys.stdout.flush()
 

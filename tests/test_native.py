@@ -20,10 +20,16 @@ HAS_CC = native.compiler() is not None
 needs_cc = pytest.mark.skipif(not HAS_CC, reason="no C compiler")
 
 
+TINY = native.Kernel("tiny", (), (), ("-O0",), {"tiny_answer": (ctypes.c_int, [])},
+                     text="int tiny_answer(void) { return 42; }\n")  # fmt: skip
+
+
 @pytest.fixture
 def fresh(monkeypatch, tmp_path):
-    """A cache under tmp_path (HELI_TORCH_CACHE) and a process state that forgets what
-    was loaded, chosen and found; restored afterwards."""
+    """A cache under tmp_path (HELI_TORCH_CACHE), a tiny kernel ``tiny`` (quick to
+    build) beside the real ones, and a process state that forgets what was loaded,
+    chosen and found; restored afterwards."""
+    monkeypatch.setitem(native.KERNELS, "tiny", TINY)
     monkeypatch.setenv("HELI_TORCH_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("HELI_TORCH_NATIVE", raising=False)
     monkeypatch.delenv("HELI_TORCH_NO_KERNELS", raising=False)
@@ -48,12 +54,12 @@ def _libfile(name: str, directory: Path) -> tuple[Path, Path]:
 
 @needs_cc
 def test_cache_is_private_and_libraries_carry_a_manifest(fresh):
-    lib = native.library("lqr")
-    assert lib is not None
+    lib = native.library("tiny")
+    assert lib is not None and lib.tiny_answer() == 42
     d = native.cache_dir()
     assert d == fresh / "cache" / "native"
     assert _mode(d) == 0o700 and _mode(d.parent) == 0o700 and os.lstat(d).st_uid == os.geteuid()
-    so, manifest = _libfile("lqr", d)
+    so, manifest = _libfile("tiny", d)
     assert so.is_file() and not _mode(so) & 0o077 and not _mode(manifest) & 0o077
     m = json.loads(manifest.read_text())
     assert m["so_sha256"] == native._sha256_file(so)
@@ -69,7 +75,7 @@ def test_an_existing_group_writable_or_foreign_cache_is_not_used(fresh, monkeypa
     d = native.cache_dir()
     assert d is not None and d != root / "native"
     assert d.name.startswith("heli_torch_native_") and _mode(d) == 0o700  # a private directory of this process
-    assert native.library("lqr") is not None and next(d.glob("lqr-*.so"))
+    assert native.library("tiny") is not None and next(d.glob("tiny-*.so"))
     native._forget()
     # our own directory that nobody else can write is tightened to 0700 and used
     os.chmod(root / "native", 0o755)
@@ -96,10 +102,10 @@ def test_a_planted_or_corrupt_library_is_refused(fresh, attack):
     """A library that is not what this process built is never opened (its constructor
     would run): it is rebuilt, with a warning naming it."""
     d = native.cache_dir()
-    spec = native._spec(native.KERNELS["lqr"], native.target(), 0, native.compiler())
+    spec = native._spec(TINY, native.target(), 0, native.compiler())
     # built with its manifest but not opened in this process (dlopen would hand back an
     # already loaded library of the same path without reading the file again)
-    so = native._compile(native.KERNELS["lqr"], spec, d)
+    so = native._compile(TINY, spec, d)
     so, manifest = native._paths(spec, d)
     assert native._verified(so, manifest, spec) == (True, "")
     marker = fresh / "constructor_ran"
@@ -107,7 +113,7 @@ def test_a_planted_or_corrupt_library_is_refused(fresh, attack):
     evil.write_text(
         '#include <stdio.h>\n'
         f'__attribute__((constructor)) static void run(void) {{ FILE *f = fopen("{marker}", "w"); if (f) fclose(f); }}\n'
-        "void backward_f64(void) {}\nvoid backward_f32(void) {}\n"
+        "int tiny_answer(void) { return 666; }\n"
     )
     evil_so = fresh / "evil.so"
     subprocess.run([native.compiler()[0], "-shared", "-fPIC", "-o", str(evil_so), str(evil)], check=True)
@@ -132,8 +138,8 @@ def test_a_planted_or_corrupt_library_is_refused(fresh, attack):
         os.chmod(so, 0o666)
     native._forget()
     with pytest.warns(UserWarning, match="refused"):
-        lib = native.library("lqr")
-    assert lib is not None and not marker.exists()  # never opened
+        lib = native.library("tiny")
+    assert lib is not None and not marker.exists() and lib.tiny_answer() == 42  # never opened
     assert not so.is_symlink() and native._verified(so, manifest, spec) == (True, "")  # rebuilt in its place
 
 
@@ -197,29 +203,38 @@ def test_the_dispatcher_measures_once_caches_and_can_be_overridden(fresh, monkey
 
     def slow_native():
         calls.append(1)
+        assert native.get("tiny") is not None  # while measured, the library is handed out
         return 2.0, 1.0  # native measured slower
 
-    monkeypatch.setitem(native._probes, "lqr", slow_native)
-    from heli_torch.control._native import _lib
-
-    assert native.library("lqr") is not None
-    assert _lib() is None and native.choice("lqr")["use"] == "torch"
-    assert _lib() is None and len(calls) == 1  # measured once
+    monkeypatch.setitem(native._probes, "tiny", slow_native)
+    assert native.library("tiny") is not None
+    assert native.get("tiny") is None and native.choice("tiny")["use"] == "torch"
+    assert native.get("tiny") is None and len(calls) == 1  # measured once
     saved = json.loads((native.cache_dir() / "choices.json").read_text())
-    assert [v["use"] for k, v in saved.items() if k.startswith("lqr:")] == ["torch"]
+    assert [v["use"] for k, v in saved.items() if k.startswith("tiny:")] == ["torch"]
     native._forget()
-    assert _lib() is None and len(calls) == 1  # once per machine: read back from the cache
-    monkeypatch.setenv("HELI_TORCH_NATIVE", "lqr=on")  # overridden: native without measuring
-    assert _lib() is not None
+    assert native.get("tiny") is None and len(calls) == 1  # once per machine: read back from the cache
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "tiny=on")  # overridden: native without measuring
+    assert native.get("tiny") is not None
+    monkeypatch.setenv("HELI_TORCH_NATIVE", "tiny=torch")
+    assert native.get("tiny") is None
+    monkeypatch.setitem(native._probes, "tiny", lambda: (1.0, 2.0))
+    monkeypatch.delenv("HELI_TORCH_NATIVE")
+    native._forget()
+    (native.cache_dir() / "choices.json").unlink()
+    assert native.get("tiny") is not None  # measured faster: native
 
 
 @needs_cc
-def test_native_is_picked_where_it_is_faster(fresh):
-    """The real probes on this machine: each kernel is measured against its torch code
-    (the kernels are several times faster here; a loaded machine could flip a close call,
+def test_native_is_picked_where_it_is_faster():
+    """The real probes on this machine (the default cache: measured once per machine):
+    each kernel is measured against its torch code and the faster one is picked (the
+    kernels are several times faster here; a loaded machine could flip a close call,
     which is what the dispatcher is for)."""
-    for name in ("crude", "kalman"):
+    for name in ("kalman", "align"):
         c = native.choice(name)
+        if "native_s" not in c:
+            pytest.skip(f"{name}: {c['why']}")
         assert c["use"] in ("native", "torch") and c["native_s"] > 0 and c["torch_s"] > 0
         assert (c["use"] == "native") == (c["native_s"] <= c["torch_s"])
 
@@ -252,11 +267,16 @@ def test_every_target_builds_and_agrees_with_torch(tgt):
     target's vector width) built for each target give the torch results."""
     if not _cpu_has(_RUNS[tgt]):
         pytest.skip(f"this CPU cannot run {tgt}")
+    if not native.enabled():
+        pytest.skip("native code off (HELI_TORCH_NATIVE=0)")
     from heli_torch.inference._kalman_native import probe_problem
     from heli_torch.inference.alignment import hard_align, soft_alignment_posterior
     from heli_torch.inference.kalman import _information_smoother_torch, information_smoother
 
-    lib = native.library("kalman", tgt)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:  # the two builds at once (2 cores)
+        lib, _ = pool.map(lambda k: native.library(k, tgt), ("kalman", "align"))
     assert lib is not None
     vb = lib.kalman_vector_bytes()
     want = {"x86-64-v2": 16, "x86-64-v3": 32}.get(tgt, 64 if _cpu_has(("avx512f",)) else 32 if _cpu_has(("avx",)) else 16)

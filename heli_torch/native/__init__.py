@@ -164,11 +164,13 @@ _AUTO = ("", "1", "auto", "true", "yes")
 
 _lock = threading.RLock()
 _libs: dict[tuple[str, str], ctypes.CDLL | None] = {}
+_key_locks: dict[tuple[str, str], threading.Lock] = {}
 _failed: dict[tuple[str, str], str] = {}
 _choices: dict[tuple[str, str], dict] = {}
 _probes: dict[str, Callable] = {}
 _override: dict = {}
-_probing = threading.local()
+_override_version = [0]
+_probing: set[str] = set()  # kernels being measured now (get() hands their library out unconditionally)
 _private: list[Path] = []  # this process's private build directory, if it needed one
 _cache: list[Path | None] = []  # the verified cache directory (computed once per process)
 
@@ -180,10 +182,11 @@ _parsed: dict = {}
 
 
 def _parse_mode() -> tuple[str, dict[str, str]]:
-    env = (os.environ.get("HELI_TORCH_NATIVE", "auto"), os.environ.get("HELI_TORCH_NO_KERNELS", ""))
+    env = _env_snapshot()[:2]
     if env not in _parsed:
         _parsed.clear()
-        _parsed[env] = _parse(*env)
+        raw, nk = (x.decode() if isinstance(x, bytes) else x for x in env)
+        _parsed[env] = _parse("auto" if raw is None else raw, nk or "")
     return _parsed[env]
 
 
@@ -246,11 +249,13 @@ def override(target: str | None = None, mode: str | None = None):
         _override["target"] = target
     if mode is not None:
         _override["mode"] = mode
+    _override_version[0] += 1
     try:
         yield
     finally:
         _override.clear()
         _override.update(saved)
+        _override_version[0] += 1
 
 
 # ----------------------------------------------------------------------------- the cache
@@ -531,7 +536,9 @@ def library(name: str, target: str | None = None) -> ctypes.CDLL | None:
     key = (name, tgt)
     if key in _libs:
         return _libs[key]
-    with _lock:
+    with _lock:  # one lock per library, so that different ones can build at once
+        klock = _key_locks.setdefault(key, threading.Lock())
+    with klock:
         if key not in _libs:
             lib = None
             try:
@@ -619,13 +626,12 @@ def choice(name: str, target: str | None = None) -> dict:
             if probe is None:
                 entry = {"use": "native", "why": "no probe registered"}
             else:
-                prev = getattr(_probing, "names", set())
-                _probing.names = prev | {name}
+                _probing.add(name)
                 try:
                     with override(target=tgt):
                         t_native, t_torch = probe()
                 finally:
-                    _probing.names = prev
+                    _probing.discard(name)
                 use = "native" if t_native <= t_torch else "torch"
                 entry = {"use": use, "why": f"measured {t_native * 1e3:.3f} ms native, {t_torch * 1e3:.3f} ms torch",
                          "native_s": t_native, "torch_s": t_torch, "measured": time.strftime("%Y-%m-%dT%H:%M:%S")}  # fmt: skip
@@ -635,15 +641,43 @@ def choice(name: str, target: str | None = None) -> dict:
         return entry
 
 
+_fast: dict = {}  # (name, environment, override version) -> (library or None,)
+
+
+_ENV_DATA = getattr(os.environ, "_data", None) if os.name == "posix" else None
+if not isinstance(_ENV_DATA, dict):
+    _ENV_DATA = None
+
+
+def _env_snapshot() -> tuple:
+    """The switch variables, read fast: ``os.environ.get`` of a missing key raises and
+    catches a KeyError (~5-15 us on a busy machine); the POSIX mapping underneath is
+    read directly where it is there (it is what ``os.environ[...] = ...`` updates)."""
+    d = _ENV_DATA
+    if d is not None:
+        return d.get(b"HELI_TORCH_NATIVE"), d.get(b"HELI_TORCH_NO_KERNELS"), d.get(b"HELI_TORCH_NATIVE_TARGET")
+    g = os.environ.get
+    return g("HELI_TORCH_NATIVE"), g("HELI_TORCH_NO_KERNELS"), g("HELI_TORCH_NATIVE_TARGET")
+
+
 def get(name: str) -> ctypes.CDLL | None:
     """The library a caller of kernel ``name`` should use now, or None: run the torch
-    code (native off, unavailable, or measured slower here: :func:`choice`)."""
-    if name in getattr(_probing, "names", ()):
+    code (native off, unavailable, or measured slower here: :func:`choice`). Called on
+    every kernel call: after the first, three environment lookups and a dict lookup."""
+    env = _env_snapshot()
+    key = (name, env, _override_version[0])
+    hit = _fast.get(key)
+    if hit is not None and not _probing:
+        return hit[0]
+    if name in _probing:
         return library(name)
     lib = library(name)
-    if lib is None:
-        return None
-    return lib if choice(name)["use"] == "native" else None
+    if lib is not None and choice(name)["use"] != "native":
+        lib = None
+    if len(_fast) > 256:
+        _fast.clear()
+    _fast[key] = (lib,)
+    return lib
 
 
 def status() -> dict:
@@ -666,6 +700,7 @@ def _forget() -> None:
     environment); the libraries stay mapped."""
     with _lock:
         _libs.clear()
+        _fast.clear()
         _failed.clear()
         _choices.clear()
         _cache.clear()
