@@ -27,8 +27,9 @@ tangent-space central differences of :meth:`CrudeKernel.linearize_fd` (as
 the whole feedback rollout of the iLQR forward pass for every line-search step in one
 call. Deviation from writing everything in torch, for speed (~20x per control step):
 anything the C code cannot run (another device, autograd, no compiler,
-``HELI_TORCH_NATIVE=0``, or the native step measured slower than torch here) falls back to the torch code, which gives the same results to
-rounding (the tests compare them).
+``HELI_TORCH_NATIVE=0``, or the native step measured slower than torch here) falls
+back to the torch code, which gives the same results to rounding (the tests compare
+them).
 
 :func:`fast_kernel` returns the kernel of a :class:`CrudeModel` or
 :class:`TimeVaryingCrudeModel` whose equations are not overridden, else None. The

@@ -19,8 +19,9 @@ kernel        C source                                      caller (torch fallba
 
 Why C through ctypes and not ``torch.library`` ops built with
 ``torch.utils.cpp_extension``: a C++ extension includes the torch headers, and its first
-build took 125 s for a one-line op on the 2-core development machine (loaded), against
-0.4-4 s per kernel here; every user and every CI run would pay it on first use. The
+build (``load_inline``, a one-line op) took 137.7 s on the 2-core development machine
+(busy), against 0.4-4 s per kernel here; every user and every fresh CI run would pay it
+on first use. The
 dispatch to the torch code for CUDA and autograd is a Python test per call (a few
 hundred ns), which the kernels' callers already do.
 
