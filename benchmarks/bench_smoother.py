@@ -2,6 +2,9 @@
 
 Runs, in one process and interleaved per repeat (so that machine load hits all alike):
 
+- ours E-step: ``information_smoother`` exactly as the E-step of trajectory learning
+  calls it (one shared Q; the native dispatcher's pick for this machine: native code
+  where it was measured faster than the torch loop, else the torch loop);
 - ours: ``extended_smoother`` (linearised around a nominal, all t at once) with the
   parallel (associative scan) and the sequential (RTS) linear smoother, the classic
   EKF-RTS (``linearization="filter"``), and the linear smoothers alone on the
@@ -14,16 +17,19 @@ Runs, in one process and interleaved per repeat (so that machine load hits all a
   on the same linearised model;
 - pykalman: its (numpy) Kalman smoother on the same linearised model.
 
-Prints microseconds per time step (the fastest of ``--repeats``) and the ratio to
-dynamax's extended smoother, and checks that the linear smoothers agree.
+Prints CPU microseconds per time step (the fastest of ``--repeats``; wall-clock beside
+it) and the ratio to dynamax's extended smoother, and checks that the linear smoothers
+agree.
 
 Usage: python benchmarks/bench_smoother.py [--T 1000 6000] [--threads 1] [--repeats 3]
+       [--targets x86-64-v2 x86-64-v3 native]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
 import sys
 import time
 
@@ -37,6 +43,11 @@ def _parse():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ekf-max-T", type=int, default=1000, help="skip our per-step EKF-RTS above this T")
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--no-dynamax-parallel", action="store_true",
+                    help="skip dynamax's parallel linear smoother (its jit compile takes minutes)")
+    ap.add_argument("--targets", nargs="*", default=None,
+                    help="native build targets timed side by side (default: x86-64-v2 x86-64-v3 native on x86-64, "
+                         "else native); the E-step row uses the one in force (HELI_TORCH_NATIVE_TARGET)")  # fmt: skip
     return ap.parse_args()
 
 
@@ -50,6 +61,7 @@ if ARGS.threads == 1:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from heli_torch import native  # noqa: E402
 from heli_torch.inference.extended import extended_smoother, linearize  # noqa: E402
 from heli_torch.inference.kalman import (  # noqa: E402
     _information_smoother_torch,
@@ -85,9 +97,12 @@ def torch_fns(A, H):
 
 
 def timed(fn, sync=lambda r: r):
-    t0 = time.perf_counter()
+    """(CPU seconds of this process, wall seconds, result): CPU time is the measure, as
+    on a shared machine wall time mostly measures the other tenants (every peer runs on
+    one thread here, so the two agree on a quiet machine)."""
+    c0, t0 = time.process_time(), time.perf_counter()
     r = sync(fn())
-    return time.perf_counter() - t0, r
+    return time.process_time() - c0, time.perf_counter() - t0, r
 
 
 def main() -> None:
@@ -114,9 +129,17 @@ def main() -> None:
             peers["pykalman"] = pykalman
         except ImportError:
             print("# pykalman not available; pip install pykalman")
-    from heli_torch.inference._kalman_native import _lib
-
-    print(f"# ours information native: {'compiled C loops' if _lib() is not None else 'NOT AVAILABLE (torch fallback)'}")
+    targets = ARGS.targets
+    if targets is None:
+        targets = ["x86-64-v2", "x86-64-v3", "native"] if platform.machine() in ("x86_64", "AMD64") else ["native"]
+    print(f"# CPU: {_cpu()}; load average {os.getloadavg()[0]:.1f}")
+    for tgt in targets:
+        lib = native.library("kalman", tgt)
+        vb = lib.kalman_vector_bytes() if lib is not None else None
+        print(f"# ours information native [{tgt}]: " + (f"compiled, SIMD {vb} bytes" if lib is not None else
+              f"NOT AVAILABLE ({native.status()['failed'].get(('kalman', tgt), 'native code off')})"))  # fmt: skip
+    pick = native.choice("kalman")
+    print(f"# ours E-step: target {native.target()}, dispatcher picks {pick['use']} ({pick['why']})")
     rows = []
     for T in ARGS.T:
         n, k = ARGS.n, ARGS.k
@@ -141,7 +164,18 @@ def main() -> None:
         yw = torch.linalg.solve_triangular(Lr, (yt - model.e.expand(T, k))[..., None], upper=False)[..., 0]
         info = (model.F, model.c, model.Q.expand(1, n, n) if model.Q.ndim == 2 else model.Q, Hw.mT @ Hw,
                 (Hw.mT @ yw[..., None])[..., 0], model.m0, model.P0, float((yw * yw).sum()), T * k)  # fmt: skip
-        cases["ours information native"] = lambda: information_smoother(*info)
+        cases["ours E-step"] = lambda: information_smoother(*info)
+
+        def on_target(tgt):
+            def run():
+                with native.override(target=tgt, mode="on"):
+                    return information_smoother(*info)
+
+            return run
+
+        for tgt in targets:
+            if native.library("kalman", tgt) is not None:
+                cases[f"ours information native [{tgt}]"] = on_target(tgt)
         cases["ours information torch"] = lambda: _information_smoother_torch(*info)
         if T <= ARGS.ekf_max_T:
             cases["ours EKF-RTS (filter lin.)"] = lambda: extended_smoother(
@@ -172,8 +206,10 @@ def main() -> None:
             lin_ser = jax.jit(lambda yy: dlin.lgssm_smoother(lparams, yy))
             lin_par = jax.jit(lambda yy: dpar.lgssm_smoother(lparams, yy))
             block = lambda r: jax.block_until_ready(r)  # noqa: E731
-            for name, fn in (("dynamax EKS (jit, serial)", eks_jit), ("dynamax linear serial (jit)", lin_ser),
-                             ("dynamax linear parallel (jit)", lin_par)):  # fmt: skip
+            jitted = [("dynamax EKS (jit, serial)", eks_jit), ("dynamax linear serial (jit)", lin_ser)]
+            if not ARGS.no_dynamax_parallel:
+                jitted.append(("dynamax linear parallel (jit)", lin_par))
+            for name, fn in jitted:
                 t0 = time.perf_counter()
                 block(fn(yj))  # compile
                 print(f"# {name}: compiled in {time.perf_counter() - t0:.1f} s (T={T})")
@@ -188,16 +224,18 @@ def main() -> None:
             )  # fmt: skip
             cases["pykalman linear (numpy)"] = lambda: kf.smooth(y)
         best = {name: float("inf") for name in cases}
+        wall = dict(best)
         results = {}
         for _ in range(ARGS.repeats):
             for name, fn in cases.items():
-                dt, r = timed(fn, sync.get(name, lambda r: r))
+                dt, dw, r = timed(fn, sync.get(name, lambda r: r))
                 best[name] = min(best[name], dt)
+                wall[name] = min(wall[name], dw)
                 results[name] = r
         # agreement of the linear smoothers on the same linearised model
         ours = results["ours linear parallel"]
-        checks = {name: results[name].mean.numpy()
-                  for name in ("ours linear sequential", "ours information native", "ours information torch")}
+        checks = {name: results[name].mean.numpy() for name in results
+                  if name.startswith(("ours linear sequential", "ours information", "ours E-step"))}
         if "dynamax linear serial (jit)" in results:
             checks["dynamax linear serial (jit)"] = np.asarray(results["dynamax linear serial (jit)"].smoothed_means)
             checks["dynamax linear parallel (jit)"] = np.asarray(
@@ -208,13 +246,31 @@ def main() -> None:
         diffs = {name: float(np.abs(v - ours.mean.numpy()).max()) for name, v in checks.items()}
         base = best.get("dynamax EKS (jit, serial)")
         for name, dt in best.items():
-            rows.append((T, name, dt / T * 1e6, None if base is None else dt / base, diffs.get(name)))
-    print(f"{'T':>6}  {'method':<32} {'us/step':>10} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
-    for T, name, us, ratio, diff in rows:
+            rows.append((T, name, dt / T * 1e6, wall[name] / T * 1e6, None if base is None else dt / base, diffs.get(name)))
+    print(f"{'T':>6}  {'method':<40} {'us/step':>10} {'(wall)':>8} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
+    for T, name, us, uw, ratio, diff in rows:
         r = "" if ratio is None else f"{ratio:.2f}"
         d = "" if diff is None else f"{diff:.1e}"
-        print(f"{T:>6}  {name:<32} {us:>10.1f} {r:>14} {d:>15}")
+        print(f"{T:>6}  {name:<40} {us:>10.1f} {uw:>8.1f} {r:>14} {d:>15}")
+    print("# us/step: CPU microseconds per step, the best of --repeats; (wall): wall-clock, the best")
+    print(f"# load average at the end {os.getloadavg()[0]:.1f}")
     sys.stdout.flush()
+
+
+def _cpu() -> str:
+    name, flags = platform.processor() or platform.machine(), ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for ln in f:
+                if ln.startswith("model name") and name == (platform.processor() or platform.machine()):
+                    name = ln.split(":", 1)[1].strip()
+                elif ln.startswith("flags"):
+                    flags = ln
+                    break
+    except OSError:
+        pass
+    isa = [x for x in ("avx2", "fma", "avx512f") if f" {x} " in f" {flags} "]
+    return f"{name} ({', '.join(isa) or 'no AVX2'}), {os.cpu_count()} cores"
 
 
 if __name__ == "__main__":
