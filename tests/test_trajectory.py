@@ -80,7 +80,8 @@ def synthetic():
 @pytest.fixture(scope="module")
 def learned(synthetic):
     s = synthetic
-    cfg = TrajectoryLearningConfig(max_iters=25)
+    # prior knowledge as the data were made: drift steps of 0.01 m per 50 Hz frame = 0.071 m/sqrt(s)
+    cfg = TrajectoryLearningConfig(max_iters=25, drift_rate=0.01 * math.sqrt(s.fps))
     return learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg)
 
 

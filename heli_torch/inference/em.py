@@ -145,7 +145,8 @@ def learn_trajectory(
     if cfg.bias:
         q_diag.append(_diag_var(cfg.sigma_bias, dtype, dev))
     if cfg.drift:
-        q_diag.append(_diag_var([cfg.sigma_drift] * 3 * K, dtype, dev))
+        sigma_drift = cfg.sigma_drift if cfg.drift_rate is None else cfg.drift_rate * math.sqrt(dt_h)
+        q_diag.append(_diag_var([sigma_drift] * 3 * K, dtype, dev))
     Q = torch.diag(torch.cat(q_diag))
     rows = OBS_DIM if cfg.bias else 16
     r_diag = [_diag_var(cfg.sigma_obs_state, dtype, dev), _diag_var([cfg.sigma_obs_control] * 4, dtype, dev)]

@@ -99,7 +99,15 @@ class TrajectoryLearningConfig:
     sigma_state: Sequence[float] = (0.005, 0.005, 0.005, 0.02, 0.02, 0.02, 0.003, 0.003, 0.003, 0.05, 0.05, 0.05)
     sigma_control: float = 0.03
     sigma_bias: Sequence[float] = (0.1, 0.1, 0.2, 0.5, 0.5, 0.5)
+    # The drift's random walk per hidden step, std (m). Prior knowledge of how fast a
+    # pilot wanders; ``drift_rate`` (m/sqrt(s)) states it independently of the demo rate
+    # and, when set, overrides it: sigma_drift = drift_rate sqrt(dt_hidden). Default
+    # 0.2 m/sqrt(s) (0.02 m per step at 50 Hz demos): our simulator's pilots wander
+    # 0.1-0.5 m/sqrt(s) (default family 1.3 m over the maneuver, hard family 0.3
+    # m/sqrt(s)); with 0.1 m/sqrt(s) the drift-robust alignment trusts positions more than
+    # such pilots allow (bench_trajectory ablation in the README).
     sigma_drift: float = 0.01
+    drift_rate: float | None = 0.2
     sigma_obs_state: Sequence[float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 0.3, 0.3, 0.3)
     sigma_obs_control: float = 0.1
     sigma_obs_bias: Sequence[float] = (2.0, 2.0, 3.0, 5.0, 5.0, 5.0)
@@ -127,6 +135,8 @@ class TrajectoryLearningConfig:
         for name, allowed in self._CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
+        if self.drift_rate is not None and not self.drift_rate > 0:
+            raise ValueError(f"drift_rate must be null or > 0 (m/sqrt(s)), got {self.drift_rate}")
         if int(self.factor) < 1 or int(self.max_step) < 1:
             raise ValueError(f"factor and max_step must be integers >= 1, got {self.factor}, {self.max_step}")
 
