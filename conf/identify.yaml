@@ -1,4 +1,4 @@
-# python -m heli_torch.identify root=DATASET out=PARAMS.json [key=value ...]
+# python -m heli_torch.workflows.identify root=DATASET out=PARAMS.json [key=value ...]
 # Identify the crude model (survey eq. 1, eq. 12 with rotor=true) from recorded flights.
 root: ???             # LeRobot dataset in the heli_torch schema (heli_torch.data.load_demos)
 out: ???              # parameter JSON to write: {"params", "stderr", "fit", "dataset", "options"}

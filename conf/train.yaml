@@ -18,7 +18,7 @@ resume: false         # continue an interrupted run in out_dir from its checkpoi
 model:
   # auto: a crude model identified on the demos themselves (or on model.ident_root) against the project's
   #       default (conf/identified/sim_crude.json), whichever predicts held-out demos better over 1 s;
-  # a path: that parameter JSON (python -m heli_torch.identify output, or diagnose.py's augmented_model.json),
+  # a path: that parameter JSON (python -m heli_torch.workflows.identify output, or diagnose.py's augmented_model.json),
   #       with a warning when it predicts the demos 3x worse than a model identified on them; null: XCell defaults
   params: auto
   ident_root: null    # identification flights (a dataset) for params=auto, instead of the demos

@@ -418,7 +418,7 @@ def test_load_params_accepts_flat_and_nested_and_names_unknown_keys(tmp_path):
 
 def test_command_end_to_end(flights, tmp_path, capsys):
     from heli_torch.data.io import write_dataset
-    from heli_torch.identify import main
+    from heli_torch.workflows.identify import main
 
     root = tmp_path / "flights"
     eps = [{"state": flights.states[k, :n].float(), "action": flights.actions[k, :n].float(), "task": "excitation"}
@@ -452,7 +452,7 @@ def test_command_end_to_end(flights, tmp_path, capsys):
     ],
 )
 def test_command_rejects_bad_arguments_in_one_line(args, word, capsys, tmp_path, monkeypatch):
-    from heli_torch.identify import main
+    from heli_torch.workflows.identify import main
 
     monkeypatch.chdir(tmp_path)
     assert main(args) == 2

@@ -2,7 +2,7 @@ r"""Identification of the crude model from recorded flights.
 
 :func:`identify` fits, :func:`fit_and_score` fits on some episodes and scores the
 open-loop prediction on the others (:mod:`.prediction`), :func:`load_params` reads the
-parameter files the command ``python -m heli_torch.identify`` writes.
+parameter files the command ``python -m heli_torch.workflows.identify`` writes.
 
 The crude model (:mod:`.crude`) is linear in its parameters ``theta``, so identification
 is least squares once the *kinematic* part of the motion (gravity, the ``-w x v``
@@ -520,7 +520,7 @@ def fit_and_score(
 
 def load_params(path: str | Path) -> dict[str, float]:
     """Crude-model parameters from a JSON file: a flat ``{"A_x": ..., ...}`` object or one
-    with a ``"params"`` object (what ``python -m heli_torch.identify`` writes).
+    with a ``"params"`` object (what ``python -m heli_torch.workflows.identify`` writes).
 
     Raises:
         ValueError: unreadable JSON, unknown names (listed), or non-numeric values.

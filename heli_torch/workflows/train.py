@@ -57,7 +57,7 @@ def learning_config(d: dict | None, priors: list | None, dtype: torch.dtype) -> 
 
 def load_dynamics(spec: dict, dtype: torch.dtype):
     """The learner's dynamics model f: ``{"params": path-or-null, "rotor": bool}``.
-    ``params`` is a JSON file written by ``python -m heli_torch.identify`` (flat by
+    ``params`` is a JSON file written by ``python -m heli_torch.workflows.identify`` (flat by
     name or under ``"params"``), or the ``augmented_model.json`` of ``diagnose.py``
     (crude model plus the discovered terms, when they need no hidden state); null
     uses the XCell defaults."""
@@ -124,7 +124,7 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
       simulator's demos the default model, fitted on 20 minutes of excitation flights,
       can beat a fit on a few seconds of closed-loop demos; the held-out error decides
       without knowing where the data came from.
-    * a path (``python -m heli_torch.identify`` output, or diagnose.py's
+    * a path (``python -m heli_torch.workflows.identify`` output, or diagnose.py's
       ``augmented_model.json``), or null (the XCell defaults): that model, used as
       given; it is still compared with one identified on the demos, and when it
       predicts them ``warn_ratio`` times worse (geometric mean of the position,

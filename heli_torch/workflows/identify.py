@@ -1,4 +1,4 @@
-"""``python -m heli_torch.identify root=DATASET out=PARAMS.json [key=value ...]``
+"""``python -m heli_torch.workflows.identify root=DATASET out=PARAMS.json [key=value ...]``
 
 Identify the crude model from a recorded dataset (:func:`heli_torch.dynamics.identify.identify`),
 score its open-loop prediction on held-out episodes, write the parameters as JSON::
@@ -18,12 +18,12 @@ from pathlib import Path
 
 import torch
 
-from .dynamics.identify import fit_and_score, load_params
-from .workflows.common import CommandError, run_cli, write_json
+from ..dynamics.identify import fit_and_score, load_params
+from .common import CommandError, run_cli, write_json
 
 __all__ = ["main", "run_identify", "load_params"]
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 _KEYS = ("root", "out", "overwrite", "rotor", "ridge", "prior", "holdout", "horizon_s", "method", "window", "kernel")
 
 
@@ -45,7 +45,7 @@ def _compose(argv: list[str]) -> dict:
         try:
             getattr(cfg, key)
         except MissingMandatoryValue:
-            raise CommandError(f"{key}=... is required (python -m heli_torch.identify root=DATASET out=PARAMS.json)") from None
+            raise CommandError(f"{key}=... is required (python -m heli_torch.workflows.identify root=DATASET out=PARAMS.json)") from None
     return OmegaConf.to_container(cfg, resolve=True)
 
 
@@ -68,7 +68,7 @@ def _flag(cfg: dict, key: str) -> bool:
 def run_identify(cfg: dict) -> dict:
     """The command body on a config dict (keys of ``conf/identify.yaml``); returns the
     JSON object it wrote."""
-    from .data.io import load_demos
+    from ..data.io import load_demos
 
     out = Path(str(cfg["out"])).expanduser()
     overwrite, rotor = _flag(cfg, "overwrite"), _flag(cfg, "rotor")
