@@ -1,5 +1,8 @@
 # python train.py [key=value ...]   (Hydra; see README "Trajectory learning")
+# The schema (keys, types, defaults) is heli_torch.workflows.config.TrainConfig: an unknown key is an error,
+# and tests/test_config.py checks that the values below are its defaults.
 defaults:
+  - train_schema
   - _self_
 
 dataset:
@@ -29,17 +32,38 @@ model:
 # or a list of {kind: stay_in_place|plane|altitude|custom, sigma, start, end, value, normal, fn}
 priors: auto
 
-learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
-  factor: 2
+learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig (every field; its docstrings say more)
+  factor: 2           # hidden steps per demo frame (the paper's 2)
+  max_step: 3         # tau steps in 1..max_step
+  init_step_probs: null   # initial d (max_step numbers); null = uniform
   max_iters: 10
-  alignment: hard     # hard | soft
-  gamma: 1.0
-  band: 0.15
-  bias: true
-  drift: true
-  covariance: diag
+  min_iters: 3
+  tol: 1.0e-05        # relative change of the objective that ends EM (with no tau change)
+  relinearize_first: 3    # extra smoother passes on the first iteration (iterated EKS)
+  alignment: hard     # hard (the paper's DP) | soft (soft-DTW posteriors)
   alignment_drift: centered   # centered (default: the drift estimate cannot hold a misalignment) | estimate (the paper's) | none
   demo_noise: shared  # shared | per_demo (a learned noise scale per demo: badly flown demos count less)
+  gamma: 1.0          # soft-DTW temperature
+  band: 0.15          # DP band on the first alignment step, fraction of T (null = full DP)
+  band_adapt: true    # then 4x the last step's largest move, at least band_min x T
+  band_min: 0.01
+  bias: true          # the bias terms beta_t
+  drift: true         # the per-demo drift delta^k_t
+  covariance: diag    # diag | full (learned noise covariances)
+  learn_noise: true
+  learn_drift_noise: false    # the drift's random walk is prior knowledge (drift_rate)
+  drift_rate: 0.2     # the demos' drift random walk, m/sqrt(s) (prior knowledge: how fast the pilots wander)
+  sigma_drift: 0.01   # the same per hidden step (m), used when drift_rate is null
+  sigma_state: [0.005, 0.005, 0.005, 0.02, 0.02, 0.02, 0.003, 0.003, 0.003, 0.05, 0.05, 0.05]   # initial process noise stds
+  sigma_control: 0.03
+  sigma_bias: [0.1, 0.1, 0.2, 0.5, 0.5, 0.5]
+  sigma_obs_state: [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 0.3, 0.3, 0.3]                # initial observation noise stds
+  sigma_obs_control: 0.1
+  sigma_obs_bias: [2.0, 2.0, 3.0, 5.0, 5.0, 5.0]
+  prior_state: 10.0   # std of the initial state around its initial guess
+  prior_bias: 2.0
+  prior_drift: 1.0
+  noise_floor: 1.0e-04    # relative floor on learned variances
   smoother: auto      # E-step smoother: auto (information on CPU, parallel-in-time elsewhere) | information | parallel
 
 local_models:         # paper section 4; null to skip

@@ -12,7 +12,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["CommandError", "prepare_out_dir", "write_json", "run_cli", "to_jsonable", "set_threads"]
+__all__ = ["CommandError", "prepare_out_dir", "write_json", "run_cli", "preflight", "to_jsonable", "set_threads"]
 
 
 class CommandError(RuntimeError):
@@ -88,6 +88,34 @@ def hydra_command(cfg, body: Callable[[dict], object], run_subdir: str = "run", 
     rc = run_cli(lambda: body(d))
     if rc:
         sys.exit(rc)
+
+
+def preflight(config_dir: str | Path, config_name: str, argv: list[str]) -> int:
+    """Compose ``config_name`` with the command line's ``key=value`` overrides before
+    Hydra's own entry runs, so that a bad override (an unknown key, a value of the wrong
+    type) is reported as one line on stderr with exit status 2, not Hydra's multi-line
+    hint. Flags (``-m``, ``--help``, ...) and ``hydra.*`` overrides are left to Hydra.
+    Returns 0 when the command line composes."""
+    if any(a.startswith("-") for a in argv):
+        return 0
+    overrides = [a for a in argv if not a.lstrip("+~").startswith("hydra")]
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    try:
+        with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base=None):
+            compose(config_name=config_name, overrides=overrides)
+    except Exception as e:  # noqa: BLE001 - Hydra's override, composition and validation errors
+        skip = ("full_key", "object_type", "reference_type", "To append", "Set the environment")
+        lines = []
+        while e is not None and len(lines) < 3:
+            lines += [ln.strip() for ln in str(e).strip().splitlines() if ln.strip() and not ln.strip().startswith(skip) and "$VALUE" not in ln][:1]
+            e = e.__cause__ or e.__context__
+        print(f"error: {': '.join(dict.fromkeys(lines)) or 'bad command line'}", file=sys.stderr)
+        return 2
+    finally:
+        GlobalHydra.instance().clear()
+    return 0
 
 
 def run_cli(fn: Callable[[], object]) -> int:

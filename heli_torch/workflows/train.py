@@ -258,16 +258,27 @@ def _demo_report(demos, learned) -> list[dict]:
     return fits
 
 
-def _make_default_demos(root: Path, ds: dict) -> None:
+def _make_default_demos(root: Path, ds) -> None:
     from .make_demos import make_demos
 
-    print(f"train: no dataset.root given: flying {ds.get('n_demos', 5)} '{ds.get('maneuver', 'flip')}' demos into {root}")
-    make_demos(
-        maneuver=ds.get("maneuver", "flip"),
-        n_demos=int(ds.get("n_demos", 5)),
-        root=root,
-        seed=int(ds.get("seed", 0)),
-    )
+    print(f"train: no dataset.root given: flying {ds.n_demos} '{ds.maneuver}' demos into {root}")
+    make_demos(maneuver=ds.maneuver, n_demos=ds.n_demos, root=root, seed=ds.seed)
+
+
+def _local_model_config(d: dict | None):
+    """:class:`~heli_torch.models.local.LocalModelConfig` from ``local_models`` (null: no
+    local models); unknown keys raise, naming them."""
+    if d is None:
+        return None
+    from dataclasses import fields
+
+    from ..models.local import LocalModelConfig
+
+    names = {f.name for f in fields(LocalModelConfig)}
+    unknown = set(d) - names
+    if unknown:
+        raise CommandError(f"local_models: unknown option(s) {sorted(unknown)}; valid: {sorted(names)}")
+    return LocalModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def run_train(cfg: dict) -> dict:
@@ -280,39 +291,53 @@ def run_train(cfg: dict) -> dict:
     from ..inference.trajectory import initial_alignment
     from ..state import ACCEL_NAMES, TANGENT_NAMES
 
-    dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.get("dtype", "float64")]
-    device = torch.device(cfg.get("device", "cpu"))
-    if cfg.get("out_dir") is None:
+    from dataclasses import asdict
+
+    from .config import TrainConfig, typed
+
+    c = typed(TrainConfig, cfg, "train")
+    dtypes = {"float64": torch.float64, "float32": torch.float32}
+    if c.dtype not in dtypes:
+        raise CommandError(f"dtype must be float64 or float32, got {c.dtype!r}")
+    dtype = dtypes[c.dtype]
+    try:
+        device = torch.device(c.device)
+    except RuntimeError as e:
+        raise CommandError(f"device: {e}") from None
+    if c.out_dir is None:
         raise CommandError("out_dir: required")
-    resume = bool(cfg.get("resume", False))
-    learning_config(cfg.get("learning"), None, dtype)  # reject bad options before creating anything
-    out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)), resume, CHECKPOINT)
-    ds = dict(cfg.get("dataset") or {})
-    root = ds.get("root")
+    ds = c.dataset
+    if ds.keep_best is not None and ds.keep_best < 1:
+        raise CommandError(f"dataset.keep_best must be null or a positive number of demos, got {ds.keep_best!r}")
+    if ds.keep_best is not None and c.resume:
+        raise CommandError("dataset.keep_best and resume=true do not go together (the checkpoint holds the second run's demos)")
+    learning_config(c.learning, None, dtype)  # reject bad options before creating anything
+    lm_cfg = _local_model_config(c.local_models)
+    out = prepare_out_dir(c.out_dir, c.overwrite, c.resume, CHECKPOINT)
+    root = ds.root
     if root is None:
         root = out / "demos"
         if not (root / "meta" / "info.json").exists():
             _make_default_demos(root, ds)
     root = Path(root).expanduser().resolve()
     t0 = time.perf_counter()
-    episodes = ds.get("episodes")
-    demos = load_demos(root, repo_id=ds.get("repo_id"), episodes=None if episodes is None else [int(e) for e in episodes],
-                       dtype=dtype, device=device)  # fmt: skip
+    demos = load_demos(root, repo_id=ds.repo_id, episodes=ds.episodes, dtype=dtype, device=device)
     t_load = time.perf_counter() - t0
     tasks = sorted(set(demos.tasks))
-    model, model_report = select_model(dict(cfg.get("model") or {}), demos, dtype, DEFAULT_PARAMS)
+    model, model_report = select_model(asdict(c.model), demos, dtype, DEFAULT_PARAMS)
     model = model.to(device)
     _print_model(model_report)
-    priors = resolve_priors(cfg.get("priors"), tasks, cfg.get("priors_library") or {})
-    lcfg = learning_config(cfg.get("learning"), priors, dtype)
+    priors = resolve_priors(c.priors, tasks, c.priors_library)
+    lcfg = learning_config(c.learning, priors, dtype)
+    resume = c.resume
 
     ckpt_path = out / CHECKPOINT
     resume_state = None
     if resume and ckpt_path.exists():
         resume_state = torch.load(ckpt_path, map_location=device, weights_only=False)
         print(f"train: resuming from {ckpt_path} (iteration {resume_state['iteration'] + 1})")
-    logger = TrainingLogger(out / "tb") if cfg.get("tensorboard", True) else None
-    bar = tqdm(total=lcfg.max_iters, desc="EM", unit="it", disable=not cfg.get("progress", True))
+    logger = TrainingLogger(out / "tb") if c.tensorboard else None
+    bar = tqdm(total=lcfg.max_iters, desc="EM", unit="it", disable=not c.progress)
     if resume_state is not None:
         bar.update(int(resume_state["iteration"]) + 1)
 
@@ -325,11 +350,7 @@ def run_train(cfg: dict) -> dict:
         torch.save(rec["checkpoint"], tmp)
         tmp.replace(ckpt_path)
 
-    keep_best = ds.get("keep_best")
-    if keep_best is not None and (isinstance(keep_best, bool) or not isinstance(keep_best, int) or not 1 <= keep_best):
-        raise CommandError(f"dataset.keep_best must be null or a positive number of demos, got {keep_best!r}")
-    if keep_best is not None and resume:
-        raise CommandError("dataset.keep_best and resume=true do not go together (the checkpoint holds the second run's demos)")
+    keep_best = ds.keep_best
     t0 = time.perf_counter()
     learned = learn_trajectory(
         demos.state, demos.action, demos.lengths, demos.dt, model, lcfg, callback=callback, resume=resume_state
@@ -366,19 +387,18 @@ def run_train(cfg: dict) -> dict:
         overwrite=True,
     )
     local = None
-    lm_cfg = cfg.get("local_models")
     from ..dynamics import CrudeModel
 
-    if lm_cfg and not isinstance(model, CrudeModel):
+    if lm_cfg is not None and not isinstance(model, CrudeModel):
         print(f"train: local models are fitted in the crude model's form; skipped for {type(model).__name__}")
         lm_cfg = None
-    if lm_cfg is not None and lm_cfg is not False:
-        from ..models.local import LocalModelConfig, fit_local_models, save_local_models
+    if lm_cfg is not None:
+        from ..models.local import fit_local_models, save_local_models
 
         t0 = time.perf_counter()
         local = fit_local_models(
             demos.state, demos.action, demos.lengths, learned.tau.clamp(min=0), demos.dt, learned.dt,
-            learned.state.shape[0], model, LocalModelConfig(**dict(lm_cfg)),
+            learned.state.shape[0], model, lm_cfg,
         )  # fmt: skip
         save_local_models(out / "local_models", local)
         t_local = time.perf_counter() - t0
@@ -418,8 +438,7 @@ def run_train(cfg: dict) -> dict:
         "local_models": None if local is None else {"sigma_s": local.sigma_s, "ridge": local.ridge, "steps": int(local.theta.shape[0])},
         "model": {**model_report, "kind": type(model).__name__, "names": list(getattr(model, "param_names", ())),
                   # the parameter file of the model used (eval.py flies the crude rows with it); model.json is in out_dir
-                  "used": {"identified": "model.json", "default": str(DEFAULT_PARAMS)}.get(model_report["chosen"],
-                                                                                         (cfg.get("model") or {}).get("params"))},
+                  "used": {"identified": "model.json", "default": str(DEFAULT_PARAMS)}.get(model_report["chosen"], c.model.params)},
         "priors": priors,
         "device": str(device),
         "dtype": str(dtype),

@@ -1,0 +1,76 @@
+"""The commands' typed configurations: conf/*.yaml and the schemas agree, and bad keys or
+values are refused in one line before anything runs."""
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from heli_torch.workflows.common import CommandError
+from heli_torch.workflows.config import SCHEMAS, TrainConfig, typed
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _yaml(name):
+    d = yaml.safe_load((ROOT / "conf" / f"{name}.yaml").read_text())
+    d.pop("defaults", None)
+    d.pop("hydra", None)
+    return d
+
+
+def _defaults(schema) -> dict:
+    return dataclasses.asdict(schema())
+
+
+def _same(a, b, path=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in a:
+            assert k in b, f"conf key {path}{k} is not in the schema"
+            _same(a[k], b[k], f"{path}{k}.")
+        return
+    if isinstance(b, tuple):
+        b = list(b)
+    assert a == b, f"{path[:-1]}: conf/*.yaml says {a!r}, the schema's default is {b!r}"
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMAS))
+def test_yaml_values_are_the_schema_defaults(name):
+    conf, schema = _yaml(name), _defaults(SCHEMAS[name])
+    assert not set(schema) - set(conf) - {"priors_library"}, f"schema keys missing from conf/{name}.yaml"
+    assert not set(conf) - set(schema), f"conf/{name}.yaml keys the schema does not know"
+    for key, default in schema.items():
+        if key in ("priors_library", "learning"):  # filled in by the command; the library's defaults (below)
+            continue
+        _same(conf[key], default, key + ".")
+
+
+def test_train_learning_and_local_model_sections_are_the_library_defaults():
+    from heli_torch.inference.trajectory import TrajectoryLearningConfig
+    from heli_torch.models.local import LocalModelConfig
+
+    conf = _yaml("train")
+    lib = {f.name: getattr(TrajectoryLearningConfig(), f.name) for f in dataclasses.fields(TrajectoryLearningConfig)}
+    _same(conf["learning"], lib, "learning.")
+    assert set(lib) - set(conf["learning"]) == {"priors", "dtype"}  # every option is documented
+    _same(conf["local_models"], dataclasses.asdict(LocalModelConfig()), "local_models.")
+
+
+def test_typed_refuses_unknown_keys_and_bad_types():
+    c = typed(TrainConfig, {"dataset": {"keep_best": 3}, "out_dir": "x"})
+    assert c.dataset.keep_best == 3 and c.model.params == "auto"
+    with pytest.raises(CommandError, match="keep_bset"):
+        typed(TrainConfig, {"dataset": {"keep_bset": 3}})
+    with pytest.raises(CommandError, match="n_demos"):
+        typed(TrainConfig, {"dataset": {"n_demos": "five"}})
+
+
+@pytest.mark.parametrize("arg,word", [("foo=1", "foo"), ("dataset.keep_best=abc", "abc"), ("learning.max_iter=3", "max_iter")])
+def test_train_command_line_errors_are_one_line(arg, word, tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), arg, f"out_dir={tmp_path / 'o'}"], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and word in lines[0] and lines[0].startswith("error:"), r.stderr
+    assert not (tmp_path / "o").exists()
