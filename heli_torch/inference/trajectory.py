@@ -708,8 +708,10 @@ def _alignment_features(z: HiddenTrajectory, demo_state, demo_action, gamma, obs
         return torch.cat(parts, -1)
 
     fy = feats(demo_state, demo_action, gamma, demo_state[..., 0:3])  # (K, N, D)
-    pos_z = z.state[None, :, 0:3] + (z.drift if layout.drift else 0.0)  # (K, T, 3)
     K = demo_state.shape[0]
+    pos_z = z.state[None, :, 0:3].expand(K, -1, -1)  # (K, T, 3)
+    if layout.drift:
+        pos_z = pos_z + z.drift
     fz = feats(z.state[None].expand(K, -1, -1), z.action[None].expand(K, -1, -1), z.bias[None].expand(K, -1, -1), pos_z)
     return fy, fz
 

@@ -57,6 +57,19 @@ class LocalModelConfig:
     window: int | None = None  # regression window (frames), default identify's 0.5 s
     correct: bool = True  # Euler-Maclaurin end correction of the feature integrals (xdot from the crude model)
 
+    def __post_init__(self):
+        if isinstance(self.ridge, str):
+            if self.ridge != "cv":
+                raise ValueError(f"local_models.ridge must be a number of samples >= 0 or 'cv', got {self.ridge!r}")
+        elif not (isinstance(self.ridge, (int, float)) and self.ridge >= 0):
+            raise ValueError(f"local_models.ridge must be a number of samples >= 0 or 'cv', got {self.ridge!r}")
+        if not (isinstance(self.sigma_s, (int, float)) and self.sigma_s > 0):
+            raise ValueError(f"local_models.sigma_s must be a time bandwidth > 0 (s), got {self.sigma_s!r}")
+        if not self.ridge_grid or any(float(r) < 0 for r in self.ridge_grid):
+            raise ValueError(f"local_models.ridge_grid must be ridges >= 0, got {self.ridge_grid!r}")
+        if self.window is not None and (not isinstance(self.window, int) or self.window < 1):
+            raise ValueError(f"local_models.window must be a number of frames >= 1 or null, got {self.window!r}")
+
 
 @dataclass
 class LocalModels:
@@ -186,7 +199,9 @@ def fit_local_models(
         else:
             best = float(cfg.ridge)
         chosen["+".join(terms)] = best
-        theta[:, ii] = solve(best)
+        # regression_system builds its rows in float64 (like identification: normal equations lose
+        # half the digits); the local models come back in the caller's dtype (float32 on a GPU)
+        theta[:, ii] = solve(best).to(dtype)
     model = TimeVaryingCrudeModel(theta, rotor=crude.rotor, omega0=crude.omega0)
     return LocalModels(theta, model, n_eff, dt_hidden, cfg.sigma_s, chosen if cv else cfg.ridge, names)
 

@@ -324,6 +324,9 @@ def run_train(cfg: dict) -> dict:
     demos = load_demos(root, repo_id=ds.repo_id, episodes=ds.episodes, dtype=dtype, device=device)
     t_load = time.perf_counter() - t0
     tasks = sorted(set(demos.tasks))
+    if ds.keep_best is not None and ds.keep_best >= len(demos):
+        raise CommandError(f"dataset.keep_best={ds.keep_best} leaves nothing out of {len(demos)} demos; "
+                           f"give fewer than {len(demos)} or null")  # fmt: skip
     model, model_report = select_model(asdict(c.model), demos, dtype, DEFAULT_PARAMS)
     model = model.to(device)
     _print_model(model_report)
