@@ -242,3 +242,29 @@ def test_keep_best_leaves_the_worst_demo_out(tmp_path):
     assert [d["episode_index"] for d in al["demos"]] == [0, 1, 2]
     with pytest.raises(CommandError, match="keep_best"):
         run_train(_cfg(root, tmp_path / "o2", dataset={"root": str(root), "keep_best": 0}))
+
+
+def test_a_demo_flown_wide_is_reported_and_left_out(tmp_path):
+    """Ground truth: demo 3 flies the maneuver 2.5 m wide in its middle (a smooth excursion of
+    position over 2 s, its velocity consistent: up to 3.9 m/s off), its attitude and rates as
+    the others'. It is bad in one
+    respect only, and the report names it (fit_ratio is the worst respect, not an average:
+    see train._demo_report), and keep_best=3 leaves it out."""
+    import math
+
+    s = make_synthetic(duration=2.0, n_demos=4, seed=4)
+    n = int(s.lengths[3])
+    t = torch.arange(n, dtype=torch.float64) / s.fps
+    T = float(t[-1])
+    bump = 2.5 * torch.sin(math.pi * t / T) ** 2  # 0 at both ends
+    dbump = 2.5 * 2 * torch.sin(math.pi * t / T) * torch.cos(math.pi * t / T) * math.pi / T
+    s.state[3, :n, 1] += bump
+    s.state[3, :n, 4] += dbump
+    root = tmp_path / "demos"
+    write_dataset(root, [dict(state=s.state[k, : s.lengths[k]].float().numpy(), action=s.action[k, : s.lengths[k]].float().numpy(),
+                              task="synthetic") for k in range(4)], fps=50)  # fmt: skip
+    summary = run_train(_cfg(root, tmp_path / "out", dataset={"root": str(root), "keep_best": 3}, local_models=None, tensorboard=False))
+    out = summary["left_out"]
+    assert [d["episode_index"] for d in out] == [3], [d["fit_ratio"] for d in summary["demos"]]
+    assert out[0]["poor"] and out[0]["worst_fit"] in ("pos_without_drift_m", "vel_m_s"), out[0]  # not its attitude or rates
+    assert all(not d["poor"] for d in summary["demos"])

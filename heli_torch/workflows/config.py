@@ -22,7 +22,7 @@ from typing import Any, Dict, List, Optional
 
 from .common import CommandError
 
-__all__ = ["TrainConfig", "DatasetOptions", "ModelOptions", "typed", "register", "SCHEMAS"]
+__all__ = ["TrainConfig", "DatasetOptions", "ModelOptions", "EvalConfig", "DiagnoseConfig", "typed", "register", "SCHEMAS"]
 
 
 @dataclass
@@ -67,7 +67,127 @@ class TrainConfig:
     progress: bool = True
 
 
+@dataclass
+class EnvOptions:
+    """``env.*``: a gymnasium env of the project's conventions (eval.py flies it,
+    diagnose.py model.source=env replays recordings in it)."""
+
+    id: Optional[str] = "HeliTorch-v0"
+    entry_point: Optional[str] = None  # MODULE:CLASS to register id on the fly
+    kwargs: Dict[str, Any] = field(default_factory=dict)  # for gymnasium.make: only what is given (HeliTorch-v0 gets its dt default)
+
+
+@dataclass
+class ControlOptions:
+    """``control.*`` of eval.py: the receding-horizon DDP controller (paper section 5.3)."""
+
+    dt: float = 0.05  # re-solve period (s): 20 Hz
+    horizon: int = 40  # steps of dt: 2 s
+    iters_per_step: int = 1
+    weights: Dict[str, float] = field(default_factory=lambda: {"pos": 1.0, "vel": 0.3, "att": 5.0, "rate": 0.3, "control": 0.5, "control_rate": 2.0})
+
+    def __post_init__(self):
+        known = {"pos", "vel", "att", "rate", "control", "control_rate"}
+        bad = set(self.weights) - known
+        if bad:
+            raise CommandError(f"control.weights: unknown weight(s) {sorted(bad)}; valid: {sorted(known)}")
+        if not self.dt > 0 or self.horizon < 1 or self.iters_per_step < 1:
+            raise CommandError(f"control: dt > 0, horizon >= 1 and iters_per_step >= 1 expected, got dt={self.dt}, "
+                               f"horizon={self.horizon}, iters_per_step={self.iters_per_step}")  # fmt: skip
+
+
+@dataclass
+class EvalModelOptions:
+    """``model.*`` of eval.py."""
+
+    params: Optional[str] = None  # rows hand/crude fly this model instead of the learned dir's (crude JSON or augmented_model.json)
+
+
+@dataclass
+class EvalConfig:
+    """The options of ``eval.py`` (conf/eval.yaml)."""
+
+    learned: Optional[str] = None  # a train.py output dir; null = learn a flip first
+    out_dir: Optional[str] = None
+    overwrite: bool = False
+    compare: Any = field(default_factory=lambda: ["demos", "hand", "crude", "local", "refit"])  # list or "a,b"
+    refits: int = 1
+    seed: int = 0
+    threads: Optional[int] = 1
+    env: EnvOptions = field(default_factory=EnvOptions)
+    model: EvalModelOptions = field(default_factory=EvalModelOptions)
+    control: ControlOptions = field(default_factory=ControlOptions)
+    train: Optional[Dict[str, Any]] = None  # train.py options when learned is null (checked by TrainConfig then)
+
+
+@dataclass
+class DiagnoseData:
+    root: Optional[str] = None  # recordings (LeRobot, heli_torch schema); null = the built-in demonstration
+
+
+@dataclass
+class DiagnoseDemo:
+    """``demo.*``: the built-in demonstration (data.root null)."""
+
+    effects: List[str] = field(default_factory=lambda: ["translational_lift"])  # "name" or "name@variant"
+    seed: int = 0
+    flights: str = "excitation"  # excitation | missions
+    episodes: int = 6
+    low_hover: int = 2
+    duration_s: float = 30.0
+
+
+@dataclass
+class DiagnoseModel:
+    """``model.*`` of diagnose.py: the simulation the recordings are compared with."""
+
+    source: str = "identify"  # identify | file | sim | env
+    params: Optional[str] = None  # source=file: a crude-parameter JSON
+    sim: Dict[str, Any] = field(default_factory=dict)  # source=sim: SimConfig overrides
+    refit: Optional[bool] = None  # refit the crude parameters with every term (null: only when identified here)
+
+    def __post_init__(self):
+        if self.source not in ("identify", "file", "sim", "env"):
+            raise CommandError(f"model.source must be identify, file, sim or env; got {self.source!r}")
+
+
+@dataclass
+class DiagnoseEnv:
+    """``env.*`` of diagnose.py (model.source=env)."""
+
+    id: Optional[str] = None
+    entry_point: Optional[str] = None
+    vector_entry_point: Optional[str] = None
+    kwargs: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class DiagnoseConfig:
+    """The options of ``diagnose.py`` (conf/diagnose.yaml)."""
+
+    data: DiagnoseData = field(default_factory=DiagnoseData)
+    demo: DiagnoseDemo = field(default_factory=DiagnoseDemo)
+    out_dir: Optional[str] = None
+    overwrite: bool = False
+    model: DiagnoseModel = field(default_factory=DiagnoseModel)
+    env: DiagnoseEnv = field(default_factory=DiagnoseEnv)
+    augmented_env_id: Optional[str] = None
+    holdout: float = 0.25
+    horizon_s: float = 1.0
+    candidates: Optional[List[str]] = None
+    selection: Dict[str, Any] = field(default_factory=lambda: {"min_gain": 0.04, "alpha": 1.0e-06, "max_terms": 4, "unexplained_ratio": 4.0})
+    figures: bool = True
+    threads: Optional[int] = None
+
+    def __post_init__(self):
+        if not 0.0 < self.holdout < 1.0:
+            raise CommandError(f"holdout must be a fraction of the episodes in (0, 1), got {self.holdout}")
+        if not self.horizon_s > 0:
+            raise CommandError(f"horizon_s must be > 0 (s), got {self.horizon_s}")
+
+
 SCHEMAS = {"train": TrainConfig}
+# eval and diagnose join SCHEMAS when their conf/*.yaml list the schema first (see register)
 
 
 def typed(schema, cfg, what: str = "config"):

@@ -363,8 +363,11 @@ def run_eval(cfg: dict) -> dict:
         run_row("local", TimeVaryingCrudeModel(lm.theta[:: L.stride].contiguous(), rotor=False), L.xr, L.ur)
         if "refit" in rows and refits > 0:
             lm_cfg = dict(L.summary.get("local_models") or {})
-            r0 = lm_cfg.get("ridge", 20.0)  # a number, or the per-block choice of ridge="cv": choose again
-            lcfg = LocalModelConfig(sigma_s=float(lm_cfg.get("sigma_s", 1.0)), ridge=float(r0) if isinstance(r0, (int, float)) else "cv")
+            # the learned dir's own local-model options (its summary), the library's defaults where it has none;
+            # ridge: a number, or the per-block choice of ridge="cv": choose again
+            d0 = LocalModelConfig()
+            r0 = lm_cfg.get("ridge", d0.ridge)
+            lcfg = LocalModelConfig(sigma_s=float(lm_cfg.get("sigma_s", d0.sigma_s)), ridge=float(r0) if isinstance(r0, (int, float)) else "cv")
             demo_rec = _demo_recording(L, dtype)
             own = [flights["local"]]
             for k in range(1, refits + 1):

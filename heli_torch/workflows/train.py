@@ -236,11 +236,17 @@ POOR_FIT = 2.0  # a demo whose residuals are this many times the median demo's i
 
 def _demo_report(demos, learned) -> list[dict]:
     """Per demo: its fit to the learned trajectory (:func:`heli_torch.inference.trajectory.demo_fit`),
-    ``fit_ratio`` (geometric mean over position, velocity, attitude and rates of its RMS
-    residuals over the median demo's; position without its drift, so that a demo that
-    wandered off is not excused by its drift), its learned noise scale, and ``poor`` when
-    the ratio is at least :data:`POOR_FIT`; poorly fitting demos are printed."""
-    import math
+    ``fit_ratio``: the worst, over position, velocity, attitude and rates, of its RMS
+    residual over the median demo's (``worst_fit`` names which; position without its
+    drift, so that a demo that wandered off is not excused by its drift), its learned
+    noise scale, and ``poor`` when the ratio is at least :data:`POOR_FIT`; poorly fitting
+    demos are printed.
+
+    The worst ratio, not an average: a badly flown demo is usually bad in one respect. On
+    the hard-family loop (benchmarks/bench_trajectory.py data) one demo flew the loop 11.6 m
+    RMS wide: 2.3x the median position residual, but gentler (0.6x the median rates), so a
+    geometric mean over the four rated it 1.12, a normal demo; learning without it
+    (dataset.keep_best=4) took the learned loop from 3.16 to 1.80 m of the intended one."""
     import statistics
 
     keys = ("pos_without_drift_m", "vel_m_s", "att_deg", "rate_rad_s")
@@ -248,11 +254,13 @@ def _demo_report(demos, learned) -> list[dict]:
     med = {k: statistics.median(f[k] for f in fits) for k in keys}
     for k, f in enumerate(fits):
         f["episode_index"] = demos.episode_index[k]
-        f["fit_ratio"] = math.exp(sum(math.log(max(f[q], 1e-12) / max(med[q], 1e-12)) for q in keys) / len(keys))
+        ratios = {q: max(f[q], 1e-12) / max(med[q], 1e-12) for q in keys}
+        f["worst_fit"] = max(ratios, key=ratios.get)
+        f["fit_ratio"] = ratios[f["worst_fit"]]
         f["noise_scale"] = float(learned.demo_scale[k]) if learned.demo_scale is not None else 1.0
         f["poor"] = f["fit_ratio"] >= POOR_FIT
         if f["poor"]:
-            print(f"train: episode {f['episode_index']} fits {f['fit_ratio']:.1f}x worse than the median demo (pos {f['pos_without_drift_m']:.2f} m, "
+            print(f"train: episode {f['episode_index']} fits {f['fit_ratio']:.1f}x worse than the median demo in {f['worst_fit']} (pos {f['pos_without_drift_m']:.2f} m, "
                   f"vel {f['vel_m_s']:.2f} m/s, att {f['att_deg']:.1f} deg): badly flown, crashed or aborted? "
                   "learning.demo_noise=per_demo trusts it less, dataset.keep_best=N leaves the worst out")  # fmt: skip
     return fits
@@ -327,8 +335,10 @@ def run_train(cfg: dict) -> dict:
     if ds.keep_best is not None and ds.keep_best >= len(demos):
         raise CommandError(f"dataset.keep_best={ds.keep_best} leaves nothing out of {len(demos)} demos; "
                            f"give fewer than {len(demos)} or null")  # fmt: skip
+    t0 = time.perf_counter()
     model, model_report = select_model(asdict(c.model), demos, dtype, DEFAULT_PARAMS)
     model = model.to(device)
+    t_model = time.perf_counter() - t0
     _print_model(model_report)
     priors = resolve_priors(c.priors, tasks, c.priors_library)
     lcfg = learning_config(c.learning, priors, dtype)
@@ -437,7 +447,7 @@ def run_train(cfg: dict) -> dict:
         "left_out": dropped,
         "objective": learned.objective,
         "history": learned.history,
-        "timings_s": {"load": t_load, "learn": t_learn, **learned.timings, **({"local_models": t_local} if local is not None else {})},
+        "timings_s": {"load": t_load, "model_selection": t_model, "learn": t_learn, **learned.timings, **({"local_models": t_local} if local is not None else {})},
         "local_models": None if local is None else {"sigma_s": local.sigma_s, "ridge": local.ridge, "steps": int(local.theta.shape[0])},
         "model": {**model_report, "kind": type(model).__name__, "names": list(getattr(model, "param_names", ())),
                   # the parameter file of the model used (eval.py flies the crude rows with it); model.json is in out_dir
@@ -452,9 +462,11 @@ def run_train(cfg: dict) -> dict:
                                         "fit": {"prediction": model_report["prediction_1s"], "held_out": model_report["held_out"]},
                                         "dataset": {"root": str(root), "source": model_report["source"]}})  # fmt: skip
     if logger is not None:
+        t0 = time.perf_counter()
         tau0 = initial_alignment(demos.lengths, learned.state.shape[0], demos.state.shape[1])
         logger.log_final(demos, learned, tau0)
         logger.close()
+        print(f"train: TensorBoard figures in {time.perf_counter() - t0:.1f} s")
     print(f"train: learned {learned.state.shape[0]} hidden steps from {K} demos in {t_learn:.1f} s ({len(learned.objective)} EM iterations)")
     print(f"train: outputs in {out} (trajectory/, alignment.json, noise.json, summary.json)")
     if logger is not None:
