@@ -22,8 +22,16 @@ are written at the top of each function in ``align_impl.h``.
 from __future__ import annotations
 
 import ctypes
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+from torch import Tensor
 
 from .. import native
+
+_INF = math.inf
 
 
 def load() -> ctypes.CDLL | None:
@@ -35,8 +43,6 @@ def _probe() -> tuple[float, float]:
     """Seconds of one hard and one soft alignment (value and posterior) of 2 demos x 150
     frames onto 400 hidden steps, kernel and torch path, the best of 3."""
     import time
-
-    import torch
 
     from .alignment import hard_align, soft_alignment_posterior
 
@@ -52,6 +58,92 @@ def _probe() -> tuple[float, float]:
             soft_alignment_posterior(C, log_step, lengths, gamma=1.0, backend=backend)
             best[i] = min(best[i], time.perf_counter() - t0)
     return best[0], best[1]
+
+
+def _ptr(x: Tensor, k: int) -> int:
+    return x.data_ptr() + k * x.stride(0) * x.element_size()
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _per_demo(fn, prob) -> list:
+    """fn(k) for every demo, in up to torch.get_num_threads() threads (ctypes releases the GIL)."""
+    global _POOL
+    K = prob.C.shape[0]
+    workers = min(K, max(1, torch.get_num_threads()))
+    if workers == 1 or prob.C[0].numel() * K < 100_000:  # small: threads cost more than they give
+        return [fn(k) for k in range(K)]
+    if _POOL is None or _POOL._max_workers < workers:
+        _POOL = ThreadPoolExecutor(max(workers, os.cpu_count() or 1), thread_name_prefix="heli_align")
+    groups = [range(i, K, workers) for i in range(workers)]  # demo k runs in group k % workers
+    parts = list(_POOL.map(lambda g: [fn(k) for k in g], groups))
+    return [parts[k % workers][k // workers] for k in range(K)]
+
+
+def _kernel_inputs(prob):
+    C = prob.C.detach()
+    C = C if C.stride(-1) == 1 else C.contiguous()
+    nl = (-prob.log_step.detach()).contiguous()
+    lib = load()
+    sfx = "f64" if C.dtype == torch.float64 else "f32"
+    return lib, sfx, C, nl, [int(n) for n in prob.lengths.tolist()]
+
+
+def hard_dp(prob) -> tuple[Tensor, Tensor]:
+    """The hard DP of :func:`~.align_hard.hard_align` on one :class:`~._align_problem._Problem`:
+    ``(tau (K, N), cost (K,))``."""
+    lib, sfx, C, nl, ns = _kernel_inputs(prob)
+    fn = getattr(lib, f"hard_dp_{sfx}")
+    K, N, W = C.shape  # W = T for dense storage
+    T = prob.T
+    S = nl.shape[1]
+    b0, bend = prob.b0.detach().contiguous(), prob.bend.detach().contiguous()
+    tau = torch.full((K, N), -1, dtype=torch.long, device=C.device)
+    choice = torch.empty((K, N, W), dtype=torch.int8, device=C.device)
+    buf = C.new_empty((K, 2 * (S + T)))
+    lo, hi = prob.lo, prob.hi
+    coff = prob.coff
+
+    def run(k):
+        return fn(_ptr(C, k), C.stride(1), 0 if coff is None else _ptr(coff, k), ns[k], T, S, _ptr(nl, k),
+                  _ptr(b0, k), _ptr(bend, k), _ptr(lo, k), _ptr(hi, k), _ptr(buf, k), _ptr(choice, k), W,
+                  _ptr(tau, k))  # fmt: skip
+
+    cost = torch.tensor(_per_demo(run, prob), dtype=C.dtype, device=C.device)
+    return tau, cost
+
+
+def soft_forward(prob, gamma: float) -> tuple[Tensor, Tensor]:
+    """The soft-DP table and row offsets of :func:`~.align_soft._soft_forward`."""
+    lib, sfx, C, nl, ns = _kernel_inputs(prob)
+    fn = getattr(lib, f"soft_forward_{sfx}")
+    K, N, T = C.shape
+    S = nl.shape[1]
+    b0 = prob.b0.detach().contiguous()
+    R = C.new_full((K, N, T + 2 * S), _INF)
+    delta = C.new_zeros((K, N))
+    work = C.new_empty((K, 2 * T))
+    lo, hi = prob.lo, prob.hi
+    _per_demo(lambda k: fn(_ptr(C, k), C.stride(1), ns[k], T, S, _ptr(nl, k), _ptr(b0, k), gamma,
+                           _ptr(lo, k), _ptr(hi, k), _ptr(R, k), R.stride(1), _ptr(delta, k), _ptr(work, k)), prob)  # fmt: skip
+    return R, delta
+
+
+def soft_backward(prob, R: Tensor, delta: Tensor, p_end: Tensor, gamma: float) -> tuple[Tensor, Tensor]:
+    """Occupancy E and step counts of :func:`~.align_soft._soft_backward`."""
+    lib, sfx, C, nl, ns = _kernel_inputs(prob)
+    fn = getattr(lib, f"soft_backward_{sfx}")
+    K, N, T = C.shape
+    S = nl.shape[1]
+    E = C.new_zeros((K, N, T + 2 * S))
+    E[torch.arange(K, device=E.device), prob.lengths - 1, S : S + T] = p_end
+    counts = C.new_zeros((K, S))
+    work = C.new_empty((K, T + S))
+    lo, hi = prob.lo, prob.hi
+    _per_demo(lambda k: fn(_ptr(C, k), C.stride(1), ns[k], T, S, _ptr(nl, k), gamma, _ptr(lo, k), _ptr(hi, k),
+                           _ptr(R, k), _ptr(delta, k), _ptr(E, k), R.stride(1), _ptr(counts, k), _ptr(work, k)), prob)  # fmt: skip
+    return E, counts
 
 
 native.register_probe("align", _probe)

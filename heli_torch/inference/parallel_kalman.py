@@ -53,7 +53,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from .kalman import (
+from .linear_gaussian import (
     _LOG_2PI,
     LinearGaussianSSM,
     SmootherResult,
