@@ -415,7 +415,9 @@ def _linear_fns(model):
 
 
 @pytest.mark.parametrize("B", [1, 3])
-@pytest.mark.parametrize("linearization,method", [("nominal", "parallel"), ("nominal", "sequential"), ("filter", None)])
+@pytest.mark.parametrize(
+    "linearization,method", [("nominal", "parallel"), ("nominal", "sequential"), ("nominal", "information"), ("filter", None)]
+)
 def test_extended_equals_exact_on_linear_model(B, linearization, method):
     T, n, K = 8, 4, 3
     model, y = random_model(B, T, n, K, seed=4, shared_dynamics=True)
@@ -486,11 +488,13 @@ def _gauss_newton_cov(resid, z):
     return torch.linalg.inv(J.T @ J)
 
 
-@pytest.mark.parametrize("B", [1, 2])
-def test_iterated_eks_reaches_map_pendulum(B):
+@pytest.mark.parametrize("B,method", [(1, "parallel"), (2, "parallel"), (2, "information")])
+def test_iterated_eks_reaches_map_pendulum(B, method):
+    """The iterated EKS (the dense parallel path, and the information-form path that
+    trajectory learning's E-step runs) converges to the MAP."""
     T = 30
     f, h, y, x0, P0, Q, R, truth = _pendulum(B, T, seed=B)
-    r = extended_smoother(f, h, y, x0, P0, Q, R, iterations=30, tol=1e-11)
+    r = extended_smoother(f, h, y, x0, P0, Q, R, iterations=30, tol=1e-11, method=method)
     assert r.converged.all() and r.iterations > 2
     for b in range(B):
         fun = lambda z: _neg_log_post(z.reshape(T, 2), f, h, y[b], x0[b], P0, Q, R)  # noqa: E731
@@ -572,11 +576,14 @@ def _attitude_problem(B, T, seed):
     return f, h, y, x0, P0, Q, R, truth
 
 
-@pytest.mark.parametrize("B", [1, 2])
-def test_iterated_eks_reaches_map_quaternion_walk(B):
+@pytest.mark.parametrize("B,method,curved", [(1, "parallel", None), (2, "information", slice(6, 9))])
+def test_iterated_eks_reaches_map_quaternion_walk(B, method, curved):
+    """On the manifold: the fixed point is the MAP (dense parallel path; information
+    path with the attitude-only noise map, as trajectory learning runs it)."""
     T = 10
     f, h, y, x0, P0, Q, R, truth = _attitude_problem(B, T, seed=B)
-    r = extended_smoother(f, h, y, x0, P0, Q, R, boxplus=boxplus, boxminus=boxminus, iterations=30, tol=1e-11)
+    r = extended_smoother(f, h, y, x0, P0, Q, R, boxplus=boxplus, boxminus=boxminus, iterations=30, tol=1e-11,
+                          method=method, curved=curved)  # fmt: skip
     assert r.converged.all() and r.ok.all() and r.noise_map is not None
     assert torch.allclose(r.states[..., 6:10].norm(dim=-1), torch.ones((), dtype=D))
     for b in range(B):
@@ -634,6 +641,39 @@ def test_linearize_jacobians_match_jacrev():
             torch.testing.assert_close(model.c[b, t], -torch.linalg.solve(Dr, res(z, z)), rtol=1e-10, atol=1e-12)
         Hr = torch.func.jacrev(lambda d: h(boxplus(nominal[b, 2], d), torch.tensor(2)))(torch.zeros(12, dtype=D))
         torch.testing.assert_close(model.H[b, 2], Hr, rtol=1e-10, atol=1e-12)
+
+
+def test_linearize_shortcuts_equal_the_plain_jacobians():
+    """``active`` (entries carried unchanged, not differentiated) and ``curved`` (D on the
+    attitude block only) are exact: the same F, c, Q' and D as the full computation,
+    on a helicopter-like state with controls and a drift appended (trajectory
+    learning's layout)."""
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.inference.extended import linearize_dynamics, linearize_prior
+
+    model = CrudeModel()
+    g = torch.Generator().manual_seed(3)
+    T = 6
+    s = boxplus(torch.tensor([0, 0, -10, 2, 0, 0, 1, 0, 0, 0, 0, 0, 0], dtype=D).expand(T, 13),
+                0.3 * torch.randn(T, 12, generator=g, dtype=D))  # fmt: skip
+    x = torch.cat((s, 0.2 * torch.randn(T, 4, generator=g, dtype=D), torch.randn(T, 3, generator=g, dtype=D)), -1)
+
+    def f(x, t):
+        return torch.cat((model.step(x[..., :13], x[..., 13:17], 0.02), x[..., 13:]), -1)
+
+    n = 19
+    Q = torch.diag(torch.rand(n, generator=g, dtype=D) + 0.1)[None]
+    full = linearize_dynamics(f, x, Q, boxplus, boxminus)
+    fast = linearize_dynamics(f, x, Q, boxplus, boxminus, active=16, curved=slice(6, 9))
+    for a, b in zip((full.F, full.c, full.Q, full.noise_map()), (fast.F, fast.c, fast.Q, fast.noise_map())):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert fast.D.shape == (T - 1, 3, 3) and not torch.allclose(fast.D, torch.eye(3, dtype=D))
+    x0 = boxplus(x[0], 0.3 * torch.randn(n, generator=g, dtype=D))
+    P0 = torch.eye(n, dtype=D) + 0.1
+    m_a, P_a = linearize_prior(x0, P0, x[0], boxplus, boxminus)
+    m_b, P_b = linearize_prior(x0, P0, x[0], boxplus, boxminus, curved=slice(6, 9))
+    torch.testing.assert_close(m_a, m_b, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(P_a, P_b, rtol=1e-10, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- M-step / EM

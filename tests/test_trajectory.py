@@ -124,7 +124,7 @@ def test_alignment_step_widens_a_band_the_optimum_leaves(synthetic):
     """With a band far too narrow around a wrong previous alignment, the step must
     widen it (the best path touches its edge) until it returns the full DP's answer."""
     from heli_torch.inference.alignment import hard_align
-    from heli_torch.inference.em import _hard_alignment_step
+    from heli_torch.inference.alignment_step import hard_alignment_step as _hard_alignment_step
 
     s = synthetic
     K, N = s.state.shape[:2]

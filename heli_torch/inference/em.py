@@ -3,21 +3,26 @@
 One iteration::
 
     1. E-step (tau fixed): linearise the dynamics and observations around the current
-       trajectory estimate zbar and smooth:  p(dz | y, rho, gamma; tau, Sigma)  (Kalman
-       smoother; on the first iteration relinearise a few times: iterated EKS). On a CPU
-       the observations go into the smoother in information form (J_t, h_t:
+       trajectory estimate zbar and smooth:  p(dz | y, rho, gamma; tau, Sigma)  (the
+       iterated extended smoother of :mod:`.extended`,
+       :func:`~.extended.extended_smoother_information`, on the augmented state z as one
+       manifold vector: ``active`` = the state, control and bias entries, ``curved`` =
+       the attitude; on the first iteration relinearise a few times). On a CPU the
+       observations go into the smoother in information form (J_t, h_t:
        kalman.information_smoother); elsewhere J_t is compressed to rows by an
-       eigendecomposition (trajectory.compress_information) for the parallel smoother
-       (config ``smoother``);
+       eigendecomposition (observations.compress_information) for the parallel smoother
+       (config ``smoother``). A failed factorisation (the smoother's ``ok``, recorded in
+       every history record as ``smoother_ok``) raises a RuntimeError;
     2. M-step: closed-form Sigma^(z), Sigma^(u), Sigma^(beta), Sigma^(delta), Sigma^(y)
-       from the smoothed moments; zbar <- zbar [+] E[dz];
+       from the smoothed moments (:mod:`.mstep`, with the noise map D_t of the
+       attitude); zbar <- zbar [+] E[dz];
     3. alignment: tau^k = argmax_tau log P(y^k | z, tau) + log P(tau; d^k) by dynamic
        programming against the new mean (the paper's approximation: z fixed at its
        mean), or the soft-DTW posterior; d^k in closed form.
        The hard step evaluates the cost only on a band around the previous tau
        (memory K x N x W, not K x N x T): +- band x T on the first step, then 4x the
        last step's largest move (at least band_min x T), doubled and redone whenever
-       the best path touches the band's edge (:func:`_hard_alignment_step`).
+       the best path touches the band's edge (:func:`~.alignment_step.hard_alignment_step`).
 
 The objective reported per iteration is ``log P(y, rho, gamma; tau, Sigma, d)`` of the
 linearised model (the smoother's marginal log-likelihood plus ``sum log d``), the
@@ -34,34 +39,75 @@ import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..state import boxminus
-from .alignment import estimate_step_probs, hard_align, soft_alignment_posterior
-from .kalman import LinearGaussianSSM, information_smoother, kalman_smoother
+from ..state import boxminus, boxplus
+from .alignment import estimate_step_probs, soft_alignment_posterior
+from .alignment_step import alignment_cost, alignment_view, hard_alignment_step, monotone_round
+from .extended import InformationObservations, extended_smoother_information
+from .mstep import demo_noise_scales, noise_blocks, observation_second_moment, process_second_moment, tie_process_noise
+from .observations import build_observations, demo_fit, observed_bias, slots_from_occupancy, slots_from_tau
 from .trajectory import (
     OBS_DIM,
     HiddenTrajectory,
     Layout,
     LearnedTrajectory,
     TrajectoryLearningConfig,
-    _blocks,
-    _observation_second_moment,
-    _process_second_moment,
-    _tie,
-    alignment_cost,
-    demo_fit,
-    demo_noise_scales,
-    alignment_cost_banded,
-    build_observations,
-    compress_information,
     initial_alignment,
     initial_hidden,
-    linearize_transitions,
-    observed_bias,
-    slots_from_occupancy,
-    slots_from_tau,
 )
 
 __all__ = ["learn_trajectory"]
+
+
+# --------------------------------------------------------------------------- z as one manifold vector
+# The extended smoother sees z_t as the vector x_t = (s_t (13), u_t, beta_t, delta^1_t ..
+# delta^K_t), tangent (ds (12), du, dbeta, ddelta): boxplus on the state, addition on
+# the rest (Layout's tangent order).
+
+
+def pack(z: HiddenTrajectory, layout: Layout) -> Tensor:
+    """``(T, 13 + n - 12)`` vector form of ``z``."""
+    parts = [z.state, z.action]
+    if layout.bias:
+        parts.append(z.bias)
+    if layout.drift:
+        parts.append(z.drift.transpose(0, 1).reshape(z.state.shape[0], -1))
+    return torch.cat(parts, -1)
+
+
+def unpack(x: Tensor, layout: Layout, like: HiddenTrajectory) -> HiddenTrajectory:
+    """Inverse of :func:`pack` (blocks that ``layout`` leaves out are taken from ``like``)."""
+    T = x.shape[0]
+    bias = x[:, 17:23] if layout.bias else like.bias
+    o = 17 + (6 if layout.bias else 0)
+    drift = x[:, o:].reshape(T, layout.n_demos, 3).transpose(0, 1) if layout.drift else like.drift
+    return HiddenTrajectory(x[:, :13], x[:, 13:17], bias, drift)
+
+
+def z_boxplus(x: Tensor, d: Tensor) -> Tensor:
+    return torch.cat((boxplus(x[..., :13], d[..., :12]), x[..., 13:] + d[..., 12:]), -1)
+
+
+def z_boxminus(a: Tensor, b: Tensor) -> Tensor:
+    return torch.cat((boxminus(a[..., :13], b[..., :13]), a[..., 13:] - b[..., 13:]), -1)
+
+
+def z_dynamics(model: DynamicsModel, layout: Layout, dt: float) -> Callable[[Tensor, Tensor], Tensor]:
+    """``f(x_t, t)`` of the augmented vector: ``s_{t+1} = f(s_t, u_t) (+ beta_t)`` (eqs.
+    5-7), every other block carried unchanged (random walks)."""
+
+    def f(x: Tensor, t: Tensor) -> Tensor:
+        b = x[..., 17:23] if layout.bias else None
+        return torch.cat((model.step(x[..., :13], x[..., 13:17], dt, t, b), x[..., 13:]), -1)
+
+    return f
+
+
+ATTITUDE = slice(6, 9)  # the tangent entries where boxplus is not addition
+
+# old private names (benchmarks/bench_trajectory.py imports the first)
+_hard_alignment_step = hard_alignment_step
+_alignment_view = alignment_view
+_monotone_round = monotone_round
 
 
 def _diag_var(v, dtype, device) -> Tensor:
@@ -195,33 +241,25 @@ def learn_trajectory(
     if cfg.smoother not in ("auto", "information", "parallel"):
         raise ValueError(f"smoother must be 'auto', 'information' or 'parallel', got {cfg.smoother!r}")
     use_info = cfg.smoother == "information" or (cfg.smoother == "auto" and dev.type == "cpu")
-    def e_step(z: HiddenTrajectory, slots):
-        """One smoother pass linearised at ``z``: ``(F, c, obs, smoothed, loglik correction)``
-        (Q and Sigma_y are read from the enclosing loop's current values)."""
-        t0 = time.perf_counter()
-        F, c = linearize_transitions(model, z, layout, dt_h)
-        timings["linearize"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        obs = build_observations(z, slots, layout, torch.linalg.cholesky(Sigma_y), priors)
-        m0 = _prior_mean(z_init0, z, layout)
-        if use_info:
-            # information form straight into the filter (no eigendecomposition of J_t):
-            # its log-likelihood is already that of all the whitened rows
-            timings["observations"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            sm = information_smoother(F, c, Q[None], obs.J, obs.h, m0, P0, obs.yy, obs.rows.sum())
-            corr = 0.0
-        else:
-            yc, Hc, mc, corr = compress_information(obs.J, obs.h, obs.rows, obs.yy)
-            ssm = LinearGaussianSSM(
-                F=F, c=c, Q=Q[None], H=Hc, e=yc.new_zeros(1, n),  # shared over time: no (T, n, n) copies
-                R=torch.eye(n, dtype=dtype, device=dev)[None], m0=m0, P0=P0,
-            )  # fmt: skip
-            timings["observations"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            sm = kalman_smoother(ssm, yc, mc)
-        timings["smoother"] += time.perf_counter() - t0
-        return F, c, obs, sm, corr
+    method = "information" if use_info else "parallel"
+    f_z = z_dynamics(model, layout, dt_h)
+    x_init0 = pack(z_init0, layout)[0]
+
+    def e_step(z: HiddenTrajectory, slots, passes: int = 1):
+        """``passes`` linearisations of the extended smoother from ``z`` (Q and Sigma_y
+        are read from the enclosing loop's current values):
+        ``(ExtendedSmootherResult, Observations of the last pass)``."""
+        L_y = torch.linalg.cholesky(Sigma_y)
+
+        def observe(x: Tensor) -> InformationObservations:
+            o = build_observations(unpack(x, layout, z), slots, layout, L_y, priors)
+            return InformationObservations(o.J, o.h, o.yy, o.rows.sum(), o.logdet_R, o)
+
+        r = extended_smoother_information(
+            f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
+            iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
+        )  # fmt: skip
+        return r, r.observations.extra
 
     for it in range(start_it, cfg.max_iters):
         # ---------------- E-step at fixed alignment (iterated linearisation)
@@ -233,21 +271,21 @@ def learn_trajectory(
         if per_demo:
             slots.w = slots.w / scale[None, :]
         passes = 1 + (cfg.relinearize_first if it == 0 else 0)
-        for p in range(passes):
-            F, c, obs, sm, corr = e_step(z, slots)
-            if p < passes - 1:
-                z = z.boxplus(sm.mean, layout)
-        loglik = (sm.log_likelihood + corr - 0.5 * obs.logdet_R).item()
+        er, obs = e_step(z, slots, passes)
+        _check_smoother(er, it)
+        sm, dyn = er.linear, er.dynamics
+        z_lin = unpack(er.nominal, layout, z)  # the last linearisation point
+        loglik = float(er.log_likelihood)
         # ---------------- M-step
         t0 = time.perf_counter()
         if cfg.learn_noise:
-            Sq = _process_second_moment(F, c, sm.mean, sm.cov, sm.cross_cov, dyn_rows=layout.S.stop)
-            Q_new = _tie(Sq, T - 1, layout, cfg.covariance == "full", floors)
+            Sq = process_second_moment(dyn.F, dyn.c, sm.mean, sm.cov, sm.cross_cov, dyn_rows=layout.S.stop, D=dyn.D, curved=dyn.curved)
+            Q_new = tie_process_noise(Sq, T - 1, layout, cfg.covariance == "full", floors)
             if layout.drift and not cfg.learn_drift_noise:
                 for k in range(K):
                     Q_new[layout.D(k), layout.D(k)] = Q[layout.D(k), layout.D(k)]
             Q = Q_new
-            Sy, cnt = _observation_second_moment(obs, sm.mean, sm.cov, rows, scale if per_demo else None)
+            Sy, cnt = observation_second_moment(obs, sm.mean, sm.cov, rows, scale if per_demo else None)
             Sy = Sy / cnt.clamp(min=1)
             Sy = 0.5 * (Sy + Sy.T)
             if cfg.covariance != "full":
@@ -255,14 +293,14 @@ def learn_trajectory(
             Sigma_y = Sy + torch.diag((y_floor - torch.diagonal(Sy)).clamp(min=0))
             if per_demo:
                 scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows)
-        z = z.boxplus(sm.mean, layout)
+        z = z_lin.boxplus(sm.mean, layout)
         timings["mstep"] += time.perf_counter() - t0
         # ---------------- alignment step and closed-form d
         t0 = time.perf_counter()
         log_d_term = _log_d_term(tau, lengths, log_d) if occupancy is None else float("nan")
-        z_al, var_al = _alignment_view(z, torch.diagonal(Sigma_y), Q, layout, cfg.alignment_drift)
+        z_al, var_al = alignment_view(z, torch.diagonal(Sigma_y), Q, layout, cfg.alignment_drift)
         if cfg.alignment == "hard":
-            res = _hard_alignment_step(z_al, state, action, gamma, var_al, layout, tau, log_d, lengths, band_now, 1.0 / scale)
+            res = hard_alignment_step(z_al, state, action, gamma, var_al, layout, tau, log_d, lengths, band_now, 1.0 / scale)
             changed = int((res.tau != tau).sum())
             if band is not None and cfg.band_adapt:
                 # next band: a margin around this step's largest move (the touch test widens it if needed)
@@ -275,7 +313,7 @@ def learn_trajectory(
             center = tau.clamp(min=0)
             post = soft_alignment_posterior(C, log_d, lengths, gamma=cfg.gamma, start="fixed", end="fixed", band=band, band_center=center)
             occupancy = post.occupancy
-            new_tau = _monotone_round(post.tau_mean, lengths, T)
+            new_tau = monotone_round(post.tau_mean, lengths, T)
             changed = int((new_tau != tau).sum())
             tau = new_tau
             log_d = estimate_step_probs(post.step_counts, num_steps=S).to(dtype)
@@ -284,7 +322,10 @@ def learn_trajectory(
         timings["alignment"] += time.perf_counter() - t0
         obj = loglik + (0.0 if math.isnan(log_d_term) else log_d_term)
         objective.append(obj)
-        rec = {"iteration": it, "objective": obj, "loglik": loglik, "tau_changed": changed, "elapsed": time.perf_counter() - t_start}
+        rec = {
+            "iteration": it, "objective": obj, "loglik": loglik, "tau_changed": changed,
+            "smoother_ok": bool(er.ok), "linearizations": int(er.iterations), "elapsed": time.perf_counter() - t_start,
+        }  # fmt: skip
         history.append(rec)
         converged = False
         if it + 1 >= cfg.min_iters and len(objective) >= 2:
@@ -300,10 +341,12 @@ def learn_trajectory(
         if converged:
             break
     if sm is None:  # resumed from a finished run: one smoother pass for the posterior
-        sm = e_step(z, slots_from_tau(state, action, gamma, tau, T))[3]
+        er = e_step(z, slots_from_tau(state, action, gamma, tau, T))[0]
+        _check_smoother(er, start_it)
+        sm = er.linear
 
     std = torch.diagonal(sm.cov, dim1=-2, dim2=-1).clamp(min=0).sqrt()
-    noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in _blocks(layout)}
+    noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in noise_blocks(layout)}
     noise["observation"] = torch.diagonal(Sigma_y).sqrt()
     timings["total"] = time.perf_counter() - t_start
     return LearnedTrajectory(
@@ -313,89 +356,14 @@ def learn_trajectory(
     )  # fmt: skip
 
 
-def _alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layout, mode: str):
-    """The trajectory and observation variances the alignment step scores the demos
-    against: ``(z', var')`` for :func:`alignment_cost`.
-
-    Deviation from the paper, which aligns against z at its posterior mean, drift
-    included (``mode="estimate"``). The drift estimate delta^k_t was smoothed under the
-    previous alignment, so it has already absorbed whatever position error that
-    alignment left: a demo flown 1 s late at 8 m/s is 8 m off, the drift walks there,
-    and against ``zbar + deltabar`` the wrong alignment then looks right (and the learned
-    position noise collapses to the sensor's, so positions outweigh every drift-free
-    quantity). ``mode="centered"`` (default) keeps only the part of the drift that no
-    alignment can move, each demo's mean ``mean_t deltabar^k_t``, and treats the rest as
-    unknown under its prior: for the random walk ``delta_{t+1} = delta_t + eps``, eps ~
-    N(0, q), the deviation from its time average has variance ``q (t^2/T - t + T/3)``
-    at step t, on average ``q T / 6``, added to the position variance (frames treated as
-    independent, as the DP needs). So positions inform the alignment only at the scale
-    the drift model allows, and velocities, attitude, rates, controls and observed bias
-    (drift-free) are weighed by their learned noise. ``mode="none"`` leaves positions
-    out of the alignment cost (an ablation)."""
-    if mode == "estimate" or not layout.drift:
-        return z, obs_var
-    var = obs_var.clone()
-    if mode == "none":
-        var[0:3] = math.inf
-        return z, var
-    if mode != "centered":
-        raise ValueError(f"alignment_drift must be 'centered', 'estimate' or 'none', got {mode!r}")
-    T = z.state.shape[0]
-    q = torch.diagonal(Q)[layout.D(0)]  # the drift block, shared by the demos (_tie)
-    var[0:3] = var[0:3] + q * T / 6.0
-    drift = z.drift.mean(1, keepdim=True).expand_as(z.drift)
-    return HiddenTrajectory(z.state, z.action, z.bias, drift), var
-
-
-def _hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, lengths, band, weight=None):
-    """The hard alignment step ``tau = argmin_tau J(tau)`` against ``z`` with the cost
-    evaluated only on a band of ``W = 2 band + 1`` cells per frame around the previous
-    alignment (:func:`alignment_cost_banded`; memory ``K x N x W``, not ``K x N x T``).
-
-    The banded DP is the full DP restricted to paths inside the band, so it returns the
-    full DP's optimum whenever that lies in the band. When the best banded path touches
-    an edge of the band that is not an edge of the grid (where a better path might have
-    left it), or holds no path at all, the band is doubled and the step redone;
-    ``band=None`` is the full DP. ``weight (K,)``: each demo's cost is multiplied by it
-    (``1 / s_k``, its observation noise scale).
-    """
-    T = z.state.shape[0]
-    center = tau.cummax(1).values.clamp(min=0)  # padded frames keep their demo's last step
-    valid = tau >= 0
-    while True:
-        if band is None or 2 * band + 1 >= T:
-            C = alignment_cost(z, state, action, gamma, obs_var, layout)
-            if weight is not None:
-                C = C * weight[:, None, None]
-            return hard_align(C, log_d, lengths, start="fixed", end="fixed")
-        W = 2 * band + 1
-        start = (center - band).clamp(0, T - W)
-        C = alignment_cost_banded(z, state, action, gamma, obs_var, layout, start, W)
-        if weight is not None:
-            C = C._replace(values=C.values * weight[:, None, None])
-        try:
-            res = hard_align(C, log_d, lengths, start="fixed", end="fixed")
-        except ValueError:  # no path inside the band (cannot happen around a previous alignment)
-            band *= 2
-            continue
-        off = res.tau - start
-        touch = valid & (((off == 0) & (start > 0)) | ((off == W - 1) & (start + W < T)))
-        if not bool(touch.any()):
-            return res
-        band *= 2
-
-
-def _prior_mean(z0: HiddenTrajectory, z: HiddenTrajectory, layout: Layout) -> Tensor:
-    """The initial-state prior ``N(z_init_0, P0)`` expressed in the tangent at ``zbar_0``."""
-    m = z.state.new_zeros(layout.dim)
-    m[layout.S] = boxminus(z0.state[0], z.state[0])
-    m[layout.U] = z0.action[0] - z.action[0]
-    if layout.bias:
-        m[layout.B] = z0.bias[0] - z.bias[0]
-    if layout.drift:
-        for k in range(layout.n_demos):
-            m[layout.D(k)] = z0.drift[k, 0] - z.drift[k, 0]
-    return m
+def _check_smoother(er, it: int) -> None:
+    """A failed factorisation in the E-step (a predicted or innovation covariance that
+    is not positive definite, the smoother's ``ok``) is an error, never passed over."""
+    if not bool(er.ok):
+        raise RuntimeError(
+            f"learn_trajectory: the E-step smoother's Cholesky factorisation failed at iteration {it} "
+            "(a covariance lost positive definiteness); check the demos for NaN/inf, raise noise_floor, or use float64"
+        )
 
 
 def _log_d_term(tau: Tensor, lengths: Tensor, log_d: Tensor) -> float:
@@ -404,20 +372,6 @@ def _log_d_term(tau: Tensor, lengths: Tensor, log_d: Tensor) -> float:
     valid = (tau[:, 1:] >= 0) & (tau[:, :-1] >= 0)
     idx = (steps - 1).clamp(0, log_d.shape[-1] - 1)
     return float(torch.where(valid, torch.gather(log_d, 1, idx), torch.zeros_like(idx, dtype=log_d.dtype)).sum())
-
-
-def _monotone_round(tau_mean: Tensor, lengths: Tensor, T: int) -> Tensor:
-    """Round expected indices to integers keeping ``tau_{j+1} > tau_j`` and in ``[0, T)``."""
-    tau = torch.round(tau_mean).long()
-    K, N = tau.shape
-    for k in range(K):
-        n = int(lengths[k])
-        t = tau[k, :n]
-        t = torch.maximum(t, torch.arange(n, device=t.device))  # room for earlier frames
-        t = torch.cummax(t - torch.arange(n, device=t.device), 0).values + torch.arange(n, device=t.device)
-        tau[k, :n] = t.clamp(max=T - 1)
-        tau[k, n:] = -1
-    return tau
 
 
 def _resolve_priors(priors, times: Tensor, state: Tensor, tau: Tensor, dt_h: float):

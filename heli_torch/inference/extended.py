@@ -1,4 +1,5 @@
-"""Extended (nonlinear) Kalman smoothing on a manifold state.
+"""Extended (nonlinear) Kalman smoothing on a manifold state: the E-step of trajectory
+learning and its reference tests run this one implementation.
 
 Model, for states x_t on a manifold with tangent size n (boxplus ``[+]``, boxminus
 ``[-]``; plain vectors by default, :func:`heli_torch.state.boxplus` /
@@ -14,9 +15,9 @@ Two linearisations:
 
 - ``linearization="nominal"`` (iterated EKS, i.e. Gauss-Newton on the negative log
   posterior): write x_t = xbar_t [+] dx_t around a nominal trajectory xbar and
-  linearise every residual at dx = 0, all t at once (``torch.func.jacfwd`` under
-  ``vmap``). With r_t(dx) = (xbar_{t+1} [+] dx_{t+1}) [-] f(xbar_t [+] dx_t, t)
-  ~ r0_t + D_t dx_{t+1} + E_t dx_t, the tangent model is
+  linearise every residual at dx = 0, all t at once (``torch.func.jvp`` under
+  ``vmap``, :func:`linearize_dynamics`). With r_t(dx) = (xbar_{t+1} [+] dx_{t+1}) [-]
+  f(xbar_t [+] dx_t, t) ~ r0_t + D_t dx_{t+1} + E_t dx_t, the tangent model is
 
       dx_{t+1} = F_t dx_t + c_t + D_t^{-1} w_t,
       F_t = -D_t^{-1} E_t,  c_t = -D_t^{-1} r0_t,  Q'_t = D_t^{-1} Q_t D_t^{-T},
@@ -25,11 +26,34 @@ Two linearisations:
   and likewise for the prior. (D_t = I for plain vectors; on a manifold it is the
   inverse right Jacobian of the residual, which the paper does not discuss; keeping
   it makes the fixed point exactly the MAP of the objective above.) The linear
-  smoother (parallel by default) gives the tangent posterior; the nominal moves to
-  xbar [+] mean and the model is relinearised, ``iterations`` times or until
-  ``max |mean| < tol``.
+  smoother gives the tangent posterior; the nominal moves to xbar [+] mean and the
+  model is relinearised, ``iterations`` times or until ``max |mean| < tol``.
 - ``linearization="filter"`` (classic EKF + RTS, sequential, for reference): F_t at
   the filtered state, H_t at the predicted state, inside the forward pass.
+
+Observations come in one of two forms. :func:`extended_smoother` takes ``h, y, R``
+(dense rows); :func:`extended_smoother_information` takes a callable ``observe(xbar)``
+that returns the observations linearised at ``xbar`` and whitened, in information
+form (:class:`InformationObservations`: ``J_t = H_t^T H_t``, ``h_t = H_t^T y_t`` and the
+totals the likelihood needs), which is what trajectory learning assembles (one slot
+per demo frame, compressed exactly per step). ``extended_smoother(...,
+method="information")`` turns its dense rows into that form and runs the same loop, so
+the tests of the dense smoother (exact on a linear model, the MAP of a pendulum and of
+a quaternion random walk) test trajectory learning's E-step.
+
+Structure that makes the linearisation cheap (both optional, both exact):
+
+- ``active = k``: f's outputs depend only on the first k tangent entries of x, and the
+  other entries (plain vectors after them) are carried unchanged, ``x_{t+1} = x_t +
+  w``; their Jacobian columns are the identity's and are not differentiated (the drift
+  of every demo in trajectory learning).
+- ``curved = slice``: the tangent entries where boxplus is not vector addition (the
+  attitude, ``slice(6, 9)``, of a helicopter state); elsewhere D_t = I exactly, so
+  D_t is computed and inverted on that block only.
+
+Everything is differentiable: with model parameters, noise covariances or prior
+scales that require grad, the log-likelihood's gradient flows through the
+linearisation (forward mode inside, reverse mode outside) and the torch smoother.
 
 Callables are batched: ``f(x (..., nx), t (...) int64) -> (..., nx)`` and
 ``h(x (..., nx), t (...)) -> (..., K)``; both must be differentiable by
@@ -38,28 +62,93 @@ Callables are batched: ``f(x (..., nx), t (...) int64) -> (..., nx)`` and
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+import math
+import time
+from typing import Any, Callable, NamedTuple
 
 import torch
 from torch import Tensor
 
-from .kalman import (
+from .kalman import information_smoother, kalman_smoother
+from .linear_gaussian import (
     LinearGaussianSSM,
     SmootherResult,
     _apply_mask,
     _cholesky,
     _gaussian_loglik,
     _sym,
-    kalman_smoother,
 )
 
-__all__ = ["ExtendedSmootherResult", "extended_smoother", "linearize"]
+__all__ = [
+    "ExtendedSmootherResult",
+    "InformationObservations",
+    "TangentDynamics",
+    "extended_smoother",
+    "extended_smoother_information",
+    "linearize",
+    "linearize_dynamics",
+    "linearize_prior",
+]
 
 Fn = Callable[[Tensor, Tensor], Tensor]
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class TangentDynamics(NamedTuple):
+    """The dynamics linearised about a nominal trajectory (module docstring).
+
+    Attributes:
+        F: (*B, T-1, n, n) ``-D_t^{-1} E_t``.
+        c: (*B, T-1, n) ``-D_t^{-1} r0_t``.
+        Q: (*B, T-1|1, n, n) ``D_t^{-1} Q D_t^{-T}`` (Q itself when D = I).
+        D: (*B, T-1, k, k) the block of D_t on ``curved`` (identity elsewhere), or None
+            when D = I (plain vectors).
+        curved: the slice of tangent entries D acts on (None with D).
+    """
+
+    F: Tensor
+    c: Tensor
+    Q: Tensor
+    D: Tensor | None
+    curved: slice | None
+
+    def noise_map(self) -> Tensor | None:
+        """The full D_t, ``(*B, T-1, n, n)``, or None."""
+        if self.D is None:
+            return None
+        n = self.F.shape[-1]
+        eye = torch.eye(n, dtype=self.F.dtype, device=self.F.device)
+        full = eye.expand(*self.D.shape[:-2], n, n).clone()
+        full[..., self.curved, self.curved] = self.D
+        return full
+
+
+class InformationObservations(NamedTuple):
+    """Whitened observations ``y_i = H_i dx_{t_i} + v_i``, ``v_i ~ N(0, I)``, linearised at a
+    nominal, in information form (no batch dims):
+
+    Attributes:
+        J: (T, n, n) ``sum_i H_i^T H_i`` per step.
+        h: (T, n) ``sum_i H_i^T y_i``.
+        yy: () ``sum_i |y_i|^2``.
+        rows: () number of observed rows.
+        logdet: () ``log det`` of the unwhitened noise covariance of all rows (the
+            likelihood of the raw observations is that of the whitened ones times
+            ``exp(-logdet / 2)``).
+        extra: anything the caller keeps with them (trajectory learning: the slot-level
+            residuals and Jacobians for the M-step).
+    """
+
+    J: Tensor
+    h: Tensor
+    yy: Tensor
+    rows: Tensor
+    logdet: Tensor
+    extra: Any = None
 
 
 class ExtendedSmootherResult(NamedTuple):
-    """Output of :func:`extended_smoother`.
+    """Output of :func:`extended_smoother` / :func:`extended_smoother_information`.
 
     Attributes:
         states: (*B, T, nx) smoothed states on the manifold, nominal [+] mean.
@@ -70,12 +159,17 @@ class ExtendedSmootherResult(NamedTuple):
         converged: (*B,) bool, last step ``max |mean| < tol``.
         step: (*B,) that last step ``max |mean|``.
         iterations: number of linearisations done.
-        ok: (*B,) bool, no factorisation failed.
+        ok: (*B,) bool, no factorisation failed (in any linearisation).
         nominal: (*B, T, nx) the last linearisation point.
-        model: the last tangent :class:`LinearGaussianSSM` (None for ``"filter"``).
+        model: the last tangent :class:`LinearGaussianSSM` (dense observations; None for
+            ``"filter"`` and the information form).
         linear: its :class:`SmootherResult` (None for ``"filter"``).
         noise_map: (*B, T-1, n, n) D_t with w_t = D_t (dx_{t+1} - F_t dx_t - c_t),
-            for the M-step; None when D = I (plain vectors) or for ``"filter"``.
+            for the M-step; None when D = I (plain vectors), for ``"filter"`` and for
+            the information form (there: ``dynamics.D``, the block on ``curved``).
+        dynamics: the last :class:`TangentDynamics` (None for ``"filter"``).
+        observations: the last :class:`InformationObservations` (information form).
+        prior: ``(m0, P0)`` of dx_0 in the last linearisation (None for ``"filter"``).
     """
 
     states: Tensor
@@ -90,6 +184,9 @@ class ExtendedSmootherResult(NamedTuple):
     model: LinearGaussianSSM | None
     linear: SmootherResult | None
     noise_map: Tensor | None
+    dynamics: TangentDynamics | None = None
+    observations: InformationObservations | None = None
+    prior: tuple[Tensor, Tensor] | None = None
 
 
 def _jacobian(fn: Callable[..., Tensor], *points: Tensor) -> Tensor:
@@ -109,6 +206,116 @@ def _jacobian(fn: Callable[..., Tensor], *points: Tensor) -> Tensor:
     return cols.movedim(0, -1).contiguous()
 
 
+def _embed(d: Tensor, where: slice, n: int) -> Tensor:
+    """``d (..., k)`` placed at ``where`` of a zero ``(..., n)`` vector (differentiable,
+    vmap-safe: no in-place writes)."""
+    lo, hi = where.start, where.stop
+    parts = [d.new_zeros(*d.shape[:-1], lo), d, d.new_zeros(*d.shape[:-1], n - hi)]
+    return torch.cat([p for p in parts if p.shape[-1]], -1)
+
+
+def _curved_slice(curved: slice | None, n: int) -> slice:
+    cs = slice(0, n, 1) if curved is None else slice(*curved.indices(n))
+    if cs.step != 1 or not 0 <= cs.start < cs.stop <= n:
+        raise ValueError(f"curved: expected a contiguous slice of the {n} tangent entries, got {curved!r}")
+    return cs
+
+
+def _unmap(Dc: Tensor, cs: slice, X: Tensor) -> Tensor:
+    """``D^{-1} X`` for ``D = I`` except the block ``Dc`` on rows/columns ``cs`` (rows of
+    ``X (..., n, m)`` outside ``cs`` are unchanged)."""
+    top, mid, bot = X[..., : cs.start, :], X[..., cs, :], X[..., cs.stop :, :]
+    return torch.cat((top, torch.linalg.solve(Dc, mid), bot), -2)
+
+
+def linearize_dynamics(
+    f: Fn,
+    nominal: Tensor,
+    Q: Tensor,
+    boxplus: Callable | None = None,
+    boxminus: Callable | None = None,
+    *,
+    active: int | None = None,
+    curved: slice | None = None,
+) -> TangentDynamics:
+    """The tangent dynamics ``dx_{t+1} = F_t dx_t + c_t + D_t^{-1} w_t`` about ``nominal
+    (*B, T, nx)`` (module docstring), all t at once.
+
+    ``E_t = d r_t / d dx_t`` by forward mode over the first ``active`` tangent
+    directions only (the rest: ``-I`` on their own rows, by the promise of ``active``);
+    ``D_t = d r_t / d dx_{t+1}`` on the ``curved`` block only (identity elsewhere); both
+    arguments are exact shortcuts, and the tests check them against the plain
+    computation.
+
+    Args:
+        f: dynamics ``f(x (..., nx), t (...)) -> (..., nx)``.
+        nominal: (*B, T, nx), T >= 2.
+        Q: (*B, T-1|1, n, n) process noise of w_t.
+        boxplus, boxminus: manifold ops, None for plain vectors (then nx = n).
+        active: k <= n, see the module docstring (None: all n).
+        curved: slice of the tangent where boxplus is not addition (None: all of it).
+
+    Returns:
+        :class:`TangentDynamics`.
+    """
+    *batch, T, nx = nominal.shape
+    n = Q.shape[-1]
+    if T < 2:
+        raise ValueError(f"nominal: need T >= 2 steps to linearise the dynamics, got {T}")
+    k = n if active is None else int(active)
+    if not 1 <= k <= n:
+        raise ValueError(f"active: expected 1..{n} tangent entries, got {active!r}")
+    x_a, x_b = nominal[..., :-1, :], nominal[..., 1:, :]
+    t1 = torch.arange(T - 1, device=nominal.device).expand(*batch, T - 1)
+    eye_p = torch.eye(n - k, dtype=nominal.dtype, device=nominal.device)
+    if boxplus is None:
+        if nx != n:
+            raise ValueError(f"nominal: plain vectors need nx = n = {n}, got {nx}")
+        fa = f(x_a, t1)
+        Fa = _jacobian(lambda d: f(torch.cat((x_a[..., :k] + d, x_a[..., k:]), -1), t1), x_a.new_zeros(*x_a.shape[:-1], k))
+        F = Fa if k == n else torch.cat((Fa, torch.cat((Fa.new_zeros(*Fa.shape[:-2], k, n - k), eye_p.expand(*Fa.shape[:-2], n - k, n - k)), -2)), -1)
+        return TangentDynamics(F, fa - x_b, Q, None, None)
+    cs = _curved_slice(curved, n)
+    fa = f(x_a, t1)
+    r0 = boxminus(x_b, fa)  # (*B, T-1, n)
+    Ea = _jacobian(lambda d: boxminus(x_b, f(boxplus(x_a, _embed(d, slice(0, k), n)), t1)), x_a.new_zeros(*x_a.shape[:-1], k))
+    if k < n:  # carried entries: r = (x_b + d1) - (x_a + d0) there, nothing else depends on them
+        Ep = torch.cat((Ea.new_zeros(*Ea.shape[:-2], k, n - k), -eye_p.expand(*Ea.shape[:-2], n - k, n - k)), -2)
+        E = torch.cat((Ea, Ep), -1)
+    else:
+        E = Ea
+    kc = cs.stop - cs.start
+    Dc = _jacobian(lambda d: boxminus(boxplus(x_b, _embed(d, cs, n)), fa)[..., cs], x_a.new_zeros(*x_a.shape[:-1], kc))
+    F = -_unmap(Dc, cs, E)
+    c = -_unmap(Dc, cs, r0.unsqueeze(-1)).squeeze(-1)
+    Qf = Q.expand(*torch.broadcast_shapes(Q.shape[:-3], Dc.shape[:-3]), T - 1, n, n)
+    Qt = _sym(_unmap(Dc, cs, _unmap(Dc, cs, Qf).mT))  # D^-1 Q D^-T
+    return TangentDynamics(F, c, Qt, Dc, cs)
+
+
+def linearize_prior(
+    x0: Tensor, P0: Tensor, xbar0: Tensor, boxplus: Callable | None = None, boxminus: Callable | None = None,
+    *, curved: slice | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The prior ``x_0 = x0 [+] u``, ``u ~ N(0, P0)``, in the tangent at ``xbar0``:
+    ``dx_0 ~ N(m0, P0')`` with ``D0 = d [(xbar0 [+] d) [-] x0] / d d``, ``m0 = -D0^{-1}
+    (xbar0 [-] x0)``, ``P0' = D0^{-1} P0 D0^{-T}`` (D0 on the ``curved`` block only).
+    Returns ``(m0 (*B, n), P0' (*B, n, n))``."""
+    n = P0.shape[-1]
+    if boxplus is None:
+        return x0 - xbar0, P0
+    cs = _curved_slice(curved, n)
+    kc = cs.stop - cs.start
+    batch = torch.broadcast_shapes(x0.shape[:-1], xbar0.shape[:-1])
+    xb0 = xbar0.expand(*batch, xbar0.shape[-1])
+    x0b = x0.expand(*batch, x0.shape[-1])
+    D0 = _jacobian(lambda d: boxminus(boxplus(xb0, _embed(d, cs, n)), x0b)[..., cs], xb0.new_zeros(*batch, kc))
+    u0 = boxminus(xb0, x0b)
+    m0 = -_unmap(D0, cs, u0.unsqueeze(-1)).squeeze(-1)
+    P0f = P0.expand(*batch, n, n)
+    return m0, _sym(_unmap(D0, cs, _unmap(D0, cs, P0f).mT))
+
+
 def linearize(
     f: Fn,
     h: Fn,
@@ -119,9 +326,13 @@ def linearize(
     R: Tensor,
     boxplus: Callable | None = None,
     boxminus: Callable | None = None,
+    *,
+    active: int | None = None,
+    curved: slice | None = None,
 ) -> tuple[LinearGaussianSSM, Tensor | None]:
     """Tangent model of the nonlinear one around ``nominal (*B, T, nx)`` (module
-    docstring), all t at once.
+    docstring), all t at once: :func:`linearize_dynamics`, :func:`linearize_prior` and
+    ``H_t = dh(xbar_t [+] dx)/d dx``.
 
     Args:
         f, h: the dynamics and observation callables.
@@ -129,6 +340,7 @@ def linearize(
         x0: (*B, nx) prior mean; P0: (*B, n, n) its tangent covariance.
         Q: (*B, T-1|1, n, n) process noise; R: (*B, T|1, K, K) observation noise.
         boxplus, boxminus: manifold ops, None for plain vectors.
+        active, curved: as :func:`linearize_dynamics`.
 
     Returns:
         ``(model, D)``: the :class:`LinearGaussianSSM` in dx, and D (*B, T-1, n, n)
@@ -144,37 +356,13 @@ def linearize(
         H = _jacobian(lambda d: h(boxplus(nominal, d), tt), nominal.new_zeros(*batch, T, n))
     D = None
     if T > 1:
-        x_a, x_b = nominal[..., :-1, :], nominal[..., 1:, :]
-        t1 = tt[..., :-1]
-        fa = f(x_a, t1)
-        if boxplus is None:
-            F = _jacobian(lambda x: f(x, t1), x_a)
-            c = fa - x_b  # dx_{t+1} = F dx_t + (f(xbar_t) - xbar_{t+1}) + w_t
-            Qt = Q
-        else:
-            z = x_a.new_zeros(*batch, T - 1, n)
-            DE = _jacobian(lambda d1, d0: boxminus(boxplus(x_b, d1), f(boxplus(x_a, d0), t1)), z, z)
-            Dm, E = DE[..., :n], DE[..., n:]
-            r0 = boxminus(x_b, fa).unsqueeze(-1)
-            LU, piv, _ = torch.linalg.lu_factor_ex(Dm)
-            sol = torch.linalg.lu_solve(LU, piv, torch.cat((E, r0), -1))
-            F, c = -sol[..., :n], -sol[..., n]
-            Qh = torch.linalg.lu_solve(LU, piv, Q.expand(*Dm.shape))  # D^-1 Q
-            Qt = _sym(torch.linalg.lu_solve(LU, piv, Qh.mT))  # D^-1 Q D^-T
-            D = Dm
+        dyn = linearize_dynamics(f, nominal, Q, boxplus, boxminus, active=active, curved=curved)
+        F, c, Qt, D = dyn.F, dyn.c, dyn.Q, dyn.noise_map()
     else:
         F = nominal.new_zeros(*batch, 0, n, n)
         c = nominal.new_zeros(*batch, 0, n)
         Qt = F
-    if boxplus is None:
-        m0, P0t = x0 - nominal[..., 0, :], P0
-    else:
-        xb0 = nominal[..., 0, :]
-        D0 = _jacobian(lambda d: boxminus(boxplus(xb0, d), x0), xb0.new_zeros(*batch, n))
-        u0 = boxminus(xb0, x0)
-        m0 = -torch.linalg.solve(D0, u0.unsqueeze(-1)).squeeze(-1)
-        Ph = torch.linalg.solve(D0, P0.expand(*D0.shape))
-        P0t = _sym(torch.linalg.solve(D0, Ph.mT))
+    m0, P0t = linearize_prior(x0, P0, nominal[..., 0, :], boxplus, boxminus, curved=curved)
     return LinearGaussianSSM(F, c, Qt, H, e, R, m0, P0t), D
 
 
@@ -183,6 +371,118 @@ def _rollout(f: Fn, x0: Tensor, T: int) -> Tensor:
     for t in range(T - 1):
         xs.append(f(xs[-1], torch.full(x0.shape[:-1], t, dtype=torch.long, device=x0.device)))
     return torch.stack(xs, -2)
+
+
+def dense_information(H: Tensor, e: Tensor, R: Tensor, y: Tensor, mask: Tensor | None = None) -> InformationObservations:
+    """Dense rows ``y_t = H_t dx_t + e_t + v_t``, ``v_t ~ N(0, R_t)`` (no batch dims: ``H (T|1,
+    K, n)``, ``e (T|1, K)``, ``R (T|1, K, K)``, ``y (T, K)``, mask ``(T, K)``) whitened by
+    ``R_t = L_t L_t^T`` into :class:`InformationObservations` (masked rows inert)."""
+    T, K = y.shape
+    n = H.shape[-1]
+    Hm, em, Rm, ym, count = _apply_mask(H.expand(T, K, n), e.expand(T, K).unsqueeze(-1), R.expand(T, K, K), y.unsqueeze(-1), mask)
+    L, ok = _cholesky(Rm)
+    if not bool(ok.all()):
+        raise ValueError("R: expected positive definite observation covariances")
+    Hw = torch.linalg.solve_triangular(L, Hm, upper=False)
+    yw = torch.linalg.solve_triangular(L, ym - em, upper=False)
+    J = Hw.mT @ Hw
+    h = (Hw.mT @ yw).squeeze(-1)
+    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum()
+    return InformationObservations(_sym(J), h, (yw * yw).sum(), count.sum(), logdet)
+
+
+def _compressed_smoother(dyn: TangentDynamics, obs: InformationObservations, m0: Tensor, P0: Tensor):
+    """The information-form problem through the parallel smoother: J_t compressed to at
+    most n rows per step (exact; :func:`~.observations.compress_information`)."""
+    from .observations import compress_information
+
+    n = obs.h.shape[-1]
+    T = obs.h.shape[0]
+    rows_t = obs.rows.new_zeros(T) if obs.rows.ndim == 0 else obs.rows
+    yc, Hc, mc, _ = compress_information(obs.J, obs.h, rows_t, obs.yy)
+    # the correction of the compressed likelihood: -1/2 (|y|^2 - |y'|^2) - 1/2 (m - r) log 2 pi
+    corr = -0.5 * (obs.yy - (yc * yc).sum()) - 0.5 * _LOG_2PI * (obs.rows - mc.sum())
+    ssm = LinearGaussianSSM(F=dyn.F, c=dyn.c, Q=dyn.Q, H=Hc, e=yc.new_zeros(1, n),
+                            R=torch.eye(n, dtype=yc.dtype, device=yc.device)[None], m0=m0, P0=P0)  # fmt: skip
+    res = kalman_smoother(ssm, yc, mc)
+    return res._replace(log_likelihood=res.log_likelihood + corr)
+
+
+def extended_smoother_information(
+    f: Fn,
+    observe: Callable[[Tensor], InformationObservations],
+    x0: Tensor,
+    P0: Tensor,
+    Q: Tensor,
+    nominal: Tensor,
+    *,
+    boxplus: Callable | None = None,
+    boxminus: Callable | None = None,
+    iterations: int = 1,
+    tol: float = 1e-8,
+    active: int | None = None,
+    curved: slice | None = None,
+    method: str = "information",
+    timings: dict[str, float] | None = None,
+) -> ExtendedSmootherResult:
+    """Iterated extended smoother with the observations in information form (module
+    docstring): per linearisation, :func:`linearize_dynamics` and :func:`linearize_prior`
+    about ``nominal``, ``observe(nominal)``, then the linear smoother, and the nominal
+    moves to ``nominal [+] mean``; ``log p(y) = log p(y_white) - logdet / 2``.
+
+    Args:
+        f: dynamics, as :func:`extended_smoother`.
+        observe: ``observe(xbar (T, nx)) -> InformationObservations`` at that nominal.
+        x0: (nx,) prior mean; P0: (n, n); Q: (T-1|1, n, n) process noise of w_t.
+        nominal: (T, nx) first linearisation point, T >= 2.
+        boxplus, boxminus, active, curved: as :func:`linearize_dynamics`.
+        iterations, tol: as :func:`extended_smoother`.
+        method: ``"information"`` (:func:`~.kalman.information_smoother`, native on
+            CPU without autograd) or ``"parallel"`` (J_t compressed to rows, then the
+            parallel smoother; fewer launches on accelerators).
+        timings: when given, seconds spent are added to its ``"linearize"``,
+            ``"observations"`` and ``"smoother"`` entries.
+
+    Returns:
+        :class:`ExtendedSmootherResult` (no batch dims; ``ok`` False when any
+        factorisation failed in any linearisation).
+    """
+    if (boxplus is None) != (boxminus is None):
+        raise ValueError("boxplus, boxminus: give both or neither")
+    if method not in ("information", "parallel"):
+        raise ValueError(f"method: expected 'information' or 'parallel', got {method!r}")
+    if iterations < 1:
+        raise ValueError(f"iterations: expected >= 1, got {iterations}")
+    if nominal.ndim != 2 or nominal.shape[0] < 2:
+        raise ValueError(f"nominal: expected shape (T, nx) with T >= 2, got {tuple(nominal.shape)}")
+    ok = torch.ones((), dtype=torch.bool, device=nominal.device)
+    tm = {} if timings is None else timings
+    clock = time.perf_counter
+    for it in range(1, iterations + 1):
+        t0 = clock()
+        dyn = linearize_dynamics(f, nominal, Q, boxplus, boxminus, active=active, curved=curved)
+        m0, P0t = linearize_prior(x0, P0, nominal[0], boxplus, boxminus, curved=curved)
+        t1 = clock()
+        obs = observe(nominal)
+        t2 = clock()
+        if method == "information":
+            res = information_smoother(dyn.F, dyn.c, dyn.Q, obs.J, obs.h, m0, P0t, obs.yy, obs.rows)
+        else:
+            res = _compressed_smoother(dyn, obs, m0, P0t)
+        t3 = clock()
+        for key, dt in (("linearize", t1 - t0), ("observations", t2 - t1), ("smoother", t3 - t2)):
+            tm[key] = tm.get(key, 0.0) + dt
+        ok = ok & res.ok
+        step = res.mean.abs().amax()
+        converged = step < tol
+        states = nominal + res.mean if boxplus is None else boxplus(nominal, res.mean)
+        if it == iterations or bool(converged):
+            break
+        nominal = states
+    ll = res.log_likelihood - 0.5 * obs.logdet
+    return ExtendedSmootherResult(
+        states, res.cov, res.cross_cov, ll, converged, step, it, ok, nominal, None, res, None, dyn, obs, (m0, P0t),
+    )  # fmt: skip
 
 
 def extended_smoother(
@@ -202,6 +502,8 @@ def extended_smoother(
     tol: float = 1e-8,
     linearization: str = "nominal",
     method: str = "parallel",
+    active: int | None = None,
+    curved: slice | None = None,
 ) -> ExtendedSmootherResult:
     """Extended Kalman smoother on a manifold (module docstring).
 
@@ -219,7 +521,11 @@ def extended_smoother(
         iterations: maximum number of linearisations (``"nominal"``).
         tol: convergence threshold on the tangent step ``max |mean|``.
         linearization: ``"nominal"`` (batched, iterated) or ``"filter"`` (EKF).
-        method: linear smoother for ``"nominal"``, ``"parallel"`` or ``"sequential"``.
+        method: linear smoother for ``"nominal"``: ``"parallel"``, ``"sequential"``, or
+            ``"information"`` (the rows whitened into information form, then
+            :func:`extended_smoother_information`, per batch element: trajectory
+            learning's E-step).
+        active, curved: structure of f and of the manifold (:func:`linearize_dynamics`).
 
     Returns:
         :class:`ExtendedSmootherResult`.
@@ -243,6 +549,8 @@ def extended_smoother(
         return _ekf_smoother(f, h, y, x0, P0, Q, R, mask, boxplus, boxminus)
     if linearization != "nominal":
         raise ValueError(f"linearization: expected 'nominal' or 'filter', got {linearization!r}")
+    if method not in ("parallel", "sequential", "information"):
+        raise ValueError(f"method: expected 'parallel', 'sequential' or 'information', got {method!r}")
     if nominal is None:
         nominal = _rollout(f, x0, T)
     if nominal.ndim < 2 or nominal.shape[-2] != T or nominal.shape[-1] != x0.shape[-1]:
@@ -251,10 +559,14 @@ def extended_smoother(
         nominal.shape[:-2], y.shape[:-2], x0.shape[:-1], P0.shape[:-2], Q.shape[:-3], R.shape[:-3]
     )
     nominal = nominal.expand(*batch, T, x0.shape[-1])
+    if method == "information":
+        return _information_batched(f, h, y, x0, P0, Q, R, nominal, mask, batch, boxplus, boxminus, iterations, tol, active, curved)
     converged = torch.zeros(batch, dtype=torch.bool, device=y.device)
+    ok = torch.ones(batch, dtype=torch.bool, device=y.device)
     for it in range(1, iterations + 1):
-        model, D = linearize(f, h, nominal, x0, P0, Q, R, boxplus, boxminus)
+        model, D = linearize(f, h, nominal, x0, P0, Q, R, boxplus, boxminus, active=active, curved=curved)
         res = kalman_smoother(model, y, mask, method)
+        ok = ok & res.ok
         step = res.mean.abs().amax((-2, -1))
         converged = step < tol
         states = nominal + res.mean if boxplus is None else boxplus(nominal, res.mean)
@@ -262,8 +574,56 @@ def extended_smoother(
             break
         nominal = states
     return ExtendedSmootherResult(
-        states, res.cov, res.cross_cov, res.log_likelihood, converged, step, it, res.ok,
-        nominal, model, res, D,
+        states, res.cov, res.cross_cov, res.log_likelihood, converged, step, it, ok,
+        nominal, model, res, D, None, None, (model.m0, model.P0),
+    )  # fmt: skip
+
+
+def _information_batched(f, h, y, x0, P0, Q, R, nominal, mask, batch, boxplus, boxminus, iterations, tol, active, curved):
+    """``extended_smoother(method="information")``: the dense rows of each batch element
+    whitened into information form and smoothed by :func:`extended_smoother_information`
+    (which has no batch dims); results stacked back."""
+    T, K = y.shape[-2:]
+    n = P0.shape[-1]
+    tt = torch.arange(T, device=y.device)
+
+    def pick(x, core: int, b: tuple):
+        """Batch element ``b`` of ``x (*B', *core)`` (``*B'`` broadcasts against ``batch``)."""
+        lead = x.shape[: x.ndim - core]
+        idx = tuple(i if s > 1 else 0 for i, s in zip(b[len(b) - len(lead):], lead))
+        return x[idx] if lead else x
+
+    outs = []
+    for b in (torch.cartesian_prod(*[torch.arange(s) for s in batch]).reshape(-1, len(batch)).tolist() if batch else [[]]):
+        b = tuple(b)
+        Qi, Ri = pick(Q, 3 if Q.ndim >= 3 else 2, b), pick(R, 3 if R.ndim >= 3 else 2, b)
+        Qi, Ri = (X if X.ndim == 3 else X[None] for X in (Qi, Ri))
+        yi, mi = pick(y, 2, b), None if mask is None else pick(mask, 2, b)
+
+        def observe(xbar, yi=yi, Ri=Ri, mi=mi):
+            e = h(xbar, tt)
+            if boxplus is None:
+                Hm = _jacobian(lambda x: h(x, tt), xbar)
+            else:
+                Hm = _jacobian(lambda d: h(boxplus(xbar, d), tt), xbar.new_zeros(T, n))
+            return dense_information(Hm, e, Ri, yi, mi)
+
+        outs.append(extended_smoother_information(
+            f, observe, pick(x0, 1, b), pick(P0, 2, b), Qi, pick(nominal, 2, b), boxplus=boxplus, boxminus=boxminus,
+            iterations=iterations, tol=tol, active=active, curved=curved,
+        ))  # fmt: skip
+
+    def st(xs):
+        return torch.stack(xs).reshape(*batch, *xs[0].shape)
+
+    D = None if outs[0].dynamics.D is None else st([o.dynamics.noise_map() for o in outs])
+    one = len(outs) == 1
+    return ExtendedSmootherResult(
+        st([o.states for o in outs]), st([o.cov for o in outs]), st([o.cross_cov for o in outs]),
+        st([o.log_likelihood for o in outs]), st([o.converged for o in outs]), st([o.step for o in outs]),
+        max(o.iterations for o in outs), st([o.ok for o in outs]), st([o.nominal for o in outs]), None,
+        outs[0].linear if one else None, D, outs[0].dynamics if one else None, outs[0].observations if one else None,
+        outs[0].prior if one else None,
     )  # fmt: skip
 
 
@@ -273,7 +633,7 @@ def _ekf_smoother(f, h, y, x0, P0, Q, R, mask, boxplus, boxminus) -> ExtendedSmo
     and keeps the covariance (no reset Jacobian; exact for plain vectors)."""
     plus = (lambda x, d: x + d) if boxplus is None else boxplus
     minus = (lambda a, b: a - b) if boxminus is None else boxminus
-    T, K = y.shape[-2], y.shape[-1]
+    T = y.shape[-2]
     n = P0.shape[-1]
     batch = torch.broadcast_shapes(y.shape[:-2], x0.shape[:-1], P0.shape[:-2])
     nx = x0.shape[-1]

@@ -22,17 +22,31 @@ and columns zero). The expected complete-data log-likelihood is
 and its maximisers over a time-shared Q and R are the time averages of the
 statistics (per observed row for R). Diagonal by default; ``groups`` ties entries
 (e.g. one Sigma^(delta) for every demo's drift, one Sigma^(y) for every demo).
+
+Trajectory learning runs the same statistics in the form its E-step produces them:
+summed over t (:func:`process_second_moment`, with the random-walk rows of F skipped
+and the noise map D_t applied on its block), per demo slot for the observation noise
+(:func:`observation_second_moment`, :func:`demo_noise_scales`), tied per block
+(:func:`tie_process_noise`), and the expected complete-data log-likelihood with the
+observations in information form (:func:`expected_log_likelihood_information`), whose
+gradient at the current parameters is the marginal likelihood's (Fisher's identity:
+``d log p(y; th) / d th = E_q[d log p(x, y; th) / d th]`` for q the posterior at th);
+the tests hold each to the dense per-time statistics above.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import Tensor
 
-from .kalman import LinearGaussianSSM, SmootherResult, _cholesky, _prepare
+from .linear_gaussian import LinearGaussianSSM, SmootherResult, _cholesky, _prepare
+
+if TYPE_CHECKING:
+    from .observations import Observations
+    from .trajectory import Layout
 
 __all__ = [
     "NoiseStatistics",
@@ -40,6 +54,11 @@ __all__ = [
     "update_process_noise",
     "update_observation_noise",
     "expected_log_likelihood",
+    "expected_log_likelihood_information",
+    "process_second_moment",
+    "observation_second_moment",
+    "demo_noise_scales",
+    "tie_process_noise",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -239,3 +258,182 @@ def expected_log_likelihood(stats: NoiseStatistics, Q: Tensor, R: Tensor, P0: Te
     out = out - 0.5 * (tr + ld + o.sum(-1) * _LOG_2PI).sum(-1)
     tr, ld = _trace_and_logdet(P0, stats.initial)
     return out - 0.5 * (tr + ld + n * _LOG_2PI)
+
+
+# --------------------------------------------------------------------------- summed, structured forms
+
+
+def process_second_moment(
+    F: Tensor, c: Tensor, mean: Tensor, cov: Tensor, cross: Tensor, dyn_rows: int | None = None,
+    D: Tensor | None = None, curved: slice | None = None,
+) -> Tensor:
+    """``sum_t E[w_t w_t^T]``, ``w_t = D_t e_t``, ``e_t = dx_{t+1} - F_t dx_t - c_t``, under
+    the smoothed posterior (no batch dims), ``(n, n)``:
+
+        E[e_t e_t^T] = (m_{t+1} - F m_t - c)(.)^T + P_{t+1} - F C_t^T - C_t F^T + F P_t F^T,
+
+    ``C_t = Cov(dx_{t+1}, dx_t)``. ``dyn_rows = r``: only the first r rows of every F_t
+    differ from the identity's (trajectory learning: the state block; the rest are
+    random walks), so with ``F = [Fs; 0 I]``, ``F X = [Fs X; X_{r:}]`` and ``F P F^T =
+    [[Fs P Fs^T, (Fs P)_{:, r:}], [., P_{r:, r:}]]``: the products cost r/n of the dense
+    ones (same sums to rounding). ``D (T-1, k, k)`` on ``curved``: the noise map of
+    :class:`~.extended.TangentDynamics` (identity elsewhere), applied per t on the rows
+    and columns it touches: ``(D S D^T)[c, :] = D_c S[c, :]``, ``[c, c] = D_c S[c, c] D_c^T``.
+
+    Args:
+        F: (T-1, n, n); c: (T-1, n); mean: (T, n); cov: (T, n, n); cross: (T-1, n, n).
+    """
+    res = mean[1:] - (F @ mean[:-1, :, None])[..., 0] - c
+    if dyn_rows is None:
+        FC = F @ cross.transpose(-1, -2)
+        S = res[:, :, None] * res[:, None, :] + cov[1:] - FC - FC.transpose(-1, -2) + F @ cov[:-1] @ F.transpose(-1, -2)
+        S = S.sum(0)
+    else:
+        r = dyn_rows
+        Fs = F[:, :r]  # (T-1, r, n)
+        P = cov[:-1]
+        FsP = Fs @ P  # (T-1, r, n)
+        Psum = P.sum(0)
+        top = FsP.sum(0)  # (F P F^T)[:r, :] before the [:r, :r] block
+        blk = (FsP @ Fs.transpose(-1, -2)).sum(0)
+        FPF = torch.cat((torch.cat((blk, top[:, r:]), 1), torch.cat((top[:, r:].T, Psum[r:, r:]), 1)), 0)
+        Ct = cross.transpose(-1, -2)
+        Csum = Ct.sum(0)
+        FC = torch.cat(((Fs @ Ct).sum(0), Csum[r:]), 0)
+        S = res.T @ res + cov[1:].sum(0) - FC - FC.T + FPF
+    if D is None:
+        return S
+    cs = curved
+    Fc = F[:, cs]  # (T-1, k, n)
+    Sc = (res[:, cs, None] * res[:, None, :] + cov[1:, cs, :] - Fc @ cross.transpose(-1, -2)
+          - cross[:, cs, :] @ F.transpose(-1, -2) + (Fc @ cov[:-1]) @ F.transpose(-1, -2))  # (T-1, k, n): rows cs of E[e e^T]
+    A = D @ Sc
+    rows_c = A.sum(0)  # (k, n) = sum_t D_t S_t[cs, :]
+    cc = (A[:, :, cs] @ D.transpose(-1, -2)).sum(0)
+    rows_c = torch.cat((rows_c[:, : cs.start], cc, rows_c[:, cs.stop :]), 1)
+    return torch.cat((S[: cs.start], rows_c, S[cs.stop :]), 0).index_copy(
+        1, torch.arange(cs.start, cs.stop, device=S.device), rows_c.T.contiguous()
+    )  # fmt: skip
+
+
+def expected_log_likelihood_information(
+    F: Tensor, c: Tensor, Q: Tensor, J: Tensor, h: Tensor, yy: Tensor, rows: Tensor, logdet: Tensor,
+    m0: Tensor, P0: Tensor, mean: Tensor, cov: Tensor, cross: Tensor, *,
+    D: Tensor | None = None, curved: slice | None = None, dyn_rows: int | None = None,
+) -> Tensor:
+    """``E_q[log p(dx, y)]`` (nats) of the tangent model ``dx_{t+1} = F_t dx_t + c_t + D_t^{-1}
+    w_t``, ``w_t ~ N(0, Q)``, with whitened observations in information form (``J_t =
+    H_t^T H_t``, ``h_t = H_t^T y_t``, ``yy = sum |y|^2``, ``rows`` of them, ``logdet`` of
+    their unwhitened noise) and ``dx_0 ~ N(m0, P0)``, under a posterior ``q`` with moments
+    ``mean (T, n)``, ``cov (T, n, n)``, ``cross (T-1, n, n)``:
+
+        -1/2 [tr(Q^-1 sum_t E[w w^T]) + (T-1) log det(2 pi Q)] + sum_t log |det D_t|
+        -1/2 [yy - 2 sum_t h_t^T m_t + sum_t (m_t^T J_t m_t + tr(J_t P_t)) + rows log 2 pi + logdet]
+        -1/2 [tr(P0^-1 ((m_0 - m0)(.)^T + P_0)) + log det(2 pi P0)]
+
+    (``log |det D_t|``: the density of dx_{t+1} is that of ``w_t = D_t e_t`` times
+    ``|det D_t|``). With q the exact posterior this plus q's entropy is ``log p(y)``, and
+    its gradient in the model's parameters with q held fixed is ``d log p(y)``
+    (Fisher's identity), which is how trajectory learning takes gradient steps on the
+    marginal likelihood without differentiating through the smoother's recursion.
+
+    Args:
+        Q: (n, n) or (1, n, n) shared; or (T-1, n, n) per step when ``D`` is None.
+        D, curved, dyn_rows: as :func:`process_second_moment`.
+    """
+    T, n = mean.shape
+    if Q.ndim == 2:
+        Q = Q[None]
+    if T > 1 and Q.shape[0] == 1:
+        W = process_second_moment(F, c, mean, cov, cross, dyn_rows, D, curved)
+        L, _ = _cholesky(Q[0])
+        tr = torch.diagonal(torch.cholesky_solve(W, L)).sum()
+        proc = -0.5 * (tr + (T - 1) * (2.0 * torch.log(torch.diagonal(L)).sum() + n * _LOG_2PI))
+        if D is not None:
+            proc = proc + torch.linalg.slogdet(D)[1].sum()
+    elif T > 1:
+        if D is not None:
+            raise ValueError("expected_log_likelihood_information: a noise map D needs a shared Q (1, n, n)")
+        res = mean[1:] - (F @ mean[:-1, :, None])[..., 0] - c
+        FC = F @ cross.transpose(-1, -2)
+        S = res[:, :, None] * res[:, None, :] + cov[1:] - FC - FC.transpose(-1, -2) + F @ cov[:-1] @ F.transpose(-1, -2)
+        tr, ld = _trace_and_logdet(Q, S)
+        proc = -0.5 * (tr + ld + n * _LOG_2PI).sum()
+    else:
+        proc = mean.new_zeros(())
+    quad = yy - 2.0 * (h * mean).sum() + (mean[:, None, :] @ J @ mean[:, :, None]).sum() + (J * cov).sum()
+    obs = -0.5 * (quad + rows * _LOG_2PI + logdet)
+    u = mean[0] - m0
+    tr0, ld0 = _trace_and_logdet(P0, u[:, None] * u[None, :] + cov[0])
+    return proc + obs - 0.5 * (tr0 + ld0 + n * _LOG_2PI)
+
+
+# --------------------------------------------------------------------------- trajectory learning's observation noise
+
+
+def _slot_second_moments(obs: Observations, mean, cov, rows: int) -> Tensor:
+    """``E[(r0 - H dz)(.)^T]`` of every observed slot under the smoothed posterior,
+    ``(M, rows, rows)``. (With soft alignment the scatter of the frames around their slot
+    mean is not included: a slight underestimate of the observation noise.)"""
+    Hm = obs.slot_H[:, :rows]  # (M, rows, c) on the columns obs.slot_cols (M, c)
+    tt, cols = obs.slot_t, obs.slot_cols
+    c = cols.shape[1]
+    mean_c = mean[tt[:, None], cols]  # (M, c)
+    cov_c = cov[tt[:, None, None].expand(-1, c, c), cols[:, :, None].expand(-1, c, c), cols[:, None, :].expand(-1, c, c)]
+    res = obs.slot_r[:, :rows] - (Hm @ mean_c[:, :, None])[..., 0]
+    return res[:, :, None] * res[:, None, :] + Hm @ cov_c @ Hm.transpose(-1, -2)
+
+
+def observation_second_moment(obs: Observations, mean, cov, rows: int, demo_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """``sum_slots (w / s_k) E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
+    the slot count ``sum w`` (``obs.slot_w`` already carries ``1 / s_k``, the per-demo
+    noise scale of :func:`demo_noise_scales`, when ``demo_scale`` is given): the M-step
+    ``Sigma^(y) = (1 / n) sum_slots E[r r^T] / s_k`` of ``Sigma^(y)_k = s_k Sigma^(y)``."""
+    S = _slot_second_moments(obs, mean, cov, rows)
+    w = obs.slot_w
+    n = w.sum() if demo_scale is None else (w * demo_scale[obs.slot_k]).sum()
+    return (S * w[:, None, None]).sum(0), n
+
+
+def demo_noise_scales(obs: Observations, mean, cov, Sigma_y: Tensor, demo_scale: Tensor, rows: int) -> Tensor:
+    """M-step of the per-demo observation noise scale ``s_k`` in ``Sigma^(y)_k = s_k
+    Sigma^(y)`` (a demo flown worse than the others is trusted less):
+    ``s_k = sum_{slots of k} w tr(Sigma^(y)^-1 E[r r^T]) / (rows sum w)``, then divided by
+    their geometric mean (``Sigma^(y)`` holds the common scale). ``(K,)``."""
+    S = _slot_second_moments(obs, mean, cov, rows)
+    Li = torch.linalg.inv(torch.linalg.cholesky(Sigma_y[:rows, :rows]))
+    e = (Li @ S @ Li.T).diagonal(dim1=-2, dim2=-1).sum(-1)  # tr(Sigma^-1 E[r r^T]) per slot
+    w = obs.slot_w * demo_scale[obs.slot_k]  # the alignment's weights (without 1/s_k)
+    K = demo_scale.shape[0]
+    num = torch.zeros(K, dtype=e.dtype, device=e.device).index_add_(0, obs.slot_k, w * e)
+    den = torch.zeros(K, dtype=e.dtype, device=e.device).index_add_(0, obs.slot_k, w) * rows
+    s = num / den.clamp(min=1e-12)
+    s = torch.where(den > 0, s, torch.ones_like(s)).clamp(min=1e-6)
+    return s / s.log().mean().exp()
+
+
+def noise_blocks(layout: Layout) -> list[tuple[str, list[slice]]]:
+    """Tied covariance blocks of the process noise: drift shares one 3x3 over demos."""
+    b = [("state", [layout.S]), ("control", [layout.U])]
+    if layout.bias:
+        b.append(("bias", [layout.B]))
+    if layout.drift:
+        b.append(("drift", [layout.D(k) for k in range(layout.n_demos)]))
+    return b
+
+
+def tie_process_noise(S: Tensor, count: float, layout: Layout, full: bool, floor: dict[str, Tensor]) -> Tensor:
+    """The tied process covariance ``(n, n)`` from the summed second moment: one block
+    per kind (state, control, bias; the drift block shared by all demos), diagonal
+    unless ``full``, with its diagonal floored."""
+    n = layout.dim
+    Q = S.new_zeros(n, n)
+    for name, sls in noise_blocks(layout):
+        blk = sum(S[sl, sl] for sl in sls) / (count * len(sls))
+        blk = 0.5 * (blk + blk.T)
+        if not full:
+            blk = torch.diag(torch.diagonal(blk))
+        blk = blk + torch.diag((floor[name] - torch.diagonal(blk)).clamp(min=0))
+        for sl in sls:
+            Q[sl, sl] = blk
+    return Q

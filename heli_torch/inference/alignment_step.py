@@ -1,0 +1,198 @@
+"""The alignment step of EM (paper section 3): tau^k = argmax_tau log P(y^k | z, tau) +
+log P(tau; d^k) against the current trajectory estimate.
+
+The cost of frame j of demo k at hidden step t, ``C[k, j, t] = 1/2 |r(y^k_j,
+z_t)|^2_{Sigma^(y)}`` (:func:`alignment_cost`, or on a band around the previous
+alignment, :func:`alignment_cost_banded`); the view of the trajectory it is scored
+against (:func:`alignment_view`: the drift handled so that a misalignment cannot hide
+in it); the banded hard step that widens its band until it holds the full DP's optimum
+(:func:`hard_alignment_step`); the rounding of soft expected indices to a monotone
+alignment (:func:`monotone_round`). The DP itself is :mod:`heli_torch.inference.alignment`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..state import QUAT, RATE
+from .alignment import BandedCost, hard_align
+from .trajectory import OBS_DIM, HiddenTrajectory, Layout
+
+__all__ = ["alignment_cost", "alignment_cost_banded", "alignment_view", "hard_alignment_step", "monotone_round"]
+
+
+def _alignment_features(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout):
+    """Feature vectors ``fy (K, N, D)`` of the demo frames and ``fz (K, T, D)`` of the
+    hidden steps (per demo: with its drift) with ``C = 1/2 |fy_j - fz_t|^2``
+    (see :func:`alignment_cost`). ``obs_var``: ``(22,)`` variances shared by the demos, or
+    ``(K, 22)`` per demo."""
+    sd = obs_var.sqrt()
+    sd = sd[:, None, :] if sd.ndim == 2 else sd  # (K, 1, 22) broadcasts over frames / steps
+    rows = OBS_DIM if layout.bias else 16
+
+    def feats(state, action, gam, pos):
+        q = state[..., QUAT]
+        qq = (q[..., :, None] * q[..., None, :]).flatten(-2)
+        rot_sd = sd[..., 6:9].pow(2).mean(-1, keepdim=True).sqrt()
+        parts = [
+            pos / sd[..., 0:3],
+            state[..., 3:6] / sd[..., 3:6],
+            state[..., RATE] / sd[..., 9:12],
+            action / sd[..., 12:16],
+            qq * (math.sqrt(2.0) / rot_sd),
+        ]
+        if layout.bias:
+            parts.append(gam / sd[..., 16:rows])
+        return torch.cat(parts, -1)
+
+    fy = feats(demo_state, demo_action, gamma, demo_state[..., 0:3])  # (K, N, D)
+    pos_z = z.state[None, :, 0:3] + (z.drift if layout.drift else 0.0)  # (K, T, 3)
+    K = demo_state.shape[0]
+    fz = feats(z.state[None].expand(K, -1, -1), z.action[None].expand(K, -1, -1), z.bias[None].expand(K, -1, -1), pos_z)
+    return fy, fz
+
+
+def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout) -> Tensor:
+    """``C[k, j, t] = 1/2 |r(y^k_j, z_t)|^2_{Sigma^(y)}``, the negative log-likelihood (up
+    to a constant per frame) of frame j of demo k at hidden step t, ``(K, N, T)``.
+
+    Every part of the residual is a difference of feature vectors, so C is a batched
+    squared distance (one matmul, like ``torch.cdist``): positions (with demo k's drift
+    ``delta^k_t``), velocities, rates, controls and observed bias, each over its std;
+    attitude by the chordal metric ``|q1 q1^T - q2 q2^T|_F^2 = 2 sin^2(theta/2) ~
+    theta^2/2`` of the rotation angle, scaled by the mean attitude variance (the exact
+    log map would not factor into a matmul). :func:`alignment_cost_banded` computes
+    the same numbers on a band only.
+    """
+    fy, fz = _alignment_features(z, demo_state, demo_action, gamma, obs_var, layout)
+    d2 = (fy * fy).sum(-1, keepdim=True) + (fz * fz).sum(-1)[:, None, :] - 2 * fy @ fz.transpose(1, 2)
+    return 0.5 * d2.clamp(min=0)
+
+
+def alignment_cost_banded(
+    z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout, start: Tensor, width: int, rows: int = 256
+):
+    """:func:`alignment_cost` on a band: ``values[k, j, w] = C[k, j, start[k, j] + w]``,
+    ``w < width``, returned as :class:`~heli_torch.inference.alignment.BandedCost`
+    (memory ``K x N x W`` instead of ``K x N x T``).
+
+    Computed ``rows`` frames at a time: one matmul ``fy[j0:j1] fz[a:b]^T`` over the union
+    ``[a, b)`` of their windows (``start`` is near-monotone in j, so ``b - a`` is about
+    ``W + 3 rows``), then the band is gathered out of it:
+    ``C = 1/2 (|fy_j|^2 + |fz_t|^2 - 2 fy_j . fz_t)``, clamped at 0.
+
+    Args:
+        start: (K, N) long first hidden step of each row's window, ``0 <= start <= T - width``.
+        width: W, cells per row.
+    """
+    fy, fz = _alignment_features(z, demo_state, demo_action, gamma, obs_var, layout)
+    K, N, _ = fy.shape
+    T = fz.shape[1]
+    if start.shape != (K, N) or not 1 <= width <= T or int(start.min()) < 0 or int(start.max()) > T - width:
+        raise ValueError(f"alignment_cost_banded: start must be ({K}, {N}) in 0..T-width with 1 <= width <= T = {T}; "
+                         f"got start {tuple(start.shape)}, width {width}")  # fmt: skip
+    ny = (fy * fy).sum(-1)  # (K, N)
+    nz = (fz * fz).sum(-1)  # (K, T)
+    out = fy.new_empty(K, N, width)
+    w = torch.arange(width, device=fy.device)
+    lo_all, hi_all = start.cpu(), (start + width).cpu()
+    for k in range(K):
+        for j0 in range(0, N, rows):
+            j1 = min(N, j0 + rows)
+            a, b = int(lo_all[k, j0:j1].min()), int(hi_all[k, j0:j1].max())
+            M = fy[k, j0:j1] @ fz[k, a:b].T  # (B, b-a)
+            idx = start[k, j0:j1, None] - a + w  # (B, W)
+            blk = out[k, j0:j1]
+            torch.gather(M, 1, idx, out=blk)
+            blk.mul_(-2.0).add_(ny[k, j0:j1, None]).add_(nz[k, a:b][idx])
+            blk.clamp_(min=0).mul_(0.5)
+    return BandedCost(out, start, T)
+
+
+def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layout, mode: str):
+    """The trajectory and observation variances the alignment step scores the demos
+    against: ``(z', var')`` for :func:`alignment_cost`.
+
+    Deviation from the paper, which aligns against z at its posterior mean, drift
+    included (``mode="estimate"``). The drift estimate delta^k_t was smoothed under the
+    previous alignment, so it has already absorbed whatever position error that
+    alignment left: a demo flown 1 s late at 8 m/s is 8 m off, the drift walks there,
+    and against ``zbar + deltabar`` the wrong alignment then looks right (and the learned
+    position noise collapses to the sensor's, so positions outweigh every drift-free
+    quantity). ``mode="centered"`` (default) keeps only the part of the drift that no
+    alignment can move, each demo's mean ``mean_t deltabar^k_t``, and treats the rest as
+    unknown under its prior: for the random walk ``delta_{t+1} = delta_t + eps``, eps ~
+    N(0, q), the deviation from its time average has variance ``q (t^2/T - t + T/3)``
+    at step t, on average ``q T / 6``, added to the position variance (frames treated as
+    independent, as the DP needs). So positions inform the alignment only at the scale
+    the drift model allows, and velocities, attitude, rates, controls and observed bias
+    (drift-free) are weighed by their learned noise. ``mode="none"`` leaves positions
+    out of the alignment cost (an ablation)."""
+    if mode == "estimate" or not layout.drift:
+        return z, obs_var
+    var = obs_var.clone()
+    if mode == "none":
+        var[0:3] = math.inf
+        return z, var
+    if mode != "centered":
+        raise ValueError(f"alignment_drift must be 'centered', 'estimate' or 'none', got {mode!r}")
+    T = z.state.shape[0]
+    q = torch.diagonal(Q)[layout.D(0)]  # the drift block, shared by the demos (_tie)
+    var[0:3] = var[0:3] + q * T / 6.0
+    drift = z.drift.mean(1, keepdim=True).expand_as(z.drift)
+    return HiddenTrajectory(z.state, z.action, z.bias, drift), var
+
+
+def hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, lengths, band, weight=None):
+    """The hard alignment step ``tau = argmin_tau J(tau)`` against ``z`` with the cost
+    evaluated only on a band of ``W = 2 band + 1`` cells per frame around the previous
+    alignment (:func:`alignment_cost_banded`; memory ``K x N x W``, not ``K x N x T``).
+
+    The banded DP is the full DP restricted to paths inside the band, so it returns the
+    full DP's optimum whenever that lies in the band. When the best banded path touches
+    an edge of the band that is not an edge of the grid (where a better path might have
+    left it), or holds no path at all, the band is doubled and the step redone;
+    ``band=None`` is the full DP. ``weight (K,)``: each demo's cost is multiplied by it
+    (``1 / s_k``, its observation noise scale).
+    """
+    T = z.state.shape[0]
+    center = tau.cummax(1).values.clamp(min=0)  # padded frames keep their demo's last step
+    valid = tau >= 0
+    while True:
+        if band is None or 2 * band + 1 >= T:
+            C = alignment_cost(z, state, action, gamma, obs_var, layout)
+            if weight is not None:
+                C = C * weight[:, None, None]
+            return hard_align(C, log_d, lengths, start="fixed", end="fixed")
+        W = 2 * band + 1
+        start = (center - band).clamp(0, T - W)
+        C = alignment_cost_banded(z, state, action, gamma, obs_var, layout, start, W)
+        if weight is not None:
+            C = C._replace(values=C.values * weight[:, None, None])
+        try:
+            res = hard_align(C, log_d, lengths, start="fixed", end="fixed")
+        except ValueError:  # no path inside the band (cannot happen around a previous alignment)
+            band *= 2
+            continue
+        off = res.tau - start
+        touch = valid & (((off == 0) & (start > 0)) | ((off == W - 1) & (start + W < T)))
+        if not bool(touch.any()):
+            return res
+        band *= 2
+
+
+def monotone_round(tau_mean: Tensor, lengths: Tensor, T: int) -> Tensor:
+    """Round expected indices to integers keeping ``tau_{j+1} > tau_j`` and in ``[0, T)``."""
+    tau = torch.round(tau_mean).long()
+    K, N = tau.shape
+    for k in range(K):
+        n = int(lengths[k])
+        t = tau[k, :n]
+        t = torch.maximum(t, torch.arange(n, device=t.device))  # room for earlier frames
+        t = torch.cummax(t - torch.arange(n, device=t.device), 0).values + torch.arange(n, device=t.device)
+        tau[k, :n] = t.clamp(max=T - 1)
+        tau[k, n:] = -1
+    return tau

@@ -1,0 +1,153 @@
+"""Trajectory learning's E-step and M-step pieces against ground truth: the summed,
+structured second moments against the dense per-time ones, the expected complete-data
+log-likelihood in information form against log p(y) (exact posterior: ELL + entropy =
+log p(y)), and EM's handling of the smoother's status."""
+
+import math
+
+import pytest
+import torch
+
+from heli_torch.inference.extended import dense_information
+from heli_torch.inference.kalman import LinearGaussianSSM, kalman_smoother
+from heli_torch.inference.mstep import expected_log_likelihood_information, process_second_moment
+
+D = torch.float64
+
+
+def _spd(shape, k, g, scale=1.0, jitter=0.2):
+    A = torch.randn(*shape, k, k, generator=g, dtype=D)
+    return scale * (A @ A.mT / k + jitter * torch.eye(k, dtype=D))
+
+
+def _problem(T=7, n=6, r=3, K=4, seed=0):
+    """A linear model whose F_t differ from the identity in their first r rows only."""
+    g = torch.Generator().manual_seed(seed)
+    F = torch.eye(n, dtype=D).repeat(T - 1, 1, 1)
+    F[:, :r] += 0.4 * torch.randn(T - 1, r, n, generator=g, dtype=D)
+    c = 0.3 * torch.randn(T - 1, n, generator=g, dtype=D)
+    Q = _spd((1,), n, g, 0.3)
+    H = torch.randn(T, K, n, generator=g, dtype=D)
+    e = torch.zeros(T, K, dtype=D)
+    R = _spd((T,), K, g, 0.5)
+    m0 = torch.randn(n, generator=g, dtype=D)
+    P0 = _spd((), n, g, 1.0)
+    y = 2 * torch.randn(T, K, generator=g, dtype=D)
+    return F, c, Q, H, e, R, m0, P0, y, g
+
+
+def _dense_second_moment(F, c, mean, cov, cross, Dfull=None):
+    S = 0
+    for t in range(F.shape[0]):
+        res = mean[t + 1] - F[t] @ mean[t] - c[t]
+        E = torch.outer(res, res) + cov[t + 1] - F[t] @ cross[t].T - cross[t] @ F[t].T + F[t] @ cov[t] @ F[t].T
+        S = S + (E if Dfull is None else Dfull[t] @ E @ Dfull[t].T)
+    return S
+
+
+def test_structured_process_second_moment_equals_the_dense_one():
+    F, c, Q, H, e, R, m0, P0, y, g = _problem()
+    T, n = y.shape[0], F.shape[-1]
+    res = kalman_smoother(LinearGaussianSSM(F, c, Q, H, e, R, m0, P0), y)
+    mean, cov, cross = res.mean, res.cov, res.cross_cov
+    dense = _dense_second_moment(F, c, mean, cov, cross)
+    torch.testing.assert_close(process_second_moment(F, c, mean, cov, cross), dense, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(process_second_moment(F, c, mean, cov, cross, dyn_rows=3), dense, rtol=1e-10, atol=1e-12)
+    cs = slice(1, 3)
+    Dc = torch.eye(2, dtype=D) + 0.3 * torch.randn(T - 1, 2, 2, generator=g, dtype=D)
+    Dfull = torch.eye(n, dtype=D).repeat(T - 1, 1, 1)
+    Dfull[:, cs, cs] = Dc
+    dense_D = _dense_second_moment(F, c, mean, cov, cross, Dfull)
+    got = process_second_moment(F, c, mean, cov, cross, dyn_rows=3, D=Dc, curved=cs)
+    torch.testing.assert_close(got, dense_D, rtol=1e-10, atol=1e-12)
+
+
+def _posterior_entropy(cov, cross):
+    """Entropy of a Gaussian Markov chain from its marginals and lag-one covariances:
+    ``H = sum_t H(x_t, x_{t+1}) - sum_{t=1}^{T-2} H(x_t)``."""
+    n = cov.shape[-1]
+
+    def h(S):
+        return 0.5 * (torch.logdet(S) + S.shape[-1] * (1 + math.log(2 * math.pi)))
+
+    total = 0.0
+    for t in range(cov.shape[0] - 1):
+        pair = torch.cat((torch.cat((cov[t], cross[t].T), 1), torch.cat((cross[t], cov[t + 1]), 1)), 0)
+        total = total + h(pair)
+    for t in range(1, cov.shape[0] - 1):
+        total = total - h(cov[t])
+    assert n == cov.shape[-1]
+    return total
+
+
+def test_expected_log_likelihood_plus_entropy_is_the_marginal_likelihood():
+    """At the exact posterior q, ``E_q[log p(x, y)] + H(q) = log p(y)`` (the ELBO is tight):
+    with the observations in information form, the structured process term and a noise
+    map D (``Q' = D^-1 Q D^-T``, the density picking up ``log |det D|``)."""
+    F, c, Q, H, e, R, m0, P0, y, g = _problem(seed=1)
+    T, n = y.shape[0], F.shape[-1]
+    res = kalman_smoother(LinearGaussianSSM(F, c, Q, H, e, R, m0, P0), y)
+    info = dense_information(H, e, R, y)
+    ell = expected_log_likelihood_information(
+        F, c, Q, info.J, info.h, info.yy, info.rows, info.logdet, m0, P0, res.mean, res.cov, res.cross_cov, dyn_rows=3
+    )
+    torch.testing.assert_close(ell + _posterior_entropy(res.cov, res.cross_cov), res.log_likelihood, rtol=1e-10, atol=1e-9)
+    # a noise map on entries 1:3: smooth the model with Q'_t = D^-1 Q D^-T
+    cs = slice(1, 3)
+    Dc = torch.eye(2, dtype=D) + 0.3 * torch.randn(T - 1, 2, 2, generator=g, dtype=D)
+    Dfull = torch.eye(n, dtype=D).repeat(T - 1, 1, 1)
+    Dfull[:, cs, cs] = Dc
+    Di = torch.linalg.inv(Dfull)
+    Qt = Di @ Q @ Di.mT
+    res = kalman_smoother(LinearGaussianSSM(F, c, Qt, H, e, R, m0, P0), y)
+    ell = expected_log_likelihood_information(
+        F, c, Q, info.J, info.h, info.yy, info.rows, info.logdet, m0, P0, res.mean, res.cov, res.cross_cov,
+        D=Dc, curved=cs, dyn_rows=3,
+    )  # fmt: skip
+    torch.testing.assert_close(ell + _posterior_entropy(res.cov, res.cross_cov), res.log_likelihood, rtol=1e-10, atol=1e-9)
+    # and a posterior that is not the exact one gives strictly less (the test can fail)
+    bad = res.mean + 0.1
+    ell_bad = expected_log_likelihood_information(
+        F, c, Q, info.J, info.h, info.yy, info.rows, info.logdet, m0, P0, bad, res.cov, res.cross_cov,
+        D=Dc, curved=cs, dyn_rows=3,
+    )  # fmt: skip
+    assert ell_bad + _posterior_entropy(res.cov, res.cross_cov) < res.log_likelihood - 1e-3
+
+
+# --------------------------------------------------------------------------- EM and the smoother's status
+
+
+def _small_demos():
+    from synthetic import make_synthetic
+
+    return make_synthetic(duration=1.0, n_demos=2, seed=5)
+
+
+def test_em_records_the_smoother_status_every_iteration():
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.inference.em import learn_trajectory
+    from heli_torch.inference.trajectory import TrajectoryLearningConfig
+
+    s = _small_demos()
+    res = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(max_iters=2, min_iters=2))
+    assert len(res.history) == 2
+    assert all(r["smoother_ok"] is True for r in res.history)
+    assert res.history[0]["linearizations"] == 4 and res.history[1]["linearizations"] == 1
+
+
+@pytest.mark.parametrize("smoother", ["information", "parallel"])
+def test_em_raises_when_the_smoother_fails(monkeypatch, smoother):
+    """A failed factorisation is a clear error, never passed over: the smoother is made
+    to report failure (ok=False) exactly as a lost positive definiteness does."""
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.inference import extended
+    from heli_torch.inference.em import learn_trajectory
+    from heli_torch.inference.trajectory import TrajectoryLearningConfig
+
+    name = "information_smoother" if smoother == "information" else "kalman_smoother"
+    real = getattr(extended, name)
+    monkeypatch.setattr(extended, name, lambda *a, **k: real(*a, **k)._replace(ok=torch.tensor(False)))
+    s = _small_demos()
+    with pytest.raises(RuntimeError, match="factorisation failed at iteration 0"):
+        learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(),
+                         TrajectoryLearningConfig(max_iters=2, smoother=smoother))  # fmt: skip
