@@ -31,6 +31,7 @@ quantity of eq. (11) that the alternation ascends.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from typing import Callable
@@ -43,6 +44,7 @@ from ..state import boxminus, boxplus
 from .alignment import estimate_step_probs, soft_alignment_posterior
 from .alignment_step import alignment_cost, alignment_view, hard_alignment_step, monotone_round
 from .extended import InformationObservations, extended_smoother_information
+from .learning import EStepInputs, _process_term, fit_model
 from .mstep import demo_noise_scales, noise_blocks, observation_second_moment, process_second_moment, tie_process_noise
 from .observations import build_observations, demo_fit, observed_bias, slots_from_occupancy, slots_from_tau
 from .trajectory import (
@@ -74,12 +76,16 @@ def pack(z: HiddenTrajectory, layout: Layout) -> Tensor:
     return torch.cat(parts, -1)
 
 
-def unpack(x: Tensor, layout: Layout, like: HiddenTrajectory) -> HiddenTrajectory:
-    """Inverse of :func:`pack` (blocks that ``layout`` leaves out are taken from ``like``)."""
+def unpack(x: Tensor, layout: Layout, like: HiddenTrajectory | None = None) -> HiddenTrajectory:
+    """Inverse of :func:`pack` (blocks that ``layout`` leaves out are taken from ``like``,
+    zeros without it)."""
     T = x.shape[0]
-    bias = x[:, 17:23] if layout.bias else like.bias
+    bias = x[:, 17:23] if layout.bias else (like.bias if like is not None else x.new_zeros(T, 6))
     o = 17 + (6 if layout.bias else 0)
-    drift = x[:, o:].reshape(T, layout.n_demos, 3).transpose(0, 1) if layout.drift else like.drift
+    if layout.drift:
+        drift = x[:, o:].reshape(T, layout.n_demos, 3).transpose(0, 1)
+    else:
+        drift = like.drift if like is not None else x.new_zeros(layout.n_demos, T, 3)
     return HiddenTrajectory(x[:, :13], x[:, 13:17], bias, drift)
 
 
@@ -177,7 +183,8 @@ def learn_trajectory(
     layout = Layout(K, cfg.bias, cfg.drift)
     n = layout.dim
 
-    gamma = observed_bias(model, state, action, dt, mask) if cfg.bias else state.new_zeros(K, N, 6)
+    with torch.no_grad():
+        gamma = observed_bias(model, state, action, dt, mask) if cfg.bias else state.new_zeros(K, N, 6)
     tau = initial_alignment(lengths, T, N)
     d0 = torch.as_tensor(cfg.init_step_probs if cfg.init_step_probs is not None else [1.0 / S] * S, dtype=dtype, device=dev)
     if d0.shape != (S,) or (d0 <= 0).any():
@@ -238,6 +245,7 @@ def learn_trajectory(
     band_now = band
     occupancy = None
     sm = None
+    er = None
     if cfg.smoother not in ("auto", "information", "parallel"):
         raise ValueError(f"smoother must be 'auto', 'information' or 'parallel', got {cfg.smoother!r}")
     use_info = cfg.smoother == "information" or (cfg.smoother == "auto" and dev.type == "cpu")
@@ -255,13 +263,21 @@ def learn_trajectory(
             o = build_observations(unpack(x, layout, z), slots, layout, L_y, priors)
             return InformationObservations(o.J, o.h, o.yy, o.rows.sum(), o.logdet_R, o)
 
-        r = extended_smoother_information(
-            f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
-            iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
-        )  # fmt: skip
+        with torch.no_grad():  # EM's own passes are not differentiated (learning.py is)
+            r = extended_smoother_information(
+                f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
+                iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
+            )  # fmt: skip
         return r, r.observations.extra
 
+    model0 = copy.deepcopy(model) if cfg.learn_model else None
+    if cfg.learn_model and not any(p.requires_grad for p in model.parameters()):
+        raise ValueError(f"learn_model: the dynamics model {type(model).__name__} has no trainable parameters "
+                         "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
     for it in range(start_it, cfg.max_iters):
+        if cfg.learn_model and it > start_it and cfg.bias:  # the observed bias y_{j+1} - f(y_j) of the current model
+            with torch.no_grad():
+                gamma = observed_bias(model, state, action, dt, mask)
         # ---------------- E-step at fixed alignment (iterated linearisation)
         slots = (
             slots_from_tau(state, action, gamma, tau, T)
@@ -293,6 +309,10 @@ def learn_trajectory(
             Sigma_y = Sy + torch.diag((y_floor - torch.diagonal(Sy)).clamp(min=0))
             if per_demo:
                 scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows)
+        model_obj = None
+        if cfg.learn_model:  # generalised M-step of f's parameters (learning.fit_model)
+            inp = EStepInputs(layout, dt_h, er.nominal, x_init0, slots, priors)
+            model_obj = fit_model(model, inp, Q, (sm.mean, sm.cov, sm.cross_cov), cfg.model_iters)
         z = z_lin.boxplus(sm.mean, layout)
         timings["mstep"] += time.perf_counter() - t0
         # ---------------- alignment step and closed-form d
@@ -326,6 +346,8 @@ def learn_trajectory(
             "iteration": it, "objective": obj, "loglik": loglik, "tau_changed": changed,
             "smoother_ok": bool(er.ok), "linearizations": int(er.iterations), "elapsed": time.perf_counter() - t_start,
         }  # fmt: skip
+        if model_obj is not None:
+            rec["model_objective"] = {"before": model_obj[0], "after": model_obj[1]}
         history.append(rec)
         converged = False
         if it + 1 >= cfg.min_iters and len(objective) >= 2:
@@ -345,6 +367,15 @@ def learn_trajectory(
         _check_smoother(er, start_it)
         sm = er.linear
 
+    model_objective = None
+    if cfg.learn_model and er is not None:
+        # the model's objective (expected process log-likelihood per hidden step) under the
+        # final posterior, with the parameters learning started from and the learned ones
+        inp = EStepInputs(layout, dt_h, er.nominal, x_init0, slots, priors)
+        post = (sm.mean, sm.cov, sm.cross_cov)
+        with torch.no_grad():
+            vals = [float(_process_term(m, inp, Q, post)) / max(1, T - 1) for m in (model0, model)]
+        model_objective = {"initial": vals[0], "learned": vals[1], "unit": "nats per hidden step"}
     std = torch.diagonal(sm.cov, dim1=-2, dim2=-1).clamp(min=0).sqrt()
     noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in noise_blocks(layout)}
     noise["observation"] = torch.diagonal(Sigma_y).sqrt()
@@ -352,7 +383,7 @@ def learn_trajectory(
     return LearnedTrajectory(
         state=z.state, action=z.action, bias=z.bias, drift=z.drift, state_std=std[:, layout.S], dt=dt_h,
         tau=tau, log_d=log_d, noise=noise, objective=objective, history=history, observed_bias=gamma, timings=timings,
-        demo_scale=scale, demo_fit=demo_fit(z, state, action, gamma, tau, layout),
+        demo_scale=scale, demo_fit=demo_fit(z, state, action, gamma, tau, layout), model_objective=model_objective,
     )  # fmt: skip
 
 

@@ -124,6 +124,13 @@ class TrajectoryLearningConfig:
     # by eigendecomposition, then the associative-scan smoother; fewer launches on
     # accelerators), "auto" = information on CPU, parallel elsewhere.
     smoother: str = "auto"
+    # Learn the dynamics model's trainable parameters jointly with the trajectory
+    # (learning.fit_model: after every noise M-step, L-BFGS on the expected process
+    # log-likelihood under the smoothed posterior, ``model_iters`` iterations; the
+    # gradient is the marginal likelihood's, Fisher's identity). The model must have
+    # trainable parameters (CrudeModel(learnable=True), or any nn.Module dynamics).
+    learn_model: bool = False
+    model_iters: int = 20
 
     _CHOICES = {
         "alignment": ("hard", "soft"),
@@ -213,6 +220,9 @@ class LearnedTrajectory:
     timings: dict[str, float]
     demo_scale: Tensor | None = None  # (K,) s_k, the demos' learned noise scales (1: demo_noise="shared")
     demo_fit: list | None = None  # per demo: RMS residuals against the learned trajectory (:func:`demo_fit`)
+    # learn_model: the model objective (expected process log-likelihood per hidden step under
+    # the final posterior) with the initial and the learned parameters
+    model_objective: dict | None = None
 
     @property
     def fps(self) -> float:

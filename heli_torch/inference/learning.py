@@ -1,0 +1,192 @@
+"""Gradients through trajectory learning: the E-step's marginal log-likelihood and the
+EM objective as differentiable torch functions of the dynamics model's parameters,
+the noise covariances and the bias / drift prior scales, and the gradient step on the
+model that ``learn_model`` adds to EM.
+
+With the alignment tau fixed and the model linearised about a nominal trajectory
+zbar (one pass of :func:`~.extended.extended_smoother_information`), the E-step's
+model is linear-Gaussian in the tangent dz, and
+
+    log p(y; th) = log N(y; linearised model(th))              (:func:`marginal_log_likelihood`)
+
+is a torch function of ``th = (f's parameters, Q, Sigma^(y), P0)``: the linearisation
+differentiates f by forward mode (``torch.func.jvp``), the smoother runs in torch ops
+whenever autograd is recording (the native kernels step aside), so reverse mode goes
+through both. The EM objective of paper eq. (11) is ``log p(y; th) + sum_k sum_j log
+d^k_{tau_j - tau_{j-1}}`` (:func:`em_objective`).
+
+The model step does not differentiate through the smoother: by Fisher's identity
+
+    d log p(y; th) / d th = d E_q[log p(dz, y; th)] / d th   at q = p(dz | y; th)
+
+(:func:`expected_log_likelihood`, q held fixed), and maximising the expected
+complete-data log-likelihood over th with q fixed is a generalised M-step: EM's
+objective cannot decrease. Only the process term depends on f,
+``-1/2 tr(Q^-1 sum_t E[w_t w_t^T]) + sum_t log |det D_t|`` with ``w_t = D_t (dz_{t+1} - F_t
+dz_t - c_t)``, and ``F_t, c_t, D_t`` are the linearisation of f(th) about zbar
+(:func:`fit_model`: L-BFGS on it, the posterior's moments fixed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..dynamics.base import DynamicsModel
+from .extended import InformationObservations, extended_smoother_information, linearize_dynamics, linearize_prior
+from .mstep import expected_log_likelihood_information, process_second_moment
+from .observations import SlotData, build_observations
+from .trajectory import Layout
+
+__all__ = ["EStepInputs", "marginal_log_likelihood", "expected_log_likelihood", "em_objective", "log_d_term", "fit_model"]
+
+
+@dataclass
+class EStepInputs:
+    """Everything the E-step needs besides the parameters: the augmented layout, the
+    hidden step ``dt`` (s), the nominal ``(T, nx)`` (``em.pack``), the initial-state
+    prior mean ``x_init0 (nx,)``, the demo slots (alignment and frames) and the resolved
+    priors."""
+
+    layout: Layout
+    dt: float
+    nominal: Tensor
+    x_init0: Tensor
+    slots: SlotData
+    priors: list
+
+
+def _observe(inp: EStepInputs, Sigma_y: Tensor):
+    from .em import unpack
+
+    L = torch.linalg.cholesky(Sigma_y)
+    like = unpack(inp.nominal, inp.layout, None)
+
+    def observe(x: Tensor) -> InformationObservations:
+        o = build_observations(unpack(x, inp.layout, like), inp.slots, inp.layout, L, inp.priors)
+        return InformationObservations(o.J, o.h, o.yy, o.rows.sum(), o.logdet_R, o)
+
+    return observe
+
+
+def _ops(model: DynamicsModel, inp: EStepInputs):
+    from .em import ATTITUDE, z_boxminus, z_boxplus, z_dynamics
+
+    return z_dynamics(model, inp.layout, inp.dt), z_boxplus, z_boxminus, ATTITUDE
+
+
+def marginal_log_likelihood(
+    model: DynamicsModel, inp: EStepInputs, Q: Tensor, Sigma_y: Tensor, P0: Tensor, method: str = "information"
+) -> Tensor:
+    """``log p(y, rho, gamma; th)`` (nats, 0-d tensor) of the model linearised about
+    ``inp.nominal``: the E-step's marginal log-likelihood (module docstring),
+    differentiable in ``model``'s parameters, ``Q (n, n)``, ``Sigma_y (rows, rows)`` and
+    ``P0 (n, n)``.
+
+    ``method="information"`` (default) is the differentiable path. ``"parallel"``
+    (the observations compressed by an eigendecomposition of J_t first) gives the same
+    value, but its gradient in ``Sigma_y`` is NaN: J_t is rank-deficient (repeated zero
+    eigenvalues), where ``eigh``'s backward is undefined."""
+    f, plus, minus, curved = _ops(model, inp)
+    r = extended_smoother_information(
+        f, _observe(inp, Sigma_y), inp.x_init0, P0, Q[None], inp.nominal, boxplus=plus, boxminus=minus,
+        iterations=1, tol=0.0, active=inp.layout.base, curved=curved, method=method,
+    )  # fmt: skip
+    return r.log_likelihood
+
+
+def log_d_term(tau: Tensor, lengths: Tensor, log_d: Tensor) -> Tensor:
+    """``sum_k sum_j log d^k_{tau_j - tau_{j-1}}`` (differentiable in ``log_d (K, S)``)."""
+    steps = tau[:, 1:] - tau[:, :-1]
+    valid = (tau[:, 1:] >= 0) & (tau[:, :-1] >= 0)
+    idx = (steps - 1).clamp(0, log_d.shape[-1] - 1)
+    return torch.where(valid, torch.gather(log_d, 1, idx), torch.zeros((), dtype=log_d.dtype, device=log_d.device)).sum()
+
+
+def em_objective(
+    model: DynamicsModel, inp: EStepInputs, Q: Tensor, Sigma_y: Tensor, P0: Tensor, tau: Tensor, lengths: Tensor,
+    log_d: Tensor, method: str = "information",
+) -> Tensor:
+    """The objective EM ascends (paper eq. 11, hard alignment): ``log p(y; th) + sum log
+    d`` at alignment ``tau``, a differentiable 0-d tensor (it equals the ``objective``
+    of EM's history record for the same inputs)."""
+    return marginal_log_likelihood(model, inp, Q, Sigma_y, P0, method) + log_d_term(tau, lengths, log_d)
+
+
+def expected_log_likelihood(
+    model: DynamicsModel, inp: EStepInputs, Q: Tensor, Sigma_y: Tensor, P0: Tensor, posterior: tuple[Tensor, Tensor, Tensor]
+) -> Tensor:
+    """``E_q[log p(dz, y; th)]`` with ``q`` given by its moments ``posterior = (mean (T, n),
+    cov (T, n, n), cross (T-1, n, n))`` (held fixed), of the model linearised about
+    ``inp.nominal``; differentiable in the same parameters as
+    :func:`marginal_log_likelihood`, with the same gradient when q is the posterior
+    at those parameters (Fisher's identity)."""
+    f, plus, minus, curved = _ops(model, inp)
+    dyn = linearize_dynamics(f, inp.nominal, Q[None], plus, minus, active=inp.layout.base, curved=curved)
+    m0, P0t = linearize_prior(inp.x_init0, P0, inp.nominal[0], plus, minus, curved=curved)
+    obs = _observe(inp, Sigma_y)(inp.nominal)
+    mean, cov, cross = (x.detach() for x in posterior)
+    return expected_log_likelihood_information(
+        dyn.F, dyn.c, Q, obs.J, obs.h, obs.yy, obs.rows, obs.logdet, m0, P0t, mean, cov, cross,
+        D=dyn.D, curved=dyn.curved, dyn_rows=inp.layout.S.stop,
+    )  # fmt: skip
+
+
+def _process_term(model: DynamicsModel, inp: EStepInputs, Q: Tensor, posterior) -> Tensor:
+    """The part of :func:`expected_log_likelihood` that depends on f:
+    ``-1/2 tr(Q^-1 sum_t E[w w^T]) + sum_t log |det D_t|``."""
+    f, plus, minus, curved = _ops(model, inp)
+    dyn = linearize_dynamics(f, inp.nominal, Q[None], plus, minus, active=inp.layout.base, curved=curved)
+    mean, cov, cross = posterior
+    W = process_second_moment(dyn.F, dyn.c, mean, cov, cross, inp.layout.S.stop, dyn.D, dyn.curved)
+    L = torch.linalg.cholesky(Q)
+    out = -0.5 * torch.diagonal(torch.cholesky_solve(W, L)).sum()
+    if dyn.D is not None:
+        out = out + torch.linalg.slogdet(dyn.D)[1].sum()
+    return out
+
+
+def fit_model(
+    model: DynamicsModel, inp: EStepInputs, Q: Tensor, posterior: tuple[Tensor, Tensor, Tensor], max_iter: int = 20
+) -> tuple[float, float]:
+    """The generalised M-step of the model (module docstring): L-BFGS (strong Wolfe line
+    search) on the model's trainable parameters, maximising the expected process
+    log-likelihood under the fixed posterior. Returns the objective (nats per hidden
+    step) ``(before, after)``; a step that does not improve it (or is not finite) is
+    undone."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError(f"learn_model: the dynamics model {type(model).__name__} has no trainable parameters "
+                         "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
+    post = tuple(x.detach() for x in posterior)
+    Qd = Q.detach()
+    scale = 1.0 / max(1, inp.nominal.shape[0] - 1)
+
+    def value() -> Tensor:
+        return _process_term(model, inp, Qd, post) * scale
+
+    with torch.no_grad():
+        before = float(value())
+    saved = [p.detach().clone() for p in params]
+    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = -value()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        after = float(value())
+    if not (math.isfinite(after) and after >= before):
+        with torch.no_grad():
+            for p, s in zip(params, saved):
+                p.copy_(s)
+        after = before
+    for p in params:
+        p.grad = None
+    return before, after
