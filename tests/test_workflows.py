@@ -242,3 +242,31 @@ def test_keep_best_leaves_the_worst_demo_out(tmp_path):
     assert [d["episode_index"] for d in al["demos"]] == [0, 1, 2]
     with pytest.raises(CommandError, match="keep_best"):
         run_train(_cfg(root, tmp_path / "o2", dataset={"root": str(root), "keep_best": 0}))
+
+
+def test_model_learn_writes_the_learned_model(dataset, tmp_path):
+    """model.learn=true: the crude model's parameters are learned with the trajectory;
+    model.json (identify's format, loadable as model.params) holds them, summary.json
+    the model objective with the initial and the learned parameters (the generalised
+    M-step cannot lower it), and every EM record the step's objective before/after."""
+    from heli_torch.dynamics.crude import DEFAULT_PARAMS
+    from heli_torch.workflows.train import load_dynamics
+
+    root, _ = dataset
+    start = tmp_path / "start.json"
+    start.write_text(json.dumps({"params": {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}}))
+    out = tmp_path / "out"
+    summary = run_train(_cfg(root, out, model={"params": str(start), "learn": True}, learning={"max_iters": 2, "model_iters": 2},
+                             local_models=None, tensorboard=False))
+    learned = summary["model"]["learned"]
+    obj = learned["objective"]
+    assert obj["learned"] >= obj["initial"]
+    for rec in summary["history"]:
+        assert rec["model_objective"]["after"] >= rec["model_objective"]["before"]
+    saved = json.loads((out / "model.json").read_text())
+    assert saved["params"] == learned["params"] and set(saved) >= {"params", "fit", "dataset"}
+    assert saved["params"] != {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}
+    assert summary["model"]["used"] == "model.json"
+    assert load_dynamics({"params": str(out / "model.json")}, torch.float64).params == pytest.approx(saved["params"])
+    with pytest.raises(CommandError, match="model.learn must be true or false"):
+        run_train(_cfg(root, tmp_path / "o2", model={"params": None, "learn": "yes"}))

@@ -126,11 +126,11 @@ class TrajectoryLearningConfig:
     smoother: str = "auto"
     # Learn the dynamics model's trainable parameters jointly with the trajectory
     # (learning.fit_model: after every noise M-step, L-BFGS on the expected process
-    # log-likelihood under the smoothed posterior, ``model_iters`` iterations; the
+    # log-likelihood under the smoothed posterior, ``model_iters`` L-BFGS iterations; the
     # gradient is the marginal likelihood's, Fisher's identity). The model must have
     # trainable parameters (CrudeModel(learnable=True), or any nn.Module dynamics).
     learn_model: bool = False
-    model_iters: int = 20
+    model_iters: int = 5
 
     _CHOICES = {
         "alignment": ("hard", "soft"),

@@ -270,6 +270,41 @@ def _make_default_demos(root: Path, ds: dict) -> None:
     )
 
 
+# --------------------------------------------------------------------------- model.learn=true (issue 13)
+
+
+def learnable_model(model, lcfg: TrajectoryLearningConfig, flag):
+    """``model.learn=true``: the selected crude model's parameters become trainable and
+    trajectory learning learns them with the trajectory (``learn_model``: gradient steps
+    on the smoother's likelihood inside EM, heli_torch.inference.learning)."""
+    from dataclasses import replace
+
+    from ..dynamics import CrudeModel
+
+    if not isinstance(flag, bool):
+        raise CommandError(f"model.learn must be true or false, got {flag!r}")
+    if type(model) is not CrudeModel:
+        raise CommandError(f"model.learn=true learns the crude model's parameters; the selected model is a {type(model).__name__}")
+    learnable = CrudeModel(model.params, rotor=model.rotor, omega0=model.omega0, learnable=True, dtype=model.theta.dtype)
+    return learnable.to(model.theta.device), replace(lcfg, learn_model=True)
+
+
+def write_learned_model(out: Path, model, model_report: dict, demos, learned, summary: dict, root: Path) -> None:
+    """``out/model.json`` in identify's format with the learned parameters (it replaces
+    the identified model's), and the model objective before and after learning, with the
+    learned model's 1 s prediction on the demos, in ``summary.json["model"]["learned"]``."""
+    pred = _prediction(model, demos.state, demos.action, demos.dt, demos.lengths)
+    params = {k: float(v) for k, v in model.params.items()}
+    summary["model"]["learned"] = {"params": params, "started_from": model_report["chosen"], "objective": learned.model_objective,
+                                   "prediction_1s_all_demos": pred}  # fmt: skip
+    summary["model"]["used"] = "model.json"
+    write_json(out / "summary.json", summary)
+    write_json(out / "model.json", {"params": params, "fit": {"prediction": pred, "held_out": "none (in-sample: every demo)",
+                                                              "objective": learned.model_objective},
+                                    "dataset": {"root": str(root), "source": f"learned with the trajectory (model.learn=true), "
+                                                f"from the {model_report['chosen']} model"}})  # fmt: skip
+
+
 def run_train(cfg: dict) -> dict:
     """Run trajectory learning as configured (see ``conf/train.yaml``); returns the summary."""
     from tqdm import tqdm
@@ -300,11 +335,15 @@ def run_train(cfg: dict) -> dict:
                        dtype=dtype, device=device)  # fmt: skip
     t_load = time.perf_counter() - t0
     tasks = sorted(set(demos.tasks))
-    model, model_report = select_model(dict(cfg.get("model") or {}), demos, dtype, DEFAULT_PARAMS)
+    model_spec = dict(cfg.get("model") or {})
+    learn_model = model_spec.pop("learn", False)  # model.learn (issue 13), see learnable_model
+    model, model_report = select_model(model_spec, demos, dtype, DEFAULT_PARAMS)
     model = model.to(device)
     _print_model(model_report)
     priors = resolve_priors(cfg.get("priors"), tasks, cfg.get("priors_library") or {})
     lcfg = learning_config(cfg.get("learning"), priors, dtype)
+    if learn_model:
+        model, lcfg = learnable_model(model, lcfg, learn_model)
 
     ckpt_path = out / CHECKPOINT
     resume_state = None
@@ -429,6 +468,8 @@ def run_train(cfg: dict) -> dict:
         write_json(out / "model.json", {"params": model_report["identified_params"], "stderr": model_report["identified_stderr"],
                                         "fit": {"prediction": model_report["prediction_1s"], "held_out": model_report["held_out"]},
                                         "dataset": {"root": str(root), "source": model_report["source"]}})  # fmt: skip
+    if learn_model:
+        write_learned_model(out, model, model_report, demos, learned, summary, root)
     if logger is not None:
         tau0 = initial_alignment(demos.lengths, learned.state.shape[0], demos.state.shape[1])
         logger.log_final(demos, learned, tau0)

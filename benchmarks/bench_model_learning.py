@@ -1,0 +1,121 @@
+"""model.learn=true (issue 13) against least squares and the default model, on the same demos.
+
+    .venv/bin/python benchmarks/bench_model_learning.py --sim DIR [--foreign ../shared/foreign/racetrack] --out DIR
+
+For each dataset the first K-1 demos are learned from and the last is held out. Three
+crude models, each then used by train.py on those K-1 demos:
+
+* ``identify``: least squares on the K-1 demos (heli_torch.dynamics.identify, the fit
+  ``python -m heli_torch.identify`` runs);
+* ``default``: conf/identified/sim_crude.json (identified on 20 min of excitation
+  flights of the project's full simulator), used as given;
+* ``learn``: model.learn=true started from the default: the parameters learned with
+  the trajectory by gradient steps on the smoother's likelihood inside EM.
+
+Printed per model: the parameters' error against the truth (``--sim`` demos flown with
+every extra effect off, so the simulator is the crude model with its ``base``
+parameters: RMS over the 18 parameters of ``(th - th*) / max(|th*|, 1)``), the held-out
+1 s open-loop prediction error on the last demo, the learned trajectory's RMS error
+against the intended one (sidecar / racetrack.truth.npz; after the best time alignment,
+as bench_trajectory.py), and train.py's learning time. One process, models side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from heli_torch.data import load_demos, read_ground_truth  # noqa: E402
+from heli_torch.dynamics.crude import PARAM_NAMES  # noqa: E402
+from heli_torch.dynamics.identify import fit_and_score  # noqa: E402
+from heli_torch.geometry import quat_normalize  # noqa: E402
+from heli_torch.metrics import aligned_error  # noqa: E402
+from heli_torch.workflows.train import DEFAULT_PARAMS, _prediction, load_dynamics, run_train  # noqa: E402
+
+
+def _param_error(p: dict, truth: dict) -> float:
+    return math.sqrt(sum(((p[k] - truth[k]) / max(abs(truth[k]), 1.0)) ** 2 for k in PARAM_NAMES) / len(PARAM_NAMES))
+
+
+def _case(root: Path, foreign: bool):
+    demos = load_demos(root)
+    if foreign:
+        truth = np.load(str(root).rstrip("/") + ".truth.npz")
+        intended = torch.as_tensor(truth["gt_state"], dtype=torch.float64).clone()
+        intended[:, 6:10] = quat_normalize(intended[:, 6:10])
+        return demos, intended, None
+    from heli_torch.sim.config import SimConfig
+
+    tens, _ = read_ground_truth(root)
+    return demos, tens["intended_state"].double(), dict(SimConfig().base)
+
+
+def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int) -> list[dict]:
+    demos, intended, truth = _case(root, foreign)
+    K = len(demos)
+    train_eps = list(range(K - 1))
+    tr = demos.select(train_eps)
+    held = demos.select([K - 1])
+    out.mkdir(parents=True, exist_ok=True)
+    res, _ = fit_and_score(tr.state, tr.action, tr.dt, tr.lengths, holdout=0.0)
+    ident = out / "identify.json"
+    ident.write_text(json.dumps({"params": res.params}))
+    rows = []
+    for label, params, learn in (("identify", ident, False), ("default", DEFAULT_PARAMS, False), ("learn", DEFAULT_PARAMS, True)):
+        od = out / label
+        cfg = {"dataset": {"root": str(root), "episodes": train_eps}, "out_dir": str(od), "overwrite": True,
+               "model": {"params": str(params), "learn": learn}, "priors": "auto", "learning": {"max_iters": iters},
+               "local_models": None, "tensorboard": False, "progress": False}  # fmt: skip
+        t0 = time.perf_counter()
+        summary = run_train(cfg)
+        wall = time.perf_counter() - t0
+        p = summary["model"]["learned"]["params"] if learn else load_dynamics({"params": str(params)}, torch.float64).params
+        model = load_dynamics({"params": str(od / "model.json")} if learn else {"params": str(params)}, torch.float64)
+        pred = _prediction(model, held.state, held.action, held.dt, held.lengths)
+        traj = load_demos(od / "trajectory")
+        x = traj.state[0, : int(traj.lengths[0])].double()
+        n = intended.shape[0]
+        from heli_torch.metrics import resample
+
+        e = aligned_error(resample(x, n) if abs(x.shape[0] - n) > 1 else x, intended)
+        row = {"case": name, "model": label, "param_err": None if truth is None else _param_error(p, truth),
+               "pred_pos_m": pred["pos_m"], "pred_vel_m_s": pred["vel_m_s"], "pred_att_deg": pred["att_deg"],
+               "traj_pos_m": e["rms_pos"], "traj_vel_m_s": e["rms_vel"], "traj_att_deg": e["rms_att_deg"],
+               "learn_s": summary["timings_s"]["learn"], "wall_s": wall,
+               "objective": summary["model"].get("learned", {}).get("objective"), "params": p}  # fmt: skip
+        rows.append(row)
+        pe = "-" if row["param_err"] is None else f"{row['param_err']:.3f}"
+        print(f"{name:10s} {label:9s} param_err {pe:>6s}  1s pred pos {pred['pos_m']:.2f} m vel {pred['vel_m_s']:.2f} m/s att {pred['att_deg']:.1f} deg"
+              f"  traj pos {e['rms_pos']:.3f} m vel {e['rms_vel']:.3f} m/s att {e['rms_att_deg']:.2f} deg  learn {row['learn_s']:.0f} s", flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sim", type=Path, help="demos flown with every extra effect off (make_demos sim.<effect>.enabled=false)")
+    ap.add_argument("--foreign", type=Path, default=None)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rows = []
+    if args.sim is not None:
+        rows += run_case("sim-quiet", args.sim, args.out / "sim", False, args.iters)
+    if args.foreign is not None:
+        rows += run_case("racetrack", args.foreign, args.out / "racetrack", True, args.iters)
+    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
