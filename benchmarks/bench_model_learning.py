@@ -10,7 +10,9 @@ crude models, each then used by train.py on those K-1 demos:
 * ``default``: conf/identified/sim_crude.json (identified on 20 min of excitation
   flights of the project's full simulator), used as given;
 * ``learn``: model.learn=true started from the default: the parameters learned with
-  the trajectory by gradient steps on the smoother's likelihood inside EM.
+  the trajectory by gradient steps on the smoother's likelihood inside EM;
+* ``learn-ident``: model.learn=true started from the least-squares fit (what
+  model.params=auto picks when it predicts better, as on these demos).
 
 Printed per model: the parameters' error against the truth (``--sim`` demos flown with
 every extra effect off, so the simulator is the crude model with its ``base``
@@ -60,7 +62,7 @@ def _case(root: Path, foreign: bool):
     return demos, tens["intended_state"].double(), dict(SimConfig().base)
 
 
-def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int) -> list[dict]:
+def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=("identify", "default", "learn", "learn-ident")) -> list[dict]:
     demos, intended, truth = _case(root, foreign)
     K = len(demos)
     train_eps = list(range(K - 1))
@@ -71,7 +73,10 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int) -> lis
     ident = out / "identify.json"
     ident.write_text(json.dumps({"params": res.params}))
     rows = []
-    for label, params, learn in (("identify", ident, False), ("default", DEFAULT_PARAMS, False), ("learn", DEFAULT_PARAMS, True)):
+    variants = (("identify", ident, False), ("default", DEFAULT_PARAMS, False), ("learn", DEFAULT_PARAMS, True), ("learn-ident", ident, True))
+    for label, params, learn in variants:
+        if label not in only:
+            continue
         od = out / label
         cfg = {"dataset": {"root": str(root), "episodes": train_eps}, "out_dir": str(od), "overwrite": True,
                "model": {"params": str(params), "learn": learn}, "priors": "auto", "learning": {"max_iters": iters},
@@ -107,13 +112,14 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--only", default="identify,default,learn,learn-ident")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
     if args.sim is not None:
-        rows += run_case("sim-quiet", args.sim, args.out / "sim", False, args.iters)
+        rows += run_case("sim-quiet", args.sim, args.out / "sim", False, args.iters, args.only.split(","))
     if args.foreign is not None:
-        rows += run_case("racetrack", args.foreign, args.out / "racetrack", True, args.iters)
+        rows += run_case("racetrack", args.foreign, args.out / "racetrack", True, args.iters, args.only.split(","))
     (args.out / "results.json").write_text(json.dumps(rows, indent=1))
 
 

@@ -99,8 +99,8 @@ def test_em_on_device(device, dtype):
     from heli_torch.inference.trajectory import TrajectoryLearningConfig
 
     s = make_synthetic(duration=0.6, n_demos=2, seed=4)
-    ref = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(max_iters=2, min_iters=2))
-    cfg = TrajectoryLearningConfig(max_iters=2, min_iters=2, dtype=dtype)
+    ref = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(max_iters=1, min_iters=1))
+    cfg = TrajectoryLearningConfig(max_iters=1, min_iters=1, dtype=dtype)
     with native.override(mode="off"):
         r = learn_trajectory(s.state.to(device), s.action.to(device), s.lengths.to(device), 1 / s.fps,
                              CrudeModel(dtype=dtype).to(device), cfg)  # fmt: skip

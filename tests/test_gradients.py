@@ -164,3 +164,35 @@ def test_gradient_matches_finite_differences_on_real_demos():
             fd = (fn(phi + h * v) - fn(phi - h * v)) / (2 * h)
         ad = grad @ v
         assert abs(float(fd - ad)) <= 1e-5 * max(1.0, abs(float(ad))), (float(fd), float(ad))
+
+
+def test_extended_smoother_gradcheck_at_the_smoother_benchmark_size():
+    """The extended smoother's log-likelihood (dense rows turned into information form,
+    method="information": EM's E-step code) at the size of benchmarks/bench_smoother.py:
+    37 tangent states, 17 observed rows, T = 100, with respect to the dynamics' gain
+    and offset, the log-scales of Q, R and P0 and a nonlinear observation gain."""
+    from heli_torch.inference.extended import extended_smoother
+
+    T, n, K = 100, 37, 17
+    g = torch.Generator().manual_seed(5)
+    W = 0.5 * torch.randn(n, n, generator=g, dtype=D) / math.sqrt(n)
+    Hm = torch.randn(K, n, generator=g, dtype=D) / math.sqrt(n)
+    y = 0.3 * torch.randn(T, K, generator=g, dtype=D)
+    x0 = 0.1 * torch.randn(n, generator=g, dtype=D)
+
+    def fn(phi):
+        def f(x, t):
+            return x + 0.05 * torch.tanh(x @ W.T) * phi[0].exp() + 0.01 * phi[1]
+
+        def h(x, t):
+            return x @ Hm.T + 0.1 * phi[5] * torch.sin(x[..., :K])
+
+        eye = torch.eye(n, dtype=D)
+        Q = (1e-2 * phi[2].exp()) * eye[None]
+        R = (0.1 * phi[3].exp()) * torch.eye(K, dtype=D)[None]
+        P0 = phi[4].exp() * eye
+        r = extended_smoother(f, h, y, x0, P0, Q, R, iterations=1, method="information")
+        return r.log_likelihood
+
+    phi = torch.tensor([0.0, 0.5, 0.1, -0.2, 0.0, 1.0], dtype=D, requires_grad=True)
+    assert torch.autograd.gradcheck(fn, (phi,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)

@@ -614,7 +614,7 @@ def _information_batched(f, h, y, x0, P0, Q, R, nominal, mask, batch, boxplus, b
         ))  # fmt: skip
 
     def st(xs):
-        return torch.stack(xs).reshape(*batch, *xs[0].shape)
+        return torch.stack(xs).reshape(tuple(batch) + tuple(xs[0].shape))
 
     D = None if outs[0].dynamics.D is None else st([o.dynamics.noise_map() for o in outs])
     one = len(outs) == 1
