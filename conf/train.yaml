@@ -23,7 +23,7 @@ model:
   params: auto
   ident_root: null    # identification flights (a dataset) for params=auto, instead of the demos
   rotor: false        # the rotor-speed extension (needs observation.rotor_speed)
-  learn: false        # true: learn the crude model's parameters with the trajectory (gradient steps on the smoother's
+  learn: false        # true (experimental, biased: see README "model learning"): learn the crude model's parameters with the trajectory (gradient steps on the smoother's
                       #       likelihood inside EM); written to out_dir/model.json (identify's format)
 
 # prior knowledge (paper 2.2.3): "auto" = conf/prior_sets/<task>.yaml if it exists, else none;
