@@ -55,7 +55,7 @@ def test_train_learning_and_local_model_sections_are_the_library_defaults():
     conf = _yaml("train")
     lib = {f.name: getattr(TrajectoryLearningConfig(), f.name) for f in dataclasses.fields(TrajectoryLearningConfig)}
     _same(conf["learning"], lib, "learning.")
-    assert set(lib) - set(conf["learning"]) == {"priors", "dtype"}  # every option is documented
+    assert set(lib) - set(conf["learning"]) == {"priors", "dtype", "learn_model"}  # every option is documented (learn_model: model.learn)
     _same(conf["local_models"], dataclasses.asdict(LocalModelConfig()), "local_models.")
 
 

@@ -268,3 +268,31 @@ def test_a_demo_flown_wide_is_reported_and_left_out(tmp_path):
     assert [d["episode_index"] for d in out] == [3], [d["fit_ratio"] for d in summary["demos"]]
     assert out[0]["poor"] and out[0]["worst_fit"] in ("pos_without_drift_m", "vel_m_s"), out[0]  # not its attitude or rates
     assert all(not d["poor"] for d in summary["demos"])
+
+
+def test_model_learn_writes_the_learned_model(dataset, tmp_path):
+    """model.learn=true: the crude model's parameters are learned with the trajectory;
+    model.json (identify's format, loadable as model.params) holds them, summary.json
+    the model objective with the initial and the learned parameters (the generalised
+    M-step cannot lower it), and every EM record the step's objective before/after."""
+    from heli_torch.dynamics.crude import DEFAULT_PARAMS
+    from heli_torch.workflows.train import load_dynamics
+
+    root, _ = dataset
+    start = tmp_path / "start.json"
+    start.write_text(json.dumps({"params": {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}}))
+    out = tmp_path / "out"
+    summary = run_train(_cfg(root, out, model={"params": str(start), "learn": True}, learning={"max_iters": 2, "model_iters": 2},
+                             local_models=None, tensorboard=False))
+    learned = summary["model"]["learned"]
+    obj = learned["objective"]
+    assert obj["learned"] >= obj["initial"]
+    for rec in summary["history"]:
+        assert rec["model_objective"]["after"] >= rec["model_objective"]["before"]
+    saved = json.loads((out / "model.json").read_text())
+    assert saved["params"] == learned["params"] and set(saved) >= {"params", "fit", "dataset"}
+    assert saved["params"] != {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}
+    assert summary["model"]["used"] == "model.json"
+    assert load_dynamics({"params": str(out / "model.json")}, torch.float64).params == pytest.approx(saved["params"])
+    with pytest.raises(CommandError, match="learn"):
+        run_train(_cfg(root, tmp_path / "o2", model={"params": None, "learn": "maybe"}))
