@@ -5,10 +5,13 @@ name the physics that was left out, fit the augmented model and show the fit imp
     python diagnose.py                                  # built-in demo: a concealed effect in the simulator
     python diagnose.py data.root=DIR out_dir=DIR        # any recordings in the heli_torch schema
     python diagnose.py data.root=DIR model.source=file model.params=PARAMS.json
+    python diagnose.py data.root=DIR model.source=env env.id=ID [env.entry_point=MODULE:CLASS] [env.kwargs.KEY=VALUE]
 
 Configuration: conf/diagnose.yaml (Hydra). Writes ``out_dir/report.json`` (schema:
 heli_torch.discrepancy.REPORT_SCHEMA), ``report.md`` with figures, ``tensorboard/`` and
-``augmented_model.json`` (heli_torch.discrepancy.load_augmented).
+``augmented_model.json`` (heli_torch.discrepancy.load_augmented); with
+``model.source=env`` also ``augmented_env.json``, the simulator plus the discovered
+terms as a gymnasium env (heli_torch.discrepancy.augmented_env.AugmentedEnv).
 """
 
 import os
@@ -26,21 +29,42 @@ def run_diagnose(cfg: dict) -> dict:
     import torch
 
     from heli_torch.discrepancy import SelectionOptions, discover, write_report
+    from heli_torch.discrepancy.replay import EnvError
     from heli_torch.discrepancy.report import summary_lines
     from heli_torch.workflows.common import CommandError, prepare_out_dir
 
+    model = cfg.get("model") or {}
+    src = model.get("source", "identify")
+    if src not in ("identify", "file", "sim", "env"):
+        raise CommandError(f"model.source must be identify, file, sim or env; got {src!r}")
+    sel = cfg.get("selection") or {}
+    known = set(vars(SelectionOptions()))
+    if set(sel) - known:
+        raise CommandError(f"selection: unknown option(s) {sorted(set(sel) - known)}; valid: {sorted(known)}")
+    env_spec = None
+    if src == "env":
+        env_spec = dict(cfg.get("env") or {})
+        if not env_spec.get("id"):
+            raise CommandError("model.source=env needs env.id=ID (a gymnasium env of the project's conventions)")
+    if src == "file" and not model.get("params"):
+        raise CommandError("model.source=file needs model.params=PATH (a crude-parameter JSON)")
     out = prepare_out_dir(cfg["out_dir"], overwrite=bool(cfg.get("overwrite", False)))
     root = cfg["data"]["root"]
     truth = None
     if root is None:
-        from heli_torch.discrepancy.scenarios import make_recordings
+        from heli_torch.workflows.scenarios import make_recordings
 
         dm = cfg["demo"]
         effects = list(dm.get("effects") or [])
-        print(f"demo: flying {dm['episodes']} identification flights + {dm['low_hover']} low hovers in the simulator "
-              f"with concealed effect(s) {effects or 'none'} (seed {dm['seed']}) ...")
-        rec = make_recordings(effects, seed=int(dm["seed"]), episodes=int(dm["episodes"]),
-                              duration_s=float(dm["duration_s"]), low_hover=int(dm["low_hover"]))
+        flights = dm.get("flights", "excitation")
+        print(f"demo: flying {dm['episodes']} {'missions' if flights == 'missions' else 'identification flights'}"
+              + (f" + {dm['low_hover']} low hovers" if flights != "missions" else "")
+              + f" in the simulator with concealed effect(s) {effects or 'none'} (seed {dm['seed']}) ...")  # fmt: skip
+        try:
+            rec = make_recordings(effects, seed=int(dm["seed"]), episodes=int(dm["episodes"]), duration_s=float(dm["duration_s"]),
+                                  low_hover=int(dm["low_hover"]), flights=flights)  # fmt: skip
+        except ValueError as e:
+            raise CommandError(f"demo: {e}") from None
         states, actions, lengths, dt = rec.states, rec.actions, rec.lengths, rec.dt
         truth = effects
     else:
@@ -48,29 +72,23 @@ def run_diagnose(cfg: dict) -> dict:
 
         demos = load_demos(str(root))
         states, actions, lengths, dt = demos.state, demos.action, demos.lengths, demos.dt
-    src = cfg["model"]["source"]
     params = None
     if src == "file":
         from heli_torch.dynamics.identify import load_params
 
-        if not cfg["model"].get("params"):
-            raise CommandError("model.source=file needs model.params=PATH (a crude-parameter JSON)")
-        params = load_params(Path(str(cfg["model"]["params"])).expanduser())
+        params = load_params(Path(str(model["params"])).expanduser())
     elif src == "sim":
         from heli_torch.sim import SimConfig
 
         # the simulator with every effect off computes exactly the crude model with `base`
-        params = dict(SimConfig.from_dict(cfg["model"].get("sim") or {}).base)
-    elif src != "identify":
-        raise CommandError(f"model.source must be identify, file or sim; got {src!r}")
-    sel = cfg.get("selection") or {}
-    known = set(vars(SelectionOptions()))
-    if set(sel) - known:
-        raise CommandError(f"selection: unknown option(s) {sorted(set(sel) - known)}; valid: {sorted(known)}")
+        params = dict(SimConfig.from_dict(model.get("sim") or {}).base)
+    refit = model.get("refit")
     try:
         d = discover(states, actions, dt, lengths, baseline_params=params, holdout=float(cfg["holdout"]),
                      horizon_s=float(cfg["horizon_s"]), candidates=cfg.get("candidates"),
-                     options=SelectionOptions(**sel))
+                     options=SelectionOptions(**sel), refit=None if refit is None else bool(refit), env=env_spec)  # fmt: skip
+    except EnvError as e:
+        raise CommandError(str(e)) from None
     except ValueError as e:
         raise CommandError(str(e)) from None
     d.extra["data"] = {"root": None if root is None else str(root), "demo_effects": truth,
@@ -80,6 +98,17 @@ def run_diagnose(cfg: dict) -> dict:
     if truth is not None:
         found = [f["effect"] for f in report["findings"]]
         print(f"demo truth: {truth or 'no effect'}; found: {found or 'nothing'}")
+    if env_spec is not None:
+        from heli_torch.discrepancy.augmented_env import register_augmented_env, write_augmented_env
+
+        p = write_augmented_env(out / "augmented_env.json", env_spec, d.augmented)
+        aug_id = str(cfg.get("augmented_env_id") or f"{env_spec['id'].rsplit('-v', 1)[0]}-Augmented-v0")
+        register_augmented_env(aug_id)
+        report["augmented_env"] = {"path": str(p), "id": aug_id}
+        if d.extra.get("env_deterministic") is False:
+            print(f"note: env {env_spec['id']} is not deterministic (the same start replayed twice differs): its own noise adds to the residual")
+        print(f"augmented simulation: {p}; fly it with  eval.py env.id={aug_id} "
+              f"env.entry_point=heli_torch.discrepancy.augmented_env:AugmentedEnv +env.kwargs.spec={p}")
     print(f"report: {out / 'report.json'}, {out / 'report.md'}; augmented model: {out / 'augmented_model.json'}")
     return report
 

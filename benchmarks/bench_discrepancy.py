@@ -72,7 +72,7 @@ def run_case(cfg: dict) -> dict:
     import torch
 
     from heli_torch.discrepancy import SelectionOptions, discover
-    from heli_torch.discrepancy.scenarios import make_recordings
+    from heli_torch.workflows.scenarios import make_recordings
 
     torch.set_num_threads(int(cfg.get("threads") or 1))
     effect, seed = str(cfg["effect"]), int(cfg["seed"])

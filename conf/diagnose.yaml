@@ -6,21 +6,31 @@ defaults:
 data:
   root: null            # LeRobot dataset in the heli_torch schema (any flights); null = built-in demo
 demo:                   # the built-in demonstration (data.root: null)
-  effects: [translational_lift]   # concealed effect(s) switched on in the simulator (heli_torch.discrepancy.scenarios)
+  effects: [translational_lift]   # concealed effect(s) switched on in the simulator (heli_torch.workflows.scenarios;
+                                  # "name@variant", e.g. rotor_speed_droop@lag, mass_change@ramp)
   seed: 0
-  episodes: 6           # identification flights at 30 m
-  low_hover: 2          # hovers about 1 m above the ground
+  flights: excitation   # excitation: identification flights at 30 m (+ low hovers); missions: foreign-kind missions
+  episodes: 6           # identification flights at 30 m (or missions)
+  low_hover: 2          # hovers about 1 m above the ground (excitation flights only)
   duration_s: 30.0
 
 out_dir: null           # null = the Hydra run dir (outputs/diagnose/<date>/<time>)
 overwrite: false
 
 model:                  # the simulation model to diagnose
-  source: identify      # identify: crude model identified from the same (training) recordings
-                        # file: crude parameters from `params` (python -m heli_torch.identify output)
-                        # sim: the crude form of the simulator config `sim` (its `base` parameters)
+  source: identify      # identify: crude model identified from the same (training) recordings (refitted with every term)
+                        # file: crude parameters from `params` (python -m heli_torch.identify output), kept fixed
+                        # sim: the crude form of the simulator config `sim` (its `base` parameters), kept fixed
+                        # env: a simulator, the gymnasium env `env` below, replayed at the recorded states
   params: null
   sim: {}               # SimConfig overrides (heli_torch.sim.SimConfig.from_dict) for source=sim
+  refit: null           # null: refit the crude parameters only when identified here; true/false to force (file/sim)
+env:                    # model.source=env: any gymnasium env of the project's conventions (dt, reset(options={"state": x}))
+  id: null              # e.g. HeliTorch-v0
+  entry_point: null     # MODULE:CLASS to register env.id on the fly
+  vector_entry_point: null  # optional MODULE:CLASS of its vector form (a batched replay; HeliTorch-v0 has one)
+  kwargs: {}            # passed to gymnasium.make (HeliTorch-v0: config, dt, ...)
+augmented_env_id: null  # id the augmented simulation is registered under (default <env id>-Augmented-v0)
 
 holdout: 0.25           # fraction of episodes held out for the fit before/after
 horizon_s: 1.0          # multi-step prediction horizon (s)

@@ -1,7 +1,10 @@
 """Discrepancy discovery: every candidate term recovers its coefficient from data made
-with exactly that term; hidden-state filters are exact under the zero-order hold; the
-augmented model is a DynamicsModel (Jacobians, files, crude special case); selection
-names the right effect and none on a null case."""
+with exactly that term (refitted with the crude model, or against a fixed baseline for
+the parameter terms, per flight for the changing wind, from shifted logs for the
+latency); hidden-state filters are exact under the zero-order hold; the augmented model
+is a DynamicsModel (Jacobians, files, crude special case, sensor kinematics, recording
+corrections); selection names the right effect and none on a null case, and the
+backward re-test drops a term that only stood in for a missing one."""
 
 from __future__ import annotations
 
@@ -11,9 +14,9 @@ import pytest
 import torch
 
 from heli_torch.discrepancy import AugmentedModel, TERMS, TermConsts, discover, load_augmented
-from heli_torch.discrepancy.design import build_design
-from heli_torch.discrepancy.select import SelectionOptions, fit_columns, select_terms
-from heli_torch.discrepancy.terms import hidden_path
+from heli_torch.discrepancy.design import build_design, crude_interval_accel
+from heli_torch.discrepancy.select import SelectionOptions, _backward, _Stepwise, fit_columns, select_terms
+from heli_torch.discrepancy.terms import hidden_path, shifted_controls
 from heli_torch.dynamics.crude import DEFAULT_PARAMS, CrudeModel
 from heli_torch.dynamics.excitation import excitation_flights
 from heli_torch.state import STATE_DIM, hover_state
@@ -23,16 +26,27 @@ DT = 0.02
 
 # coefficient values used to generate data (physical sizes)
 TRUE = {
-    "translational_lift": [3.0], "ground_effect": [1.0], "rotor_speed_droop": [0.004],
+    "translational_lift": [3.0], "ground_effect": [1.0], "rotor_speed_droop": [0.004, 0.05, 0.3],
     "quadratic_drag": [0.05, 0.1, 0.1], "wind": [2.0, -1.5], "actuator_lag": [1.0],
     "collective_yaw_coupling": [-0.1, -2.0, 1.0], "cyclic_cross_coupling": [4.0, -4.0],
-    "mass_change": [-0.01], "cg_offset": [0.1, -0.08],
+    "mass_change": [-0.01], "cg_offset": [0.1, -0.08], "gyro_bias": [0.02, -0.015, 0.01],
+    "attitude_offset": [0.03, -0.02], "control_saturation": [1.0],
 }  # fmt: skip
+# the parameter terms lie in the crude columns' span: recovered against a fixed baseline
+FIXED = {"control_scaling": [0.1, -0.12, 0.05, 0.08], "mass_offset": [-0.15], "inertia_offset": [-0.2, -0.1, 0.15]}
+ETA = {"mass_change": (0.0, 3.0), "rotor_speed_droop": (0.4, 0.3), "control_saturation": 0.4}
 
 
 def _eta(name):
+    if name in ETA:
+        return ETA[name]
     g = TERMS[name].grid
     return g[len(g) // 2]
+
+
+def _jeta(name):
+    e = _eta(name)
+    return list(e) if isinstance(e, tuple) else e
 
 
 class _AugPlant:
@@ -67,31 +81,117 @@ def test_term_recovers_its_coefficient(name):
     """Data from crude + exactly this term (noise-free): the joint fit of crude and term
     at the true hyper-parameter returns the coefficient (discretisation error only)."""
     eta = _eta(name)
-    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": name, "eta": list(eta) if isinstance(eta, tuple) else eta,
-                                          "coefs": TRUE[name]}], CONSTS)  # fmt: skip
+    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": name, "eta": _jeta(name), "coefs": TRUE[name]}], CONSTS)
     low = name == "ground_effect"
     fl = _fly(m, K=3, T=5.0, altitude=1.2 if low else 30.0, amplitude=0.25 if low else 1.0)
-    d = build_design(fl.states, fl.actions, DT, None, CONSTS, terms=[name])
-    d.blocks = {k: v for k, v in d.blocks.items() if k == (name, eta)}
+    d = build_design(fl.states, fl.actions, DT, None, CONSTS, terms=[(name, eta)])
     th, _ = fit_columns(d, d.columns([(name, eta)]))
     c = th[d.n_crude :]
     truth = torch.tensor(TRUE[name], dtype=c.dtype)
+    Xt = d.X[d.valid][..., d.n_crude :]
+    assert float((Xt @ (c - truth)).norm() / (Xt @ truth).norm()) < 0.02, (name, c.tolist(), truth.tolist())  # what it adds
+    if name == "rotor_speed_droop":  # the collective's profile load moves with the power in these flights: collinear
+        c, truth = c[[0, 2]], truth[[0, 2]]
     assert torch.allclose(c, truth, rtol=0.03, atol=0.03 * truth.abs().max()), (name, c.tolist(), truth.tolist())
     # the refitted crude parameters stay the generating ones (concealment undone)
     assert abs(float(th[9]) - DEFAULT_PARAMS["C_4"]) < 0.02 * abs(DEFAULT_PARAMS["C_4"])
 
 
-@pytest.mark.parametrize("name", ["actuator_lag", "rotor_speed_droop", "mass_change"])
-def test_hidden_path_is_exact_under_zoh(name):
-    """The filtered hidden states equal a fine RK4 integration of zdot under held u."""
-    term, eta = TERMS[name], _eta(name)
+@pytest.mark.parametrize("name", sorted(FIXED))
+def test_parameter_term_names_the_wrong_parameter_of_a_fixed_model(name):
+    """A helicopter whose control gains / mass / inertia differ from the model's: against
+    the model kept fixed the term returns the error; refitted, it can explain nothing
+    (its columns lie in the crude columns' span, by construction)."""
+    eta = _eta(name)
+    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": name, "eta": _jeta(name), "coefs": FIXED[name]}], CONSTS)
+    fl = _fly(m, K=3, T=5.0)
+    base = crude_interval_accel(fl.states, fl.actions, DEFAULT_PARAMS)
+    d = build_design(fl.states, fl.actions, DT, None, CONSTS, terms=[(name, eta)], baseline=base)
+    assert not d.refit and d.base_cols == []
+    th, r = fit_columns(d, d.columns([(name, eta)]))
+    truth = torch.tensor(FIXED[name], dtype=th.dtype)
+    assert torch.allclose(th, truth, rtol=0.03, atol=0.03 * truth.abs().max()), (name, th.tolist())
+    # refitted, the crude columns reproduce the term's (its columns lie in their span, up to the quadrature:
+    # Simpson for the terms, the trapezoid for the crude columns)
+    X = d.X[d.valid][:, :6]  # (n, 6 rows, P)
+    Xc, Xt = X[..., : d.n_crude].reshape(-1, d.n_crude), X[..., d.n_crude :].reshape(-1, X.shape[-1] - d.n_crude)
+    proj = Xc @ torch.linalg.lstsq(Xc, Xt).solution
+    assert float((Xt - proj).norm() / Xt.norm()) < 1e-3
+
+
+def test_changing_wind_is_recovered_per_flight():
+    """Three flights in three steady winds: the per-flight term returns each one; the
+    augmented model predicts with their mean."""
+    winds = [[2.0, -1.5], [0.0, 0.0], [-1.0, 2.5]]
+    states, actions = [], []
+    for k, w in enumerate(winds):
+        m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w}], CONSTS)
+        fl = _fly(m, K=1, T=5.0, seed=k)
+        states.append(fl.states), actions.append(fl.actions)
+    states, actions = torch.cat(states), torch.cat(actions)
+    d = build_design(states, actions, DT, None, CONSTS, terms=["changing_wind"])
+    key = ("changing_wind", None)
+    d.blocks = {key: d.blocks[key]}
+    th, _ = fit_columns(d, d.columns([key]))
+    assert torch.allclose(th[d.n_crude :].reshape(3, 2), torch.tensor(winds, dtype=th.dtype), atol=0.03)
+    assert d.n_basis[key] == 1 and d.blocks[key][1] == 6
+    # hat functions in time: two knots over 5 s (spacing 30 s), still exact for a steady wind
+    d2 = build_design(states, actions, DT, None, CONSTS, terms=["changing_wind"])
+    k2 = ("changing_wind", 30.0)
+    th2, _ = fit_columns(d2, d2.columns([k2]))
+    v = th2[d2.n_crude :].reshape(3, d2.n_basis[k2], 2)
+    assert torch.allclose(v, torch.tensor(winds, dtype=th.dtype)[:, None].expand_as(v), atol=0.05)
+
+
+@pytest.mark.parametrize("frames", [2, -2])
+def test_recording_latency_is_recovered_from_a_shifted_log(frames):
+    """Flights of the crude model whose log is shifted by ``frames`` (actions logged ahead
+    of the state: > 0; behind: < 0): the latency term at the true offset returns 1 (the
+    whole control is offset); the augmented model's corrected actions are the applied ones."""
+    fl = _fly(AugmentedModel(DEFAULT_PARAMS, [], CONSTS), K=3, T=5.0)
+    n = abs(frames)
+    s, a = (fl.states[:, :-n], fl.actions[:, n:]) if frames > 0 else (fl.states[:, n:], fl.actions[:, :-n])
+    delta = frames * DT
+    d = build_design(s, a, DT, None, CONSTS, terms=["recording_latency"])
+    key = ("recording_latency", delta)
+    d.blocks = {key: d.blocks[key]}
+    th, _ = fit_columns(d, d.columns([key]))
+    assert abs(float(th[-1]) - 1.0) < 0.03, th[-1]
+    aug = AugmentedModel(DEFAULT_PARAMS, [{"effect": "recording_latency", "eta": delta, "coefs": [1.0]}], CONSTS)
+    assert aug.state_dim == STATE_DIM and torch.allclose(aug.accel(s[:, 10], a[:, 10]), CrudeModel(DEFAULT_PARAMS).accel(s[:, 10], a[:, 10]))
+    applied = fl.actions[:, : s.shape[1]] if frames > 0 else fl.actions[:, n:]
+    corr = aug.correct_actions(a, DT)
+    assert torch.allclose(corr[:, n + 1 : -n - 1], applied[:, n + 1 : -n - 1], atol=1e-12)
+
+
+def test_shifted_controls_are_the_interval_average():
+    """``shifted_controls`` is the mean over each interval of the held input offset by
+    delta, against a fine grid (fractional and negative offsets)."""
+    gen = torch.Generator().manual_seed(0)
+    u = torch.randn(2, 30, 4, generator=gen, dtype=torch.float64)
+    for delta in (0.013, -0.027, 0.04):
+        z = shifted_controls(u, DT, delta)
+        fine = torch.arange(1000, dtype=torch.float64) / 1000 * DT  # times inside one interval
+        for t in (5, 17):
+            src = ((t * DT + fine - delta) / DT + 1e-12).floor().long().clamp(0, 29)
+            assert torch.allclose(z[:, t], u[:, src].mean(1), atol=2e-3), delta
+
+
+@pytest.mark.parametrize("name,eta", [("actuator_lag", None), ("rotor_speed_droop", (0.4, 0.3)), ("rotor_speed_droop", (1.0, 0.0)),
+                                      ("mass_change", None)])  # fmt: skip
+def test_hidden_path_is_exact_under_zoh(name, eta):
+    """The filtered hidden states equal a fine RK4 integration of zdot under held u
+    (the droop with and without the governor's integral: a band-pass or a lag)."""
+    term = TERMS[name]
+    eta = _eta(name) if eta is None else eta
     gen = torch.Generator().manual_seed(1)
     u = (0.3 * torch.rand(2, 30, 4, generator=gen, dtype=torch.float64) - 0.15) + torch.tensor([0, 0, 0, 0.25])
     x = hover_state((2, 30)).clone()
     x[..., 3:6] = torch.randn(2, 30, 3, generator=gen, dtype=torch.float64)  # the droop's load reads the velocity
     z, zm = hidden_path(term, u, DT, CONSTS, eta, x)
     zz = term.hidden_init(x[:, 0], u[:, 0], CONSTS, eta)
-    n = 40
+    assert torch.allclose(zz, z[:, 0], atol=1e-12)
+    n = 10
     for t in range(29):
         for i in range(n):
             f = lambda s: term.hidden_rate(s, x[:, t], u[:, t], CONSTS, eta)  # noqa: E731
@@ -104,6 +204,10 @@ def test_hidden_path_is_exact_under_zoh(name):
             if i == n // 2 - 1:
                 assert torch.allclose(zz, zm[:, t], atol=1e-9)
         assert torch.allclose(zz, z[:, t + 1], atol=1e-9)
+    if name == "rotor_speed_droop":  # in equilibrium with a held load: d = v (lag) or 0 (integral)
+        v = term.source(x[:, 0], u[:, 0], CONSTS)
+        z0 = term.equilibrium(v, eta)
+        assert torch.allclose(term.hidden_rate(z0, x[:, 0], u[:, 0], CONSTS, eta), torch.zeros_like(z0), atol=1e-12)
 
 
 def test_induced_velocity_is_momentum_theory():
@@ -151,7 +255,9 @@ def test_no_terms_is_the_crude_model_and_roundtrips(tmp_path):
 
 def test_augmented_linearize_matches_jacrev():
     terms = [{"effect": "actuator_lag", "eta": 0.03, "coefs": [1.0]}, {"effect": "translational_lift", "eta": 3.0,
-             "coefs": [0.3]}, {"effect": "mass_change", "coefs": [-0.01]}]  # fmt: skip
+             "coefs": [0.3]}, {"effect": "mass_change", "eta": [0.0, 60.0], "coefs": [-0.01]},
+             {"effect": "rotor_speed_droop", "eta": [0.4, 0.0], "coefs": [0.004, 0.05, 0.2]},
+             {"effect": "gyro_bias", "coefs": [0.02, -0.01, 0.01]}, {"effect": "attitude_offset", "coefs": [0.02, -0.01]}]  # fmt: skip
     m = AugmentedModel(DEFAULT_PARAMS, terms, CONSTS)
     gen = torch.Generator().manual_seed(3)
     x13 = hover_state((2,)) + torch.cat((torch.zeros(2, 3), torch.randn(2, 3, generator=gen, dtype=torch.float64),
@@ -167,6 +273,47 @@ def test_augmented_linearize_matches_jacrev():
         Aj = torch.func.jacrev(fx)(torch.zeros(x.shape[-1] - 1, dtype=torch.float64))
         Bj = torch.func.jacrev(fu)(torch.zeros(4, dtype=torch.float64))
         assert torch.allclose(A[b], Aj, atol=1e-8) and torch.allclose(B[b], Bj, atol=1e-8)
+
+
+def test_sensor_terms_act_in_recorded_coordinates():
+    """A helicopter at rest in hover whose gyros read a bias b: the model (in recorded
+    coordinates) keeps the attitude still although the recorded rates are b; an attitude
+    offset d tilts the hover thrust in the recorded axes (a_u = T d_pitch, a_v = -T d_roll)."""
+    b = torch.tensor([0.02, -0.03, 0.01], dtype=torch.float64)
+    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "gyro_bias", "coefs": b.tolist()}], CONSTS)
+    u = torch.tensor([0.0, 0.0, 0.0, -9.80665 / DEFAULT_PARAMS["C_4"]], dtype=torch.float64)
+    x = hover_state(()).clone()
+    x[10:13] = b  # recorded rates: the bias only
+    from heli_torch.geometry import quat_angle_between
+
+    xn = m.step(x, u, DT)
+    assert float(quat_angle_between(xn[6:10], x[6:10])) < 1e-6  # still (the E q r products move the rates by ~1e-4 b)
+    plain = CrudeModel(DEFAULT_PARAMS).step(x, u, DT)
+    assert float(quat_angle_between(plain[6:10], x[6:10])) > 0.5 * float(b.norm()) * DT  # turns with the (damped) rates
+    d = torch.tensor([0.01, -0.02], dtype=torch.float64)
+    m2 = AugmentedModel(DEFAULT_PARAMS, [{"effect": "attitude_offset", "coefs": d.tolist()}], CONSTS)
+    a = m2.accel(hover_state(()), u) - CrudeModel(DEFAULT_PARAMS).accel(hover_state(()), u)
+    T, D0 = 9.80665, DEFAULT_PARAMS["D_0"]  # -d x (0, D_0, -T): the tail rotor's side force turns too
+    assert torch.allclose(a[:3], torch.tensor([T * float(d[1]), -T * float(d[0]), -D0 * float(d[0])], dtype=torch.float64), atol=1e-9)
+
+
+def test_backward_retest_drops_a_term_that_stood_in_for_a_missing_one():
+    """Data with a steady wind: quadratic drag alone explains part of it (a stand-in);
+    once the wind's own term is in, the re-test removes the drag and keeps the wind."""
+    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": [3.0, -2.0]}], CONSTS)
+    fl = _fly(m, K=4, T=12.0, seed=2)
+    d = build_design(_noisy(fl), fl.actions, DT, None, CONSTS, terms=["wind", "quadratic_drag"])
+    opts = SelectionOptions()
+    st = _Stepwise(d, opts)
+    drag, wind = ("quadratic_drag", None), ("wind", None)
+    from heli_torch.discrepancy.select import _gain, _rows_of
+
+    assert _gain(st.cv([]), st.cv([drag]), _rows_of("quadratic_drag")) > opts.min_gain  # it helps alone
+    st.chosen = [drag, wind]
+    removed, gain, history = set(), {}, []
+    _backward(st, removed, gain, history)
+    assert st.chosen == [wind] and removed == {"quadratic_drag"}
+    assert history[-1][0]["term"] == "quadratic_drag" and "removed_cv_gain" in history[-1][0]
 
 
 def _noisy(fl, std=(0.01, 0.02, 0.005), seed=0):

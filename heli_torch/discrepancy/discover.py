@@ -1,10 +1,19 @@
 r"""The discovery pipeline: residuals -> locate -> explain -> augmented model -> fit.
 
-:func:`discover` takes recordings (any flights) and a baseline crude model (by default
-identified from the same training recordings, so it has already absorbed what it can
-of any effect: the concealment this must undo), and returns a :class:`Discovery`
-whose :meth:`Discovery.report` is the ``report.json`` object (schema in
-:data:`REPORT_SCHEMA`).
+:func:`discover` takes recordings (any flights) and the simulation to diagnose, and
+returns a :class:`Discovery` whose :meth:`Discovery.report` is the ``report.json``
+object (schema in :data:`REPORT_SCHEMA`). The simulation is one of
+
+* a crude model identified from the same training recordings (the default: it has
+  already absorbed what it can of any effect, the concealment this must undo; its
+  parameters are refitted with every term);
+* a crude model given by its parameters (kept fixed: what it leaves out, and what is
+  wrong with its parameters, is the residual);
+* a simulator, any gymnasium env of the project's conventions (``env``,
+  :mod:`.replay`): replayed at the recorded states with the recorded actions; the
+  augmented model's crude part is then the crude model fitted to the simulator's own
+  predictions along the recordings (a differentiable stand-in for control), and the
+  augmented simulation is the env plus the terms (:mod:`.augmented_env`).
 
 Episodes are split into training (discovery and fitting) and held-out (the fit
 before and after): every ``round(1 / holdout)``-th episode is held out, counted from
@@ -18,29 +27,30 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ..dynamics.crude import CrudeModel
+from ..dynamics.crude import PARAM_NAMES, CrudeModel
 from ..dynamics.prediction import check_episodes
 from .augmented import AugmentedModel
-from .design import ROW_NAMES, Design, build_design
+from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
-from .select import SelectionOptions, Selection, crude_params, locate, noise_level, select_terms
-from .terms import AXES, TERMS, TermConsts, hidden_path
+from .select import SelectionOptions, Selection, crude_params, fit_columns, locate, noise_level, select_terms
+from .terms import AXES, TERMS, TermConsts, hidden_path, shifted_controls
 
 __all__ = ["discover", "Discovery", "REPORT_SCHEMA", "split_episodes"]
 
 REPORT_SCHEMA = {
-    "version": "1",
-    "findings": "list, ordered by variance_explained (desc): {effect (one of the effect ids), explanation "
-                "(one sentence), axes (acc_u..acc_r), where {episodes, time_windows [[episode, t0_s, t1_s]], "
-                "regime {variable: [lo, hi]}}, coefficients {name: {value, stderr}}, hyper {name: value}, "
-                "variance_explained (fraction of the baseline residual on its axes), cv_gain, wald_chi2, "
-                "affected_axis (u..r), fit_in_regime {baseline, augmented: multi_step_rmse}}",
-    "fit": "{baseline, augmented}: {one_step_rmse, multi_step_rmse: {u, v, w (m/s), p, q, r (rad/s)}, "
+    "version": "2",
+    "findings": "list, ordered by variance_explained (desc): {effect (one of the effect ids), kind (dynamics, "
+                "sensor, recording), explanation (one sentence), axes (acc_u..acc_r, kin_p..kin_r), where {episodes, "
+                "time_windows [[episode, t0_s, t1_s]], regime {variable: [lo, hi]}}, coefficients {name: {value, stderr}} "
+                "(per-episode terms: their mean; per_episode [{episode, t_s, name: value}] beside), hyper {name: value}, "
+                "variance_explained (fraction of the baseline residual on its axes), cv_gain (with every other "
+                "finding in), wald_chi2, affected_axis (u..r, att), fit_in_regime {baseline, augmented: multi_step_rmse}}",
+    "fit": "{baseline, augmented}: {one_step_rmse, multi_step_rmse: {u, v, w (m/s), p, q, r (rad/s), att (rad)}, "
            "horizon_s, n_rollouts, n_diverged}, on held-out episodes",
     "locate": "{noise_level {row: sigma}, structured_ratio {row}, windows [...], regimes [...], axes {row: chi2/dof}}",
-    "model": "{baseline_params, augmented (the saved model's dict), terms [effect]}",
+    "model": "{source (identify, params, env), refit, baseline_params, augmented (the saved model's dict), terms [effect]}",
     "data": "{episodes, train_episodes, test_episodes, frames, dt}",
-    "selection": "{history (best candidates per step), options}",
+    "selection": "{history (best candidates per step, re-chosen and removed terms), options}",
 }  # fmt: skip
 
 
@@ -57,12 +67,12 @@ def split_episodes(K: int, holdout: float) -> tuple[list[int], list[int]]:
 @dataclass
 class Discovery:
     """Result of :func:`discover`: ``findings`` (report dicts), the fitted
-    ``augmented`` model, the ``baseline`` model, ``fit`` before/after, ``selection``,
-    ``design`` (training), ``locate`` and the split."""
+    ``augmented`` model, the ``baseline`` (a crude model or a simulator predictor),
+    ``fit`` before/after, ``selection``, ``design`` (training), ``locate`` and the split."""
 
     findings: list
     augmented: AugmentedModel
-    baseline: CrudeModel
+    baseline: object
     fit: dict
     selection: Selection
     design: Design
@@ -78,7 +88,8 @@ class Discovery:
             "findings": self.findings,
             "fit": self.fit,
             "locate": self.located,
-            "model": {"baseline_params": self.baseline.params, "augmented": self.augmented.to_dict(),
+            "model": {"source": self.extra.get("source"), "refit": self.design.refit,
+                      "baseline_params": self.extra.get("baseline_params"), "augmented": self.augmented.to_dict(),
                       "terms": [f["effect"] for f in self.findings]},
             "data": {"episodes": len(self.train) + len(set(self.test) - set(self.train)), "train_episodes": self.train,
                      "test_episodes": self.test, "dt": self.dt, **self.extra.get("data", {})},
@@ -118,12 +129,45 @@ def _where(design: Design, contrib: Tensor, top: float = 0.2) -> dict:
 
 
 def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt: float) -> Tensor:
-    """``(K, N, 6)`` body acceleration the ``i``-th term of ``model`` adds along recordings."""
+    """``(K, N, 9)`` body acceleration (and kinematic rows) the ``i``-th term of ``model``
+    adds along recordings."""
     e = model.terms[i]
     term = e["term"]
-    z = hidden_path(term, u, dt, model.consts, e["eta"], x[..., :13])[0] if term.hidden else None
+    z = None
+    if term.sequence:
+        z = shifted_controls(u, dt, e["eta"])
+    elif term.hidden:
+        z = hidden_path(term, u, dt, model.consts, e["eta"], x[..., :13])[0]
     c = getattr(model, e["buffer"]).to(x.dtype)
     return term.phi(x[..., :13], u, z, None, model.consts, e["eta"]) @ c
+
+
+def _crude_fit(design: Design) -> dict[str, float]:
+    """The crude model fitted to a fixed baseline's own predictions (``design.Y_base``):
+    weighted least squares on the crude columns of the dynamics rows."""
+    w = (1.0 / design.sigma[:DYN_ROWS]).to(design.X)
+    v = design.valid
+    X = design.X[..., :DYN_ROWS, : design.n_crude][v] * w[:, None]
+    Y = design.Y_base[v] * w
+    A = torch.einsum("nrp,nrq->pq", X, X)
+    b = torch.einsum("nrp,nr->p", X, Y)
+    d = torch.sqrt(torch.diagonal(A)).clamp(min=1e-12)
+    th = torch.linalg.lstsq(A / d[:, None] / d[None, :], (b / d)[:, None]).solution[:, 0] / d
+    return crude_params(th)
+
+
+def _per_episode(design: Design, key, c: Tensor, train: list) -> tuple[Tensor, list]:
+    """Mean coefficients ``(J,)`` of a per-episode term and its values per (episode, knot)."""
+    name, eta = key
+    J = len(TERMS[name].coef_names)
+    nb = design.n_basis[key]
+    vals = c.reshape(-1, nb, J)
+    rows = []
+    for k in range(vals.shape[0]):
+        for b in range(nb):
+            t_s = 0.0 if eta is None else b * float(eta)
+            rows.append({"episode": train[k], "t_s": t_s, **{n: round(float(v), 4) for n, v in zip(TERMS[name].coef_names, vals[k, b])}})
+    return vals.mean((0, 1)), rows
 
 
 def discover(
@@ -137,6 +181,8 @@ def discover(
     candidates: list[str] | None = None,
     options: SelectionOptions | None = None,
     evaluate: bool = True,
+    refit: bool | None = None,
+    env=None,
 ) -> Discovery:
     """Run the whole pipeline (module docstring).
 
@@ -150,6 +196,11 @@ def discover(
         candidates: effect ids to consider (default all of :data:`.terms.TERMS`).
         options: :class:`~.select.SelectionOptions`.
         evaluate: compute the held-out fit (rollouts; the slowest part).
+        refit: refit the crude parameters with every term (default: only when they
+            were identified here; given parameters or a simulator are kept fixed).
+        env: a simulator to diagnose instead of a crude model: an
+            :class:`~.replay.EnvReplay`, a gymnasium env, or ``{"id", "entry_point",
+            "kwargs"}`` (:mod:`.replay`; conventions checked, :class:`~.replay.EnvError`).
     """
     opts = options or SelectionOptions()
     if candidates is not None:
@@ -161,45 +212,79 @@ def discover(
     K = x.shape[0]
     train, test = split_episodes(K, holdout)
     tr, te = torch.tensor(train), torch.tensor(test)
-    if baseline_params is None:
+    xt, ut, lt = x[tr], u[tr], lengths[tr]
+    y_base, replay, source = None, None, "identify"
+    if env is not None:
+        from .replay import EnvPredictor, EnvReplay, replay_interval_accel
+
+        replay = env if isinstance(env, EnvReplay) else EnvReplay(env)
+        source = f"env:{replay.name}"
+        if refit:
+            raise ValueError("refit=True needs a crude baseline, not an env (a simulator's parameters are not refitted)")
+        y_base = replay_interval_accel(replay, xt, ut, dt, lt)
+        baseline_params = _crude_fit(build_design(xt, ut, dt, lt, TermConsts.from_params(dict(zip(PARAM_NAMES, [0.0] * 18))),
+                                                  terms=[], baseline=y_base))  # fmt: skip
+        refit = False
+    elif baseline_params is None:
         from ..dynamics.identify import identify
 
-        baseline_params = identify(x[tr], u[tr], dt, lengths[tr]).params
-    baseline = CrudeModel(baseline_params)
-    consts = TermConsts.from_params(baseline.params)
-    design = build_design(x[tr], u[tr], dt, lengths[tr], consts, candidates)
+        if refit is False:
+            raise ValueError("refit=False needs the simulation model's parameters (baseline_params) or an env")
+        baseline_params = identify(xt, ut, dt, lt).params
+        refit = True
+    else:
+        source = "params"
+        refit = bool(refit) if refit is not None else False
+        if not refit:
+            y_base = crude_interval_accel(xt, ut, baseline_params)
+    crude = CrudeModel(baseline_params)
+    consts = TermConsts.from_params(crude.params)
+    design = build_design(xt, ut, dt, lt, consts, candidates, baseline=y_base)
     sel = select_terms(design, None, opts)
     sig_n, _ = noise_level(design, sel.residual_baseline)
     located = locate(design, sel.residual_baseline, sig_n, opts)
     located["noise_level"] = {n: float(s * w) for n, s, w in zip(ROW_NAMES, sig_n, design.sigma)}
     located["structured_ratio"] = {k: round(v, 3) for k, v in sel.structured_ratio.items()}
-    terms = [{"effect": n, "eta": list(eta) if isinstance(eta, tuple) else eta, "coefs": sel.coefs[n].tolist(),
-              "stderr": sel.stderr[n].tolist()} for n, eta in sel.terms]  # fmt: skip
-    augmented = AugmentedModel(crude_params(sel.theta), terms, consts)
+    terms, per_ep = [], {}
+    for n, eta in sel.terms:
+        c, se = sel.coefs[n], sel.stderr[n]
+        if TERMS[n].per_episode:
+            c, per_ep[n] = _per_episode(design, (n, eta), c, train)
+            se = se.reshape(-1, len(TERMS[n].coef_names)).pow(2).mean(0).sqrt() / max(1, se.numel() // len(c)) ** 0.5
+        terms.append({"effect": n, "eta": list(eta) if isinstance(eta, tuple) else eta, "coefs": c.tolist(),
+                      "stderr": se.tolist(), **({"per_episode": per_ep[n]} if n in per_ep else {})})  # fmt: skip
+    aug_params = crude_params(sel.theta) if refit else dict(crude.params)
+    augmented = AugmentedModel(aug_params, terms, consts)
     findings = []
     w = 1.0 / design.sigma
     for i, (name, eta) in enumerate(sel.terms):
         term = TERMS[name]
         s0, J = design.blocks[(name, eta)]
         contrib = ((design.X[..., s0 : s0 + J] @ sel.coefs[name]) * w).norm(dim=-1)
-        cf = _contribution_frames(augmented, i, x[tr], u[tr], dt)
-        scale = torch.cat((design.sigma[:3], design.sigma[3:]))
-        mag = (cf.abs().mean((0, 1)) / scale)
-        affected = AXIS_KEYS[max(term.axes, key=lambda a: float(mag[a]))]
-        findings.append({
-            "effect": name, "explanation": term.explanation, "axes": [AXES[a] for a in term.axes],
+        cf = _contribution_frames(augmented, i, xt, ut, dt)
+        mag = cf.abs().mean((0, 1)) / design.sigma
+        top = max(term.axes, key=lambda a: float(mag[a]))
+        affected = AXIS_KEYS[top] if top < 6 else "att"
+        t = terms[i]
+        f = {
+            "effect": name, "kind": term.kind, "explanation": term.explanation, "axes": [AXES[a] for a in term.axes],
             "where": _where(design, contrib),
-            "coefficients": {cn: {"value": float(v), "stderr": float(s)}
-                             for cn, v, s in zip(term.coef_names, sel.coefs[name], sel.stderr[name])},
+            "coefficients": {cn: {"value": float(v), "stderr": float(s_)}
+                             for cn, v, s_ in zip(term.coef_names, t["coefs"], t["stderr"])},
             "hyper": {term.hyper_name: list(eta) if isinstance(eta, tuple) else eta} if term.hyper_name else {},
-            "variance_explained": round(sel.variance_explained[name], 5), "cv_gain": round(sel.gain[name], 5),
+            "variance_explained": round(sel.variance_explained[name], 5), "cv_gain": round(sel.gain.get(name, 0.0), 5),
             "wald_chi2": round(sel.wald[name], 2), "affected_axis": affected,
-        })  # fmt: skip
+        }  # fmt: skip
+        if name in per_ep:
+            f["per_episode"] = per_ep[name]
+        findings.append(f)
     for row in sel.unexplained:
         ratio, frac = sel.structured_ratio[row], sel.unexplained_fraction[row]
-        r = sel.residual_final[..., ROW_NAMES.index(row)] / design.sigma[ROW_NAMES.index(row)]
+        j = ROW_NAMES.index(row)
+        r = sel.residual_final[..., j] / design.sigma[j]
+        ax = {"vel_n": "acc_u", "vel_e": "acc_v", "vel_d": "acc_w"}.get(row, "acc_" + row[-1] if j < 6 else row)
         findings.append({
-            "effect": "unexplained", "axes": [{"vel_n": "acc_u", "vel_e": "acc_v", "vel_d": "acc_w"}.get(row, "acc_" + row[-1])],
+            "effect": "unexplained", "kind": None, "axes": [ax],
             "explanation": f"A structured residual on {row} remains ({ratio:.1f}x the white-noise variance, "
                            f"{frac:.0%} of the baseline residual) that no candidate effect explains.",
             "where": _where(design, r.abs()), "coefficients": {}, "hyper": {},
@@ -211,27 +296,41 @@ def discover(
     for f in findings:
         f["where"]["episodes"] = [train[k] for k in f["where"]["episodes"]]
         f["where"]["time_windows"] = [[train[w[0]], w[1], w[2]] for w in f["where"]["time_windows"]]
-    for w in located["windows"]:
-        w["episode"] = train[w["episode"]]
+    for win in located["windows"]:
+        win["episode"] = train[win["episode"]]
+    baseline = crude
+    aug_pred = augmented
+    if replay is not None:
+        from .replay import EnvPredictor
+
+        baseline, aug_pred = EnvPredictor(replay), EnvPredictor(replay, augmented)
     fit = {}
     if evaluate:
         xs, us, ls = x[te], u[te], lengths[te]
-        fit = {"baseline": prediction_rmse(baseline, xs, us, dt, ls, horizon_s),
-               "augmented": prediction_rmse(augmented, xs, us, dt, ls, horizon_s)}  # fmt: skip
+        stride = None if replay is None else max(1, int(round(horizon_s / dt)) // 2)  # simulators: fewer starts
         H = max(1, int(round(horizon_s / dt)))
-        for f in findings:
+        masks = {}
+        for f in findings:  # an effect's regime: the 20 % of start frames where its term adds most over the horizon
             if f["effect"] == "unexplained":
                 continue
             i = [n for n, _ in sel.terms].index(f["effect"])
-            cf = _contribution_frames(augmented, i, xs, us, dt).norm(dim=-1)  # (K', N)
+            cf = (_contribution_frames(augmented, i, xs, us, dt) / design.sigma).norm(dim=-1)  # (K', N)
             ahead = torch.nn.functional.avg_pool1d(
                 torch.nn.functional.pad(cf[:, None], (0, H), mode="replicate"), H + 1, 1)[:, 0, : cf.shape[1]]
             valid = torch.arange(cf.shape[1])[None] < ls[:, None]
             thr = torch.quantile(ahead[valid], 0.8)
-            mask = (ahead >= thr) & valid
-            f["fit_in_regime"] = {
-                "baseline": prediction_rmse(baseline, xs, us, dt, ls, horizon_s, mask)["multi_step_rmse"],
-                "augmented": prediction_rmse(augmented, xs, us, dt, ls, horizon_s, mask)["multi_step_rmse"],
-            }
-    return Discovery(findings, augmented, baseline, fit, sel, design, located, train, test, float(dt),
-                     {"options": vars(opts).copy(), "data": {"frames": int(lengths.sum())}})  # fmt: skip
+            masks[f["effect"]] = (ahead >= thr) & valid
+        fit = {"baseline": prediction_rmse(baseline, xs, us, dt, ls, horizon_s, stride=stride, masks=masks),
+               "augmented": prediction_rmse(aug_pred, xs, us, dt, ls, horizon_s, stride=stride, masks=masks)}  # fmt: skip
+        for f in findings:
+            if f["effect"] in masks:
+                f["fit_in_regime"] = {k: fit[k]["in_mask"][f["effect"]] for k in ("baseline", "augmented")}
+        for k in ("baseline", "augmented"):
+            fit[k].pop("in_mask", None)
+    extra = {"options": vars(opts).copy(), "data": {"frames": int(lengths.sum())}, "source": source,
+             "baseline_params": dict(crude.params), "replay": replay,
+             "env_deterministic": None if replay is None else replay.deterministic}  # fmt: skip
+    return Discovery(findings, augmented, baseline, fit, sel, design, located, train, test, float(dt), extra)
+
+
+_ = fit_columns

@@ -25,13 +25,16 @@ REGIME_OF = {
     "translational_lift": "airspeed_m_s", "ground_effect": "height_m", "rotor_speed_droop": "collective",
     "quadratic_drag": "airspeed_m_s", "wind": "airspeed_m_s", "actuator_lag": "rate_rad_s",
     "collective_yaw_coupling": "collective", "cyclic_cross_coupling": "rate_rad_s", "mass_change": "time_s",
-    "cg_offset": "collective", "unexplained": "time_s",
+    "cg_offset": "collective", "unexplained": "time_s", "changing_wind": "time_s", "recording_latency": "rate_rad_s",
+    "gyro_bias": "rate_rad_s", "attitude_offset": "collective", "control_scaling": "rate_rad_s",
+    "control_saturation": "rate_rad_s", "mass_offset": "collective", "inertia_offset": "rate_rad_s",
 }  # fmt: skip
 
 
 def _body_residual(d: Discovery, r: torch.Tensor) -> torch.Tensor:
-    """NED linear rows -> body axes at the window centre: ``(K, M, 6)`` u v w p q r."""
-    return torch.cat((quat_rotate_inv(d.design.quat_c, r[..., 0:3]), r[..., 3:6]), -1)
+    """NED linear rows -> body axes at the window centre: ``(K, M, 7)`` u v w p q r and
+    the kinematic rows' norm (``att``, rad/s)."""
+    return torch.cat((quat_rotate_inv(d.design.quat_c, r[..., 0:3]), r[..., 3:6], r[..., 6:9].norm(dim=-1, keepdim=True)), -1)
 
 
 def _figures(d: Discovery, out: Path) -> list[tuple[str, str]]:
@@ -46,7 +49,8 @@ def _figures(d: Discovery, out: Path) -> list[tuple[str, str]]:
     for i, f in enumerate(d.findings):
         var = REGIME_OF[f["effect"]]
         z = d.design.regime[var][v]
-        ax_name = f["affected_axis"] or {"acc_u": "u", "acc_v": "v", "acc_w": "w"}.get(f["axes"][0], f["axes"][0][-1])
+        ax0 = f["axes"][0]
+        ax_name = f["affected_axis"] or ("att" if ax0.startswith("kin") else {"acc_u": "u", "acc_v": "v", "acc_w": "w"}.get(ax0, ax0[-1]))
         j = AXIS_KEYS.index(ax_name)
         qs = torch.quantile(z, torch.linspace(0, 1, 11, dtype=z.dtype))
         fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -59,7 +63,7 @@ def _figures(d: Discovery, out: Path) -> list[tuple[str, str]]:
                     cen.append(float(z[m].mean()))
                     rms.append(float(torch.sqrt((e[m] ** 2).mean())))
             ax.plot(cen, rms, st, label=lab)
-        unit = "m/s^2" if j < 3 else "rad/s^2"
+        unit = "m/s^2" if j < 3 else ("rad/s^2" if j < 6 else "rad/s")
         ax.set_xlabel(var)
         ax.set_ylabel(f"RMS residual acc_{ax_name} ({unit})")
         ax.set_title(f"{i + 1}. {f['effect']}: residual before / after")
@@ -71,10 +75,10 @@ def _figures(d: Discovery, out: Path) -> list[tuple[str, str]]:
         figs.append((name, f"{f['effect']} residual vs {var}"))
     if d.fit:
         fig, ax = plt.subplots(figsize=(6, 3.5))
-        xs = range(6)
+        xs = range(len(AXIS_KEYS))
         for k, (lab, off) in enumerate((("baseline", -0.2), ("augmented", 0.2))):
             ax.bar([x + off for x in xs], [d.fit[lab]["multi_step_rmse"][a] for a in AXIS_KEYS], 0.4, label=lab)
-        ax.set_xticks(list(xs), [f"{a} ({'m/s' if i < 3 else 'rad/s'})" for i, a in enumerate(AXIS_KEYS)])
+        ax.set_xticks(list(xs), [f"{a} ({'m/s' if i < 3 else ('rad/s' if i < 6 else 'rad')})" for i, a in enumerate(AXIS_KEYS)])
         ax.set_ylabel(f"{d.fit['baseline']['horizon_s']:g} s prediction RMS")
         ax.set_title("held-out open-loop prediction error")
         ax.legend()

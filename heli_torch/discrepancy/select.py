@@ -11,8 +11,9 @@ their ``n`` samples, flagged where its chi-square tail probability is below
 ``alpha / n_windows`` (Bonferroni); regimes: quartile bins of airspeed, height,
 collective, tilt and rates with their mean ``e^2 / sigma_n^2``.
 
-**Explain** (forward stepwise group selection, robust to noise, collinearity and
-closed-loop correlation). Start from the crude model refitted (18 parameters). At each
+**Explain** (stepwise group selection, forward with a backward re-test, robust to
+noise, collinearity and closed-loop correlation). Start from the baseline (the crude
+model refitted, 18 parameters, or a fixed simulation model: no parameters). At each
 step, every remaining term at every grid value ``eta`` is added and the *whole* model
 refitted (so parameters that had absorbed an effect give it back: concealment is
 undone), and scored by block cross-validation: the data are cut into ``segment_s``
@@ -29,6 +30,16 @@ valid for the strongly correlated residuals of overlapping windows and colored s
 noise). Held-out scoring is what makes closed-loop data safe: a term that only fits the
 pilot's correlation of inputs with the state does not predict held-out blocks.
 (Deviation from instrumental variables: not used; the block CV plays their role.)
+
+**Backward re-test.** After each acceptance every term in the model is tested again
+with all the others in: its ``eta`` re-chosen on the grid, then the same three tests
+against the model without it (for a refinement, the model with the term it refined);
+a term that fails is removed (the weakest first, then the test repeats) and never
+re-enters. A term that was accepted only because another effect was missing (a
+ground-effect term standing in for a mass that changes while flights hover low, a
+quadratic drag standing in for rotor droop) loses its gain once that effect's own term
+is in, and is not reported. Refinements (:attr:`.terms.Term.refines`, the changing
+wind) are candidates only once the term they refine is in, and replace it.
 
 **Unexplained.** After selection, a row whose residual is still structured, significantly
 (total variance above ``unexplained_ratio`` times its white-noise level) *and* materially
@@ -72,7 +83,8 @@ class Selection:
 
     Attributes:
         terms: ``[(name, eta)]`` accepted, in acceptance order.
-        theta: ``(18,)`` refitted crude parameters; coefs: ``{name: (J,)}``;
+        theta: ``(18,)`` refitted crude parameters (None with a fixed baseline);
+            coefs: ``{name: (J,)}``;
             stderr: ``{name: (J,)}``; wald: ``{name: chi2}``.
         cv: ``{"baseline": (6,), "final": (6,)}`` CV sums of squares per row (noise units).
         gain: ``{name: relative CV gain when accepted}``.
@@ -80,12 +92,12 @@ class Selection:
             term removes, drop-one in the final model}``.
         unexplained: rows (names) with structured residual left; unexplained_fraction:
             ``{row: structured final variance / baseline variance}``.
-        residual_baseline, residual_final: ``(K, M, 6)`` residuals (row units).
+        residual_baseline, residual_final: ``(K, M, 9)`` residuals (row units).
         history: per step, the best candidates' scores (for the report).
     """
 
     terms: list
-    theta: Tensor
+    theta: Tensor | None
     coefs: dict
     stderr: dict
     wald: dict
@@ -103,6 +115,8 @@ class Selection:
 def _solve(G: Tensor, b: Tensor, ridge: float) -> Tensor:
     """Batched ``(G + ridge diag(G)) theta = b`` with unit-diagonal scaling; columns with no
     data get 0."""
+    if G.shape[-1] == 0:
+        return b.clone()
     d = torch.diagonal(G, dim1=-2, dim2=-1)
     good = d > 1e-12 * d.amax(-1, keepdim=True).clamp(min=1e-300)
     s = torch.where(good, d, torch.ones_like(d)).rsqrt()
@@ -114,19 +128,21 @@ def _solve(G: Tensor, b: Tensor, ridge: float) -> Tensor:
 
 def fit_columns(design: Design, cols: list[int], ridge: float = 1e-8) -> tuple[Tensor, Tensor]:
     """In-sample weighted least squares on columns ``cols``: ``(theta (C,), residual
-    (K, M, 6))`` (residual in row units, zero on invalid windows)."""
+    (K, M, 9))`` (residual in row units, zero on invalid windows)."""
     G, b, _ = design.stats()
-    ci = torch.tensor(cols, device=G.device)
+    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
     th = _solve(G.sum((0, 1))[ci][:, ci], b.sum((0, 1))[ci], ridge)
     r = (design.Y - design.X[..., ci] @ th) * design.valid[..., None]
     return th, r
 
 
 def _cv_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
-    """Leave-one-block-out CV sum of squares per row ``(6,)`` (noise units)."""
+    """Leave-one-block-out CV sum of squares per row ``(9,)`` (noise units)."""
     G, b, yy = design.stats()
-    ci = torch.tensor(cols, device=G.device)
-    Gs, bs = G[:, :, ci][..., ci], b[:, :, ci]  # (S, 6, C, C), (S, 6, C)
+    if not cols:
+        return yy.sum(0)
+    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
+    Gs, bs = G[:, :, ci][..., ci], b[:, :, ci]  # (S, 9, C, C), (S, 9, C)
     Gt, bt = Gs.sum((0, 1)), bs.sum((0, 1))
     Gf, bf = Gs.sum(1), bs.sum(1)
     th = _solve(Gt - Gf, bt - bf, ridge)  # (S, C) trained without fold s
@@ -138,16 +154,16 @@ def _wald(design: Design, cols: list[int], sub: list[int], ridge: float) -> tupl
     """Coefficients, standard errors and Wald chi2 of positions ``sub`` of ``cols``
     (sandwich covariance, spectral score covariance)."""
     w = (1.0 / design.sigma).to(design.X)
-    ci = torch.tensor(cols, device=design.X.device)
+    ci = torch.tensor(cols, device=design.X.device, dtype=torch.long)
     Xw = design.X[..., ci] * w[:, None]
     th, r = fit_columns(design, cols, ridge)
     rw = r * w
-    vm = design.valid.to(Xw)
-    A = torch.einsum("kmrp,kmrq,km->pq", Xw, Xw, vm)
+    G, _, _ = design.stats()
+    A = G.sum((0, 1))[ci][:, ci]
     Ainv = torch.linalg.pinv(A)
     S = spectral_meat(Xw, rw, design.valid)
     cov = Ainv @ S @ Ainv
-    si = torch.tensor(sub, device=A.device)
+    si = torch.tensor(sub, device=A.device, dtype=torch.long)
     c, C = th[si], cov[si][:, si]
     chi2 = float(c @ torch.linalg.pinv(C) @ c)
     return c, torch.sqrt(torch.diagonal(C).clamp(min=0)), chi2
@@ -160,7 +176,7 @@ def _chi2_quantile(J: int, alpha: float) -> float:
 
 
 def noise_level(design: Design, r: Tensor) -> tuple[Tensor, Tensor]:
-    """White noise ``sigma_n (6,)`` and total RMS ``(6,)`` of the residual ``r (K, M, 6)``
+    """White noise ``sigma_n (9,)`` and total RMS ``(9,)`` of the residual ``r (K, M, 9)``
     on non-overlapping windows (row units; see the module docstring)."""
     k = design.window
     e = r[:, ::k]
@@ -168,7 +184,7 @@ def noise_level(design: Design, r: Tensor) -> tuple[Tensor, Tensor]:
     d = e[:, 1:-1] - 0.5 * (e[:, :-2] + e[:, 2:])
     dv = v[:, 1:-1] & v[:, :-2] & v[:, 2:]
     sig, tot = [], []
-    for i in range(6):
+    for i in range(r.shape[-1]):
         di = d[..., i][dv]
         sig.append(1.4826 * (di - di.median()).abs().median() / math.sqrt(1.5))
         ei = e[..., i][v]
@@ -177,7 +193,7 @@ def noise_level(design: Design, r: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def locate(design: Design, r: Tensor, sigma_n: Tensor, opts: SelectionOptions | None = None) -> dict:
-    """Where the residual ``r (K, M, 6)`` exceeds the noise: flagged windows and regimes.
+    """Where the residual ``r (K, M, 9)`` exceeds the noise: flagged windows and regimes.
 
     Returns:
         ``{"windows": [{"episode", "t0_s", "t1_s", "axes", "chi2_per_dof"}], "regimes":
@@ -187,13 +203,14 @@ def locate(design: Design, r: Tensor, sigma_n: Tensor, opts: SelectionOptions | 
 
     opts = opts or SelectionOptions()
     k = design.window
+    nr = r.shape[-1]
     e = (r / sigma_n)[:, ::k]
     v = design.valid[:, ::k]
     K, J = v.shape
     per = max(1, int(round(opts.locate_s / (k * design.dt))))
     nwin = max(1, J // per)
     windows = []
-    tests = K * nwin * 6
+    tests = K * nwin * nr
     for ep in range(K):
         for wi in range(nwin):
             sl = slice(wi * per, (wi + 1) * per)
@@ -203,7 +220,7 @@ def locate(design: Design, r: Tensor, sigma_n: Tensor, opts: SelectionOptions | 
                 continue
             axes = []
             ratio = 0.0
-            for i in range(6):
+            for i in range(nr):
                 c2 = float((e[ep, sl, i][vv] ** 2).sum())
                 if chi2d.sf(c2, n) < opts.locate_alpha / tests:
                     axes.append(ROW_NAMES[i])
@@ -224,23 +241,60 @@ def locate(design: Design, r: Tensor, sigma_n: Tensor, opts: SelectionOptions | 
             if int(m.sum()) < 5:
                 continue
             ex = (ee[m] ** 2).mean(0)
-            bad = [ROW_NAMES[i] for i in range(6) if float(ex[i]) > 2.0]
+            bad = [ROW_NAMES[i] for i in range(nr) if float(ex[i]) > 2.0]
             if bad:
                 regimes.append({"variable": name, "range": [round(float(qs[b]), 3), round(float(qs[b + 1]), 3)],
                                 "axes": bad, "excess": round(float(ex.max()), 2)})  # fmt: skip
     tot = (e[v] ** 2).mean(0)
-    return {"windows": windows, "regimes": regimes, "axes": {ROW_NAMES[i]: round(float(tot[i]), 3) for i in range(6)}}
+    return {"windows": windows, "regimes": regimes, "axes": {ROW_NAMES[i]: round(float(tot[i]), 3) for i in range(nr)}}
 
 
 def _rows_of(name: str) -> list[int]:
     """Residual rows a term's axes map to (linear body axes -> the three NED rows)."""
     axes = TERMS[name].axes
-    rows = sorted({i for a in axes if a < 3 for i in range(3)} | {a for a in axes if a >= 3})
-    return rows
+    return sorted({i for a in axes if a < 3 for i in range(3)} | {a for a in axes if a >= 3})
+
+
+def _gain(cv_from: Tensor, cv_to: Tensor, rows: list[int]) -> float:
+    return float((cv_from[rows] - cv_to[rows]).sum() / cv_from[rows].sum().clamp(min=1e-300))
+
+
+class _Stepwise:
+    """State of :func:`select_terms`: the model (``chosen`` keys), the terms each
+    refinement replaced, and the scores of a model (cached)."""
+
+    def __init__(self, design: Design, opts: SelectionOptions):
+        self.d, self.o = design, opts
+        self.chosen: list = []
+        self.replaced: dict = {}  # refinement name -> the key it replaced
+        self._cv: dict = {}
+
+    def cv(self, keys) -> Tensor:
+        k = tuple(sorted(keys, key=str))
+        if k not in self._cv:
+            self._cv[k] = _cv_rows(self.d, self.d.columns(list(keys)), self.o.ridge)
+        return self._cv[k]
+
+    def without(self, key) -> list:
+        """The model with ``key`` taken out (a refinement reverts to what it replaced)."""
+        rest = [k for k in self.chosen if k != key]
+        if key[0] in self.replaced:
+            rest.append(self.replaced[key[0]])
+        return rest
+
+    def test(self, keys: list, key) -> tuple[bool, Tensor, float]:
+        """Physical signs and Wald test of ``key``'s coefficients in the model ``keys``."""
+        cols = self.d.columns(keys)
+        s0, J = self.d.blocks[key]
+        sub = [cols.index(s0 + j) for j in range(J)]
+        c, _, chi2 = _wald(self.d, cols, sub, self.o.ridge)
+        signs = TERMS[key[0]].signs
+        physical = all(sg * float(v) >= 0 for sg, v in zip(signs, c)) if signs else True
+        return physical and chi2 > _chi2_quantile(J, self.o.alpha), c, chi2
 
 
 def select_terms(design: Design, candidates: list[str] | None = None, opts: SelectionOptions | None = None) -> Selection:
-    """Forward stepwise selection of candidate terms (module docstring).
+    """Stepwise selection of candidate terms (module docstring).
 
     Args:
         design: from :func:`.design.build_design` (holding the candidates' columns).
@@ -252,67 +306,103 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
     for n in names:
         if not any(key[0] == n for key in design.blocks):
             raise ValueError(f"candidate {n!r} has no columns in the design; built with {sorted({k[0] for k in design.blocks})}")
-    chosen: list = []
-    cv_base = _cv_rows(design, design.columns([]), opts.ridge)
-    cv_cur = cv_base
-    gain, history = {}, []
-    for _ in range(opts.max_terms):
+    st = _Stepwise(design, opts)
+    cv_base = st.cv([])
+    gain, history, removed = {}, [], set()
+    for _ in range(3 * opts.max_terms):
+        if len(st.chosen) >= opts.max_terms:
+            break
+        cv_cur = st.cv(st.chosen)
+        in_model = {k[0] for k in st.chosen}
         scores = []
         for n in names:
-            if any(c[0] == n for c in chosen):
+            t = TERMS[n]
+            if n in in_model or n in removed or (t.refines and t.refines not in in_model):
                 continue
+            base = [k for k in st.chosen if k[0] != t.refines]
             rows = _rows_of(n)
             for key in (k for k in design.blocks if k[0] == n):
-                cv = _cv_rows(design, design.columns(chosen + [key]), opts.ridge)
-                g = float((cv_cur[rows] - cv[rows]).sum() / cv_cur[rows].sum())
-                scores.append((g, key, cv))
+                cv = st.cv(base + [key])
+                scores.append((_gain(cv_cur, cv, rows), key, base))
         if not scores:
             break
         scores.sort(key=lambda s: -s[0])
         history.append([{"term": k[0], "eta": k[1], "cv_gain": round(g, 5)} for g, k, _ in scores[:6]])
-        accepted = False
-        for g, key, cv in scores:
+        accepted = None
+        for g, key, base in scores:
             if g < opts.min_gain:
                 break
-            cols = design.columns(chosen + [key])
-            s0, J = design.blocks[key]
-            sub = [cols.index(s0 + j) for j in range(J)]
-            c, _, chi2 = _wald(design, cols, sub, opts.ridge)
-            signs = TERMS[key[0]].signs
-            physical = all(sg * float(v) >= 0 for sg, v in zip(signs, c)) if signs else True
-            if physical and chi2 > _chi2_quantile(J, opts.alpha):
-                chosen.append(key)
-                gain[key[0]] = g
-                cv_cur = cv
-                accepted = True
+            ok, _, _ = st.test(base + [key], key)
+            if ok:
+                accepted = (g, key, base)
                 break
-        if not accepted:
+        if accepted is None:
             break
-    cols = design.columns(chosen)
+        g, key, base = accepted
+        t = TERMS[key[0]]
+        if t.refines:
+            st.replaced[key[0]] = next(k for k in st.chosen if k[0] == t.refines)
+        st.chosen = base + [key]
+        gain[key[0]] = g
+        _backward(st, removed, gain, history)
+    cols = design.columns(st.chosen)
     th, r_fin = fit_columns(design, cols, opts.ridge)
     _, r_base = fit_columns(design, design.columns([]), opts.ridge)
     coefs, stderr, wald, ve = {}, {}, {}, {}
     w = (1.0 / design.sigma).to(r_fin)
-    for key in chosen:
+    for key in st.chosen:
         s0, J = design.blocks[key]
         sub = [cols.index(s0 + j) for j in range(J)]
         c, se, chi2 = _wald(design, cols, sub, opts.ridge)
         coefs[key[0]], stderr[key[0]], wald[key[0]] = c, se, chi2
         rows = _rows_of(key[0])
-        _, r_drop = fit_columns(design, design.columns([k for k in chosen if k != key]), opts.ridge)
+        _, r_drop = fit_columns(design, design.columns(st.without(key)), opts.ridge)
         ss = lambda rr: float(((rr * w)[..., rows] ** 2).sum())  # noqa: E731
         ve[key[0]] = max(0.0, (ss(r_drop) - ss(r_fin)) / max(ss(r_base), 1e-300))
     sig_n, tot = noise_level(design, r_fin)
     _, tot_b = noise_level(design, r_base)
-    ratio = {ROW_NAMES[i]: float(tot[i] ** 2 / sig_n[i] ** 2) for i in range(6)}
-    frac = {ROW_NAMES[i]: float((tot[i] ** 2 - sig_n[i] ** 2).clamp(min=0) / tot_b[i].clamp(min=1e-300) ** 2) for i in range(6)}
+    nr = r_fin.shape[-1]
+    ratio = {ROW_NAMES[i]: float(tot[i] ** 2 / sig_n[i] ** 2) for i in range(nr)}
+    frac = {ROW_NAMES[i]: float((tot[i] ** 2 - sig_n[i] ** 2).clamp(min=0) / tot_b[i].clamp(min=1e-300) ** 2) for i in range(nr)}
     unexplained = [n for n, v in ratio.items() if v > opts.unexplained_ratio and frac[n] >= opts.min_gain]
+    n_base = len(design.base_cols)
     return Selection(
-        terms=chosen, theta=th[: design.n_crude], coefs=coefs, stderr=stderr, wald=wald,
-        cv={"baseline": cv_base, "final": cv_cur}, gain=gain, variance_explained=ve,
+        terms=st.chosen, theta=th[:n_base] if design.refit else None, coefs=coefs, stderr=stderr, wald=wald,
+        cv={"baseline": cv_base, "final": st.cv(st.chosen)}, gain=gain, variance_explained=ve,
         unexplained=unexplained, residual_baseline=r_base, residual_final=r_fin,
         structured_ratio=ratio, history=history, unexplained_fraction=frac,
     )  # fmt: skip
+
+
+def _backward(st: _Stepwise, removed: set, gain: dict, history: list) -> None:
+    """Re-test every term of the model with all the others in (module docstring):
+    re-choose its ``eta``, then drop the weakest failing term, until all pass."""
+    d, o = st.d, st.o
+    changed = True
+    while changed and st.chosen:
+        changed = False
+        for i, key in enumerate(list(st.chosen)):  # eta re-chosen with the others in
+            others = [k for k in st.chosen if k != key]
+            best = min((k for k in d.blocks if k[0] == key[0]), key=lambda k: float(st.cv(others + [k])[_rows_of(key[0])].sum()))
+            if best != key:
+                st.chosen = [best if k == key else k for k in st.chosen]
+                history.append([{"term": key[0], "eta": best[1], "re_chosen_from": key[1]}])
+        fails = []
+        for key in st.chosen:
+            rest = st.without(key)
+            g = _gain(st.cv(rest), st.cv(st.chosen), _rows_of(key[0]))
+            ok = g >= o.min_gain and st.test(st.chosen, key)[0]
+            gain[key[0]] = g
+            if not ok:
+                fails.append((g, key))
+        if fails:
+            g, key = min(fails, key=lambda f: f[0])
+            st.chosen = st.without(key)
+            st.replaced.pop(key[0], None)
+            removed.add(key[0])
+            gain.pop(key[0], None)
+            history.append([{"term": key[0], "eta": key[1], "removed_cv_gain": round(g, 5)}])
+            changed = True
 
 
 def crude_params(theta: Tensor) -> dict[str, float]:
@@ -320,5 +410,5 @@ def crude_params(theta: Tensor) -> dict[str, float]:
 
 
 AXIS_OF_ROW = {"vel_n": "acc_u", "vel_e": "acc_v", "vel_d": "acc_w", "rate_p": "acc_p", "rate_q": "acc_q",
-               "rate_r": "acc_r"}  # fmt: skip
+               "rate_r": "acc_r", "kin_p": "kin_p", "kin_q": "kin_q", "kin_r": "kin_r"}  # fmt: skip
 _ = AXES

@@ -1,9 +1,10 @@
 r"""The library of candidate physical effects: each a named term of physical form.
 
 A term adds body-frame accelerations to the crude model (same six axes as
-:data:`heli_torch.state.ACCEL_NAMES`), *linear in its coefficients* ``c``::
+:data:`heli_torch.state.ACCEL_NAMES`, then three kinematic rows, below), *linear in
+its coefficients* ``c``::
 
-    Delta a(x, u, z) = Phi_term(x, u, z; eta) c            Phi (..., 6, J)
+    Delta a(x, u, z) = Phi_term(x, u, z; eta) c            Phi (..., 9, J)
 
 ``eta`` is the term's one hyper-parameter (a time constant, a rotor radius, a
 reference speed), chosen by a 1-D grid search in :mod:`.select`; ``z`` are hidden
@@ -13,9 +14,12 @@ each a linear filter of a held input ``v(x_t, u_t)``::
     zdot = A z + B v               (exact under the zero-order hold of v_t, :func:`hidden_path`)
 
 (servos: first-order lags ``zdot = (u - z) / tau``; ``rotor_speed_droop``: the rotor
-inertia with a PI governor, a second-order band-pass of the rotor's induced + climb
-power ``P = T^ (v_i + V_c)``), so discovery estimates them by filtering the recorded
-controls and states; nothing needs a recorded rotor speed. Quantities the terms share (paper-free notation, baseline
+inertia under its governor, :func:`_droop_ss`: the deficit lags the rotor's loads, the
+induced + climb power ``P = T^ (v_i + V_c)`` and the profile loads of collective and
+cyclic pitch ``u_4^2``, ``u_1^2 + u_2^2``, first order, recovering through the
+governor's integral if it has one), so discovery estimates them by filtering the recorded controls and states;
+nothing needs a recorded rotor speed or servo position. ``recording_latency`` reads
+the recorded controls shifted in time instead (:func:`shifted_controls`). Quantities the terms share (paper-free notation, baseline
 crude parameters ``theta_0`` fixed at the values identified before discovery, a
 plug-in that keeps every term linear; deviation from a joint nonlinear fit):
 
@@ -27,20 +31,47 @@ plug-in that keeps every term linear; deviation from a joint nonlinear fit):
                                      theory, Glauert's v_i, :func:`induced_velocity`);
                                      main-rotor torque Q = m P / Omega
 
-=========================  ============================  ===============================
-effect                     Phi (rows: columns)           eta
-=========================  ============================  ===============================
-translational_lift         w: v_i(T^, V, V_c)            v_h0 (m/s), hover induced vel.
-ground_effect              w: -T^ (k/(1-k)), k=(R/4z_r)^2 R (m), rotor radius
-rotor_speed_droop          w,p,q,r: (T^, -C_i u_i) d     omega, zeta; d = z_2 (band-pass of P)
+=========================  =====================================  ============================
+effect                     Phi (rows: columns)                    eta
+=========================  =====================================  ============================
+translational_lift         w: v_i(T^, V, V_c)                     v_h0 (m/s), hover induced v.
+ground_effect              w: -T^ (k/(1-k)), k=(R/4z_r)^2         R (m), rotor radius
+rotor_speed_droop          w,p,q,r: (T^, -C_i u_i) d_j            tau, omega_i: governor lag,
+                           d_j = H(s) (P, u_4^2, u_1^2 + u_2^2)   integral
 quadratic_drag             u,v,w: -|u_b|u_b, -|v_b|v_b, -|w_b|w_b
-wind                       u,v,w: -A R^T e_n, -A R^T e_e   (c = wind NED m/s)
-actuator_lag               p,q,r,w: C_i (z_i - u_i)      tau (s); z servo positions
-collective_yaw_coupling    r: P;  v: u_3;  p: u_3          v_h0 (m/s); P = T^ (v_i + V_c)
+wind                       u,v,w: -A R^T e_n, -A R^T e_e           (c = wind NED m/s)
+changing_wind              wind's columns per flight x time hat    knot spacing (s) or one per
+                           (refines wind; replaces it)            flight
+actuator_lag               p,q,r,w: C_i (z_i - u_i)               tau (s); z servo positions
+recording_latency          p,q,r,w: C_i (u_i(t - delta) - u_i)    delta (s), either sign
+collective_yaw_coupling    r: P;  v: u_3;  p: u_3                 v_h0 (m/s); P = T^(v_i+V_c)
 cyclic_cross_coupling      p: u_2;  q: u_1
-mass_change                u,v,w: t a^_b (a^_b crude force)  (c = d(m_0/m)/dt, 1/s)
+mass_change                u,v,w: a^_b r(t), r = ramp of time     (t_on, duration) s
 cg_offset                  p: -T^;  q: -T^
-=========================  ============================  ===============================
+gyro_bias                  p,q,r: -B_i;  kinematics: -1           (c = bias, rad/s)
+attitude_offset            u,v,w: -e_i x a^_b (+ drag of e_i x v_b)  (c = roll, pitch offset rad)
+                           kinematics: -e_i x w
+control_scaling            p,q,r,w: C_i u_i                       (c = relative gain error)
+control_saturation         p,q,r,w: C_i (clip(u_i, -s, s) - u_i)  s, servo travel limit
+mass_offset                u,v,w: a^_b                            (c = m_0/m - 1)
+inertia_offset             p,q,r: B_i w_i + C_i u_i + D_i         (c = I_0/I - 1 per axis)
+=========================  =====================================  ============================
+
+Rows: the six body accelerations ``acc_u .. acc_r`` (the dynamics) and three
+*kinematic* rows ``kin_p, kin_q, kin_r``: the attitude change between frames minus the
+recorded rates, ``log(q_t^-1 q_{t+1}) / h - (w_t + w_{t+1}) / 2`` (zero for a consistent
+estimator; a gyro bias shows there directly). Terms of ``kind`` ``"dynamics"`` are
+physics of the helicopter; ``"sensor"`` terms are errors of the recorded state
+(the augmented model works in the recorded coordinates, so they enter its
+accelerations and, :meth:`Term.kinematic_rates`, its attitude kinematics);
+``"recording"`` terms are properties of the log (an action-timing offset): the
+augmented model applies them to recorded actions only, never to its own dynamics.
+Quantities marked ``^`` use the baseline constants; ``a^_b = (A_x u, A_y v + D_0,
+A_z w + C_4 u_4 + D_4)`` is the crude model's specific force. The parameter terms
+(``control_scaling``, ``mass_offset``, ``inertia_offset``) lie in the span of the
+crude columns: when the baseline is refitted (``model.source=identify``) they can never
+explain anything, by construction; against a fixed simulation model they name what is
+wrong with its parameters.
 
 ``unexplained`` is not a term: it is what :mod:`.select` reports when a significant
 structured residual remains.
@@ -57,11 +88,13 @@ from torch import Tensor
 from ..geometry import quat_rotate_inv, quat_to_rotmat
 from ..state import GRAVITY, QUAT, VEL
 
-__all__ = ["Term", "TERMS", "EFFECTS", "TermConsts", "term_features", "hidden_path", "get_term"]
+__all__ = ["Term", "TERMS", "EFFECTS", "TermConsts", "term_features", "hidden_path", "get_term", "AXES",
+           "N_ROWS", "shifted_controls"]  # fmt: skip
 
-AXES = ("acc_u", "acc_v", "acc_w", "acc_p", "acc_q", "acc_r")
-U, V_, W, P_, Q_, R_ = range(6)
-_CONST_NAMES = ("C_4", "D_4", "A_x", "A_y", "A_z", "D_0", "C_1", "C_2", "C_3")
+AXES = ("acc_u", "acc_v", "acc_w", "acc_p", "acc_q", "acc_r", "kin_p", "kin_q", "kin_r")
+N_ROWS = len(AXES)
+U, V_, W, P_, Q_, R_, KP, KQ, KR = range(N_ROWS)
+_CONST_NAMES = ("C_4", "D_4", "A_x", "A_y", "A_z", "D_0", "C_1", "C_2", "C_3", "B_x", "B_y", "B_z", "D_1", "D_2", "D_3")
 HUB_HEIGHT = 0.25  # m, rotor hub above the recorded position (a typical small helicopter)
 V_H0 = 3.0  # m/s, hover induced velocity sqrt(m g / (2 rho A)) of a typical small helicopter (~25 N/m^2 disc loading)
 
@@ -79,10 +112,16 @@ class TermConsts:
     C_1: float = 0.0
     C_2: float = 0.0
     C_3: float = 0.0
+    B_x: float = 0.0
+    B_y: float = 0.0
+    B_z: float = 0.0
+    D_1: float = 0.0
+    D_2: float = 0.0
+    D_3: float = 0.0
 
     @classmethod
     def from_params(cls, p: Mapping[str, float]) -> "TermConsts":
-        return cls(**{k: float(p[k]) for k in _CONST_NAMES})
+        return cls(**{k: float(p[k]) for k in _CONST_NAMES if k in p})
 
     def as_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in _CONST_NAMES}
@@ -91,6 +130,12 @@ class TermConsts:
 def _thrust(u: Tensor, c: TermConsts) -> Tensor:
     """``T^ = -(C_4 u_4 + D_4)`` (m/s^2, up positive)."""
     return -(c.C_4 * u[..., 3] + c.D_4)
+
+
+def _crude_force(x: Tensor, u: Tensor, c: TermConsts) -> Tensor:
+    """The crude model's body specific force ``a^_b (..., 3)`` with the baseline constants."""
+    vb = _body_vel(x)
+    return torch.stack((c.A_x * vb[..., 0], c.A_y * vb[..., 1] + c.D_0, c.A_z * vb[..., 2] - _thrust(u, c)), -1)
 
 
 def induced_velocity(T: Tensor, V: Tensor, Vc: Tensor, v_h0: float, iters: int = 8) -> Tensor:
@@ -131,18 +176,29 @@ class Term:
 
     Attributes:
         name: effect id. explanation: one sentence of physics.
-        axes: acceleration axes (0..5, :data:`AXES`) the term enters.
+        axes: rows (0..8, :data:`AXES`) the term enters.
         coef_names: names of the J coefficients. grid: hyper-parameter values
             (``(None,)`` without one). hyper_name: its name and unit.
         phi: ``phi(x (..., 13), u (..., 4), z (..., nh) or None, t (...,) s, consts,
-            eta) -> (..., 6, J)`` body-frame columns.
+            eta) -> (..., 9, J)`` body-frame columns (rows :data:`AXES`).
         hidden: number of hidden states ``nh``.
         source: ``source(x (..., 13), u (..., 4), consts) -> (..., nv)`` the held input
             ``v`` the hidden states follow (``None`` with ``clock``).
         ss: ``ss(eta) -> (A (nh x nh), B (nh x nv))`` nested lists, the hidden states'
             linear dynamics ``zdot = A z + B v``; ``None``: ``nh = nv`` first-order lags
             ``A = -diag(1/tau)``, ``B = diag(1/tau)`` with ``tau`` from :meth:`taus`.
+        init: ``init(eta, v (..., nv)) -> z (..., nh)`` the hidden state in equilibrium
+            with a held ``v`` (default ``-A^-1 B v``; needed where ``A`` is singular).
         clock: the hidden state is time since the episode start (``zdot = 1``).
+        signs: physical sign of each coefficient (+1, -1, 0 free); () all free.
+        kind: ``"dynamics"``, ``"sensor"`` or ``"recording"`` (module docstring).
+        sequence: the term reads the recorded controls shifted in time, ``z`` being
+            :func:`shifted_controls` (``recording_latency``), not a hidden state.
+        per_episode: the coefficients are fitted per flight (and per time knot, ``eta``
+            the knot spacing in s, ``None``: one per flight); columns are made in
+            :func:`heli_torch.discrepancy.design.build_design`.
+        refines: a candidate only once this term is in the model, which it then replaces
+            (it contains it: a steady wind is a changing wind that does not change).
     """
 
     name: str
@@ -155,8 +211,13 @@ class Term:
     hidden: int = 0
     source: Callable | None = None
     clock: bool = False
-    signs: tuple[int, ...] = ()  # physical sign of each coefficient (+1, -1, 0 free); () all free
+    signs: tuple[int, ...] = ()
     ss: Callable | None = None
+    init: Callable | None = None
+    kind: str = "dynamics"
+    sequence: bool = False
+    per_episode: bool = False
+    refines: str | None = None
 
     def taus(self, eta) -> tuple[float, ...]:
         """Time constants (s) of first-order hidden filters for hyper value ``eta``:
@@ -182,18 +243,35 @@ class Term:
         A, B = self.hidden_ss(eta, z)
         return z @ A.T + self.source(x, u, consts).to(z.dtype) @ B.T
 
-    def hidden_init(self, x: Tensor, u: Tensor, consts: TermConsts, eta) -> Tensor:
-        """Hidden state at an episode start in equilibrium with ``x (..., 13)``, ``u (..., 4)``:
-        ``z = -A^-1 B v`` (the clock at 0)."""
-        if self.clock:
-            return torch.zeros_like(u[..., :1])
-        v = self.source(x, u, consts)
+    def equilibrium(self, v: Tensor, eta) -> Tensor:
+        """Hidden state in equilibrium with a held input ``v (..., nv)``."""
+        if self.init is not None:
+            return self.init(eta, v)
         A, B = self.hidden_ss(eta, v)
         return v @ (-torch.linalg.solve(A, B)).T
 
+    def hidden_init(self, x: Tensor, u: Tensor, consts: TermConsts, eta) -> Tensor:
+        """Hidden state at an episode start in equilibrium with ``x (..., 13)``, ``u (..., 4)``
+        (the clock at 0)."""
+        if self.clock:
+            return torch.zeros_like(u[..., :1])
+        return self.equilibrium(self.source(x, u, consts), eta)
+
+    def kinematic_rates(self, x: Tensor, c: Tensor) -> Tensor | None:
+        """For ``"sensor"`` terms with coefficients ``c``: the body rates the attitude
+        kinematics integrate, in recorded coordinates (``None``: the recorded rates)."""
+        if self.name == "gyro_bias":  # w_true = w_meas - b
+            return x[..., 10:13] - c.to(x)
+        if self.name == "attitude_offset":  # q_m = q exp(d): q_m' = 1/2 q_m (w - d x w)
+            d = torch.zeros_like(x[..., 10:13])
+            d[..., 0], d[..., 1] = c[0], c[1]
+            w = x[..., 10:13]
+            return w - torch.linalg.cross(d, w)
+        return None
+
 
 def _cols(shape_ref: Tensor, J: int) -> Tensor:
-    return shape_ref.new_zeros(*shape_ref.shape[:-1], 6, J)
+    return shape_ref.new_zeros(*shape_ref.shape[:-1], N_ROWS, J)
 
 
 def _body_vel(x: Tensor) -> Tensor:
@@ -224,30 +302,65 @@ def _phi_ge(x, u, z, t, c, radius):
 
 
 def _droop_source(x, u, c):
-    """The rotor's load: induced plus climb power per unit mass (:func:`induced_power`)
-    at the typical hover induced velocity :data:`V_H0`, ``(..., 1)``."""
-    return induced_power(x, u, c, V_H0)[..., None]
+    """The rotor's loads ``(..., 3)``: induced plus climb power per unit mass
+    (:func:`induced_power` at the typical hover induced velocity :data:`V_H0`, W/kg), and
+    the profile loads of collective and cyclic pitch, ``u_4^2`` and ``u_1^2 + u_2^2``
+    (blade profile drag grows with the square of the angle of attack)."""
+    return torch.stack((induced_power(x, u, c, V_H0), u[..., 3] ** 2, u[..., 0] ** 2 + u[..., 1] ** 2), -1)
+
+
+_N_LOADS = 3
+
+
+def _droop_block(tau: float, wi: float):
+    """Per load: the deficit ``d`` and the governor's integral action ``g``::
+
+        d' = (v - d) / tau - g,      g' = omega_i^2 d
+
+    the linearised ``I_r dOmega' = -K_p dOmega - K_i int dOmega - dQ`` with
+    ``tau = I_r / K_p`` (the lag of rotor speed behind its load), ``omega_i^2 = K_i / I_r``
+    and the load ``v`` in deficit units: ``d/v = (s/tau) / (s^2 + s/tau + omega_i^2)``, a
+    first-order lag ``1 / (tau s + 1)`` for a proportional governor (``omega_i = 0``: the
+    deficit persists while the load does), a band-pass with an integral (it recovers)."""
+    return [[-1.0 / tau, -1.0], [wi * wi, 0.0]], [1.0 / tau, 0.0]
 
 
 def _droop_ss(eta):
-    r"""Rotor + PI governor, linearised: ``I_r dOmega' = -c dOmega - K_i int dOmega - dQ``,
-    i.e. the deficit ``d = -dOmega`` follows the load ``P`` through the band-pass
-    ``d/P = omega s / (s^2 + 2 zeta omega s + omega^2)`` (``omega^2 = K_i/I_r``,
-    ``2 zeta omega = c/I_r``); states ``z_1`` (governor integral), ``z_2 = d``::
+    """The loads through the same rotor + governor: states ``(d_1, g_1, d_2, g_2, ...)``
+    (:func:`_droop_block`)."""
+    A1, B1 = _droop_block(float(eta[0]), float(eta[1]))
+    n = 2 * _N_LOADS
+    A = [[0.0] * n for _ in range(n)]
+    B = [[0.0] * _N_LOADS for _ in range(n)]
+    for blk in range(_N_LOADS):
+        for i in range(2):
+            B[2 * blk + i][blk] = B1[i]
+            for j in range(2):
+                A[2 * blk + i][2 * blk + j] = A1[i][j]
+    return A, B
 
-        z_1' = z_2,     z_2' = -omega^2 z_1 - 2 zeta omega z_2 + omega P
-    """
-    w, zeta = float(eta[0]), float(eta[1])
-    return [[0.0, 1.0], [-w * w, -2.0 * zeta * w]], [[0.0], [w]]
+
+def _droop_init(eta, v):
+    """Equilibrium with a held load: ``d = v, g = 0`` without an integral; ``d = 0,
+    g = v / tau`` with one."""
+    tau, wi = float(eta[0]), float(eta[1])
+    z = v.new_zeros(*v.shape[:-1], 2 * _N_LOADS)
+    for j in range(_N_LOADS):
+        if wi > 0:
+            z[..., 2 * j + 1] = v[..., j] / tau
+        else:
+            z[..., 2 * j] = v[..., j]
+    return z
 
 
 def _phi_droop(x, u, z, t, c, eta):
-    out = _cols(x, 1)
-    d = z[..., 1]  # rotor-speed deficit proxy; s - 1 ~ -2 deficit scales every rotor term
-    out[..., W, 0] = _thrust(u, c) * d
-    out[..., P_, 0] = -c.C_1 * u[..., 0] * d
-    out[..., Q_, 0] = -c.C_2 * u[..., 1] * d
-    out[..., R_, 0] = -c.C_3 * u[..., 2] * d
+    out = _cols(x, _N_LOADS)
+    for j in range(_N_LOADS):  # rotor-speed deficit per load; s - 1 ~ -2 deficit
+        d = z[..., 2 * j]
+        out[..., W, j] = _thrust(u, c) * d
+        out[..., P_, j] = -c.C_1 * u[..., 0] * d
+        out[..., Q_, j] = -c.C_2 * u[..., 1] * d
+        out[..., R_, j] = -c.C_3 * u[..., 2] * d
     return out
 
 
@@ -275,6 +388,29 @@ def _phi_lag(x, u, z, t, c, tau):
     return out
 
 
+def shifted_controls(u: Tensor, dt: float, delta: float, lengths: Tensor | None = None) -> Tensor:
+    r"""The controls applied over each interval when the recorded ones are offset by
+    ``delta`` seconds (``delta > 0``: the action logged at frame ``t`` acts from
+    ``t + delta``): the exact interval average under the zero-order hold,
+    ``delta = (n + f) dt``::
+
+        u~_t = (1 - f) u_{t-n} + f u_{t-n-1}            (indices clamped to the episode)
+
+    ``u (K, N, 4)``; ``lengths (K,)`` (frames past an episode's end hold its last one)."""
+    K, N = u.shape[:2]
+    s = float(delta) / float(dt)
+    n = int(torch.floor(torch.tensor(s)))
+    f = s - n
+    idx = torch.arange(N, device=u.device)
+    hi = (torch.full((K,), N, device=u.device) if lengths is None else lengths.to(u.device)) - 1
+    take = lambda j: torch.take_along_dim(u, torch.minimum((idx[None] - j).clamp(min=0), hi[:, None])[..., None], 1)  # noqa: E731
+    return (1.0 - f) * take(n) + f * take(n + 1)
+
+
+def _phi_latency(x, u, z, t, c, delta):
+    return _phi_lag(x, u, z, t, c, delta)
+
+
 def _phi_cyy(x, u, z, t, c, v_h0):
     out = _cols(x, 3)
     out[..., R_, 0] = induced_power(x, u, c, v_h0)
@@ -290,11 +426,19 @@ def _phi_ccc(x, u, z, t, c, _):
     return out
 
 
-def _phi_mass(x, u, z, t, c, _):
-    vb = _body_vel(x)
-    a = torch.stack((c.A_x * vb[..., 0], c.A_y * vb[..., 1] + c.D_0, c.A_z * vb[..., 2] - _thrust(u, c)), -1)
+def _mass_ramp(z: Tensor, eta) -> Tensor:
+    """``r(t) = clip(t - t_on, 0, duration)`` (s) of the clock ``z``."""
+    t_on, dur = float(eta[0]), float(eta[1])
+    return (z[..., 0] - t_on).clamp(min=0.0, max=dur)
+
+
+def _phi_mass(x, u, z, t, c, eta):
+    r"""Mass ``m(t) = m_0 + mdot r(t)`` changing from ``t_on`` for ``duration`` s (a payload
+    picked up, fuel burnt), then constant: ``a = (m_0/m) F/m_0 ~ a^_b (1 + c r(t))``,
+    ``c = d(m_0/m)/dt`` (1/s; first order in the change: 20 % more mass gives
+    ``m_0/m = 0.833`` against the linear 0.80)."""
     out = _cols(x, 1)
-    out[..., 0:3, 0] = z[..., 0:1] * a
+    out[..., 0:3, 0] = _mass_ramp(z, eta)[..., None] * _crude_force(x, u, c)
     return out
 
 
@@ -304,6 +448,71 @@ def _phi_cg(x, u, z, t, c, _):
     out[..., Q_, 1] = -_thrust(u, c)
     return out
 
+
+def _phi_gyro(x, u, z, t, c, _):
+    r"""Recorded rates ``w_m = w + b``: the model reads ``B w_m`` where the helicopter
+    feels ``B w``, so ``dw/dt = crude(w_m) - B b``; the attitude turns with ``w_m - b``,
+    so the kinematic rows see ``-b`` (the cross terms ``E b w`` are left out: second
+    order)."""
+    out = _cols(x, 3)
+    for j, (row, B) in enumerate(((P_, c.B_x), (Q_, c.B_y), (R_, c.B_z))):
+        out[..., row, j] = -B
+        out[..., KP + j, j] = -1.0
+    return out
+
+
+def _phi_att(x, u, z, t, c, _):
+    r"""Recorded attitude ``q_m = q exp(d)`` (a body rotation vector, roll and pitch
+    offsets): the true body axes are the recorded ones turned by ``-d``, so the crude force
+    in recorded axes is ``a^_b - d x a^_b``, and the body velocity the drag feels is
+    ``v_b + d x v_b``; the attitude change seen by the rates is turned too (kinematic
+    rows ``-d x w``)."""
+    a = _crude_force(x, u, c)
+    vb = _body_vel(x)
+    A = x.new_tensor([c.A_x, c.A_y, c.A_z])
+    w = x[..., 10:13]
+    out = _cols(x, 2)
+    for j in range(2):
+        e = torch.zeros_like(a)
+        e[..., j] = 1.0
+        out[..., 0:3, j] = -torch.linalg.cross(e, a) + A * torch.linalg.cross(e, vb)
+        out[..., KP:KR + 1, j] = -torch.linalg.cross(e, w)
+    return out
+
+
+_GAINS = ((P_, "C_1", 0), (Q_, "C_2", 1), (R_, "C_3", 2), (W, "C_4", 3))
+
+
+def _phi_scale(x, u, z, t, c, _):
+    out = _cols(x, 4)
+    for j, (row, g, i) in enumerate(_GAINS):
+        out[..., row, j] = getattr(c, g) * u[..., i]
+    return out
+
+
+def _phi_sat(x, u, z, t, c, s):
+    out = _cols(x, 1)
+    for row, g, i in _GAINS:
+        out[..., row, 0] = getattr(c, g) * (u[..., i].clamp(-float(s), float(s)) - u[..., i])
+    return out
+
+
+def _phi_mass_offset(x, u, z, t, c, _):
+    out = _cols(x, 1)
+    out[..., 0:3, 0] = _crude_force(x, u, c)
+    return out
+
+
+def _phi_inertia(x, u, z, t, c, _):
+    w = x[..., 10:13]
+    out = _cols(x, 3)
+    for j, (B, C, D) in enumerate(((c.B_x, c.C_1, c.D_1), (c.B_y, c.C_2, c.D_2), (c.B_z, c.C_3, c.D_3))):
+        out[..., P_ + j, j] = B * w[..., j] + C * u[..., j] + D
+    return out
+
+
+_DROOP_GRID = tuple((tau, wi) for tau in (0.15, 0.4, 1.0, 2.5) for wi in (0.0, 0.3, 1.0))
+_MASS_GRID = tuple((t_on, dur) for t_on in (0.0, 30.0, 60.0) for dur in (30.0, 60.0, 120.0, float("inf")))
 
 TERMS: dict[str, Term] = {
     t.name: t
@@ -315,18 +524,28 @@ TERMS: dict[str, Term] = {
         Term("ground_effect", "Near the ground the rotor wake is blocked and the induced velocity drops, "
              "so thrust rises as (R/4z)^2/(1-(R/4z)^2) (Cheeseman-Bennett) with height z.", (W,),
              ("thrust_gain",), _phi_ge, (0.5, 0.8, 1.1), "rotor_radius_m", signs=(1,)),
-        Term("rotor_speed_droop", "Collective raises the rotor's induced power faster than the engine governor "
-             "responds, so rotor speed sags for a while and thrust and control power, proportional to its square, drop.", (W, P_, Q_, R_),
-             ("thrust_loss_per_load",), _phi_droop, tuple((w, zt) for w in (0.5, 1.0, 2.0) for zt in (0.5, 1.0)),
-             "governor_omega_rad_s_and_damping", 2, _droop_source, signs=(1,), ss=_droop_ss),
+        Term("rotor_speed_droop", "The rotor's load (collective's induced and climb power, cyclic's profile drag) "
+             "slows the rotor, which the governor restores only with a lag, so rotor speed sags behind the load "
+             "and thrust and control power, proportional to its square, drop.", (W, P_, Q_, R_),
+             ("thrust_loss_per_power", "thrust_loss_per_collective_load", "thrust_loss_per_cyclic_load"), _phi_droop,
+             _DROOP_GRID, "governor_lag_s_and_integral_rad_s", 6, _droop_source, signs=(1, 1, 1), ss=_droop_ss,
+             init=_droop_init),
         Term("quadratic_drag", "Fuselage pressure drag grows with the square of the airspeed, beyond the "
              "linear damping of the crude model.", (U, V_, W), ("cda_u", "cda_v", "cda_w"), _phi_drag, signs=(1, 1, 1)),
         Term("wind", "A steady wind shifts the air velocity the fuselage and rotor feel, so drag acts on the "
              "velocity relative to the air, not the ground.", (U, V_, W), ("wind_n_m_s", "wind_e_m_s"), _phi_wind),
+        Term("changing_wind", "The wind is not the same in every flight, or changes during one: drag acts on the "
+             "velocity relative to an air mass that moves differently in different parts of the data.",
+             (U, V_, W), ("wind_n_m_s", "wind_e_m_s"), _phi_wind, (None, 30.0), "knot_spacing_s",
+             per_episode=True, refines="wind"),
         Term("actuator_lag", "The servos reach commanded positions with a first-order lag, so the rotor "
              "responds to a delayed, smoothed version of the stick.", (P_, Q_, R_, W),
              ("lag_fraction",), _phi_lag, (0.015, 0.03, 0.05, 0.08),
              "servo_tau_s", 4, lambda x, u, c: u, signs=(1,)),
+        Term("recording_latency", "The actions in the log are offset in time from the state (logged ahead of it: "
+             "delta > 0, or behind: delta < 0), so the state answers each logged action a fixed time early or late.",
+             (P_, Q_, R_, W), ("latency_fraction",), _phi_latency, (-0.08, -0.06, -0.04, -0.02, 0.02, 0.04, 0.06, 0.08, 0.12),
+             "latency_s", signs=(1,), kind="recording", sequence=True),
         Term("collective_yaw_coupling", "The main rotor's drag torque grows with collective (induced power) and "
              "yaws the fuselage; the tail rotor thrust that balances it also pushes and rolls it sideways.",
              (R_, V_, P_), ("yaw_per_power", "side_force_per_tail", "roll_per_tail"), _phi_cyy, (2.0, 3.0, 4.5),
@@ -334,11 +553,28 @@ TERMS: dict[str, Term] = {
         Term("cyclic_cross_coupling", "Rotor phase lag turns part of each cyclic input into the other axis: "
              "longitudinal cyclic also rolls and lateral cyclic also pitches.", (P_, Q_),
              ("roll_per_lon", "pitch_per_lat"), _phi_ccc),
-        Term("mass_change", "The mass changes during the flight (fuel burn, payload), so the same forces "
-             "give translational accelerations scaled by m_0/m(t).", (U, V_, W), ("d_mass_ratio_dt",),
-             _phi_mass, hidden=1, clock=True),
+        Term("mass_change", "The mass changes during the flight (fuel burn, a payload picked up), so the same "
+             "forces give translational accelerations scaled by m_0/m(t), changing at the times it changes.",
+             (U, V_, W), ("d_mass_ratio_dt",), _phi_mass, _MASS_GRID, "ramp_start_and_duration_s", hidden=1, clock=True),
         Term("cg_offset", "The centre of gravity sits off the rotor shaft, so thrust makes a pitching and "
              "rolling moment proportional to thrust.", (P_, Q_), ("roll_per_thrust", "pitch_per_thrust"), _phi_cg),
+        Term("gyro_bias", "The rate gyros read a constant offset: the attitude turns at the recorded rate minus "
+             "the bias, and the rate damping acts on the true rate.", (P_, Q_, R_, KP, KQ, KR),
+             ("bias_p_rad_s", "bias_q_rad_s", "bias_r_rad_s"), _phi_gyro, kind="sensor"),
+        Term("attitude_offset", "The recorded attitude is turned by a constant roll and pitch offset (a misaligned "
+             "IMU or estimator): the thrust, level in the recorded axes in hover, pushes sideways and forwards.",
+             (U, V_, W, KP, KQ, KR), ("roll_offset_rad", "pitch_offset_rad"), _phi_att, kind="sensor"),
+        Term("control_scaling", "A control's effect is a different fraction of the model's (a servo throw or gain "
+             "calibrated differently), so each input moves the helicopter more or less than predicted.",
+             (P_, Q_, R_, W), ("scale_error_lat", "scale_error_lon", "scale_error_tail", "scale_error_coll"), _phi_scale),
+        Term("control_saturation", "The servos stop at a travel limit short of the commanded range, so inputs "
+             "beyond it have no further effect.", (P_, Q_, R_, W), ("saturated_fraction",), _phi_sat,
+             (0.4, 0.55, 0.7, 0.85), "servo_limit", signs=(1,)),
+        Term("mass_offset", "The helicopter is heavier or lighter than the model: every force gives m_0/m times "
+             "the model's translational acceleration.", (U, V_, W), ("mass_ratio_error",), _phi_mass_offset),
+        Term("inertia_offset", "The moments of inertia differ from the model's, so every moment (damping, control, "
+             "trim) gives I_0/I times the model's angular acceleration on that axis.", (P_, Q_, R_),
+             ("inertia_ratio_error_x", "inertia_ratio_error_y", "inertia_ratio_error_z"), _phi_inertia),
     )
 }  # fmt: skip
 EFFECTS: tuple[str, ...] = tuple(TERMS) + ("unexplained",)
@@ -357,8 +593,9 @@ def hidden_path(term: Term, u: Tensor, dt: float, consts: TermConsts, eta, x: Te
 
         z_{t+1} = A_d z_t + B_d v_t,   [[A_d, B_d], [0, I]] = expm([[A, B], [0, 0]] dt)
 
-    (and ``dt/2`` for the midpoints), from ``z_0 = -A^-1 B v_0`` (equilibrium). With a
-    state-dependent source ``v`` the hold is an approximation.
+    (and ``dt/2`` for the midpoints), from the equilibrium with ``v_0``
+    (:meth:`Term.equilibrium`). With a state-dependent source ``v`` the hold is an
+    approximation.
 
     Args:
         u: ``(K, N, 4)`` recorded controls, ``u_t`` held over ``[t, t+dt]``.
@@ -385,7 +622,7 @@ def hidden_path(term: Term, u: Tensor, dt: float, consts: TermConsts, eta, x: Te
     E, Em = expm(aug * dt), expm(aug * (0.5 * dt))
     Ad, Bd, Amd, Bmd = E[:nh, :nh], E[:nh, nh:], Em[:nh, :nh], Em[:nh, nh:]
     vv = v.detach().double().cpu().numpy()
-    z0 = vv[:, 0] @ (-np.linalg.solve(A, B)).T  # (K, nh)
+    z0 = term.equilibrium(torch.as_tensor(vv[:, 0]), eta).numpy()  # (K, nh)
     zs = np.empty((K, N, nh))
     zs[:, 0] = z0
     if np.allclose(Ad, np.diag(np.diag(Ad))) and np.allclose(Bd, np.diag(np.diag(Bd))) and nh == nv:
@@ -403,31 +640,33 @@ def hidden_path(term: Term, u: Tensor, dt: float, consts: TermConsts, eta, x: Te
     return torch.as_tensor(zs, dtype=u.dtype, device=u.device), torch.as_tensor(zm, dtype=u.dtype, device=u.device)
 
 
-def term_features(term: Term, x: Tensor, u: Tensor, dt: float, consts: TermConsts, eta) -> Tensor:
-    """Interval-average body-frame columns ``(K, N-1, 6, J)`` of ``term`` by Simpson's
+def term_features(term: Term, x: Tensor, u: Tensor, dt: float, consts: TermConsts, eta, lengths: Tensor | None = None) -> Tensor:
+    """Interval-average body-frame columns ``(K, N-1, 9, J)`` of ``term`` by Simpson's
     rule on ``[t, t+dt]`` with ``u_t`` held: ``(phi_t + 4 phi_mid + phi_{t+1}) / 6``;
     the midpoint state is the normalised mean of the two recorded ends, hidden states
-    at their exact values (:func:`hidden_path`).
+    at their exact values (:func:`hidden_path`), the shifted controls of a ``sequence``
+    term their interval value (:func:`shifted_controls`).
 
     The linear rows (0:3) are rotated to NED at each node (``R(q) phi``), as the
-    integral equations of :mod:`heli_torch.dynamics.identify` need; rows 3:6 stay.
+    integral equations of :mod:`heli_torch.dynamics.identify` need; rows 3:9 stay.
     """
     K, N = x.shape[:2]
     tt = torch.arange(N, dtype=x.dtype, device=x.device) * dt
-    if term.hidden:
+    zs = [None, None, None]
+    if term.sequence:
+        zi = shifted_controls(u, dt, eta, lengths)[:, :-1]
+        zs = [zi, zi, zi]
+    elif term.hidden:
         z, zm = hidden_path(term, u, dt, consts, eta, x)
-    else:
-        z = zm = None
+        zs = [z[:, :-1], zm, z[:, 1:]]
     u0 = u[:, :-1]
     x0, x1 = x[:, :-1], x[:, 1:]
     xm = 0.5 * (x0 + x1)
     xm = torch.cat((xm[..., :6], xm[..., 6:10] / xm[..., 6:10].norm(dim=-1, keepdim=True), xm[..., 10:]), -1)
     out = 0.0
-    for xx, zz, w, ts in ((x0, None if z is None else z[:, :-1], 1.0, tt[:-1]),
-                          (xm, zm, 4.0, tt[:-1] + 0.5 * dt),
-                          (x1, None if z is None else z[:, 1:], 1.0, tt[1:])):  # fmt: skip
+    for xx, zz, w, ts in ((x0, zs[0], 1.0, tt[:-1]), (xm, zs[1], 4.0, tt[:-1] + 0.5 * dt), (x1, zs[2], 1.0, tt[1:])):
         f = term.phi(xx, u0, zz, ts, consts, eta)
         Rm = quat_to_rotmat(xx[..., QUAT])
-        f = torch.cat((Rm @ f[..., 0:3, :], f[..., 3:6, :]), -2)
+        f = torch.cat((Rm @ f[..., 0:3, :], f[..., 3:, :]), -2)
         out = out + (w / 6.0) * f
     return out

@@ -2,8 +2,9 @@
 
 ``HeliSim`` flies ``B`` helicopters at once; ``SimConfig`` switches the physical
 effects the crude model lacks; ``HeliEnv`` (gymnasium id ``"HeliTorch-v0"``) wraps
-one helicopter. The simulator shares conventions (:mod:`heli_torch.state`) with the
-dynamics models, never their physics code.
+one helicopter, ``HeliVectorEnv`` (its vector entry point) a batch. The simulator
+shares conventions (:mod:`heli_torch.state`) with the dynamics models, never their
+physics code.
 """
 
 from .config import SimConfig as SimConfig
@@ -27,7 +28,8 @@ def _register() -> None:
     except ImportError:  # pragma: no cover
         return
     if "HeliTorch-v0" not in gymnasium.registry:
-        gymnasium.register(id="HeliTorch-v0", entry_point="heli_torch.sim.env:HeliEnv")
+        gymnasium.register(id="HeliTorch-v0", entry_point="heli_torch.sim.env:HeliEnv",
+                           vector_entry_point="heli_torch.sim.vector_env:HeliVectorEnv")
 
 
 _register()

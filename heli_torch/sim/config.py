@@ -30,6 +30,8 @@ __all__ = [
     "CgOffsetConfig",
     "CyclicCrossCouplingConfig",
     "ActuatorLagConfig",
+    "ControlsConfig",
+    "InertiaErrorConfig",
     "SensorConfig",
     "GroundConfig",
     "BASE_PARAMS",
@@ -86,6 +88,8 @@ class RotorSpeedConfig:
     governor_kp: float = 0.6  # N m / (rad/s)
     governor_ki: float = 1.6  # N m / rad
     engine_on: bool = True  # initial engine state (HeliSim.engine_on is settable)
+    cyclic_torque: float = 0.0  # N m per unit cyclic^2 (u_1^2 + u_2^2): blade profile drag rising with cyclic pitch
+    collective_torque: float = 0.0  # N m per unit collective^2 (u_4^2): profile drag rising with collective pitch
 
 
 @dataclass
@@ -151,6 +155,8 @@ class PayloadConfig:
     enabled: bool = False
     mass_rate: float = 0.0  # kg/s
     min_mass: float = 1.0  # kg
+    max_mass: float = 0.0  # kg, the mass stops growing here (0: no limit)
+    initial_mass: float = 0.0  # kg, the mass at construction (0: the nominal ``SimConfig.mass``)
 
 
 @dataclass
@@ -179,6 +185,25 @@ class ActuatorLagConfig:
 
 
 @dataclass
+class ControlsConfig:
+    """Servo mapping of the commanded controls: ``u_applied = clip(scale u, -limit, limit)``
+    per channel (a miscalibrated servo throw, a mechanical travel limit). Off: ``u``."""
+
+    enabled: bool = False
+    scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    limit: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+
+
+@dataclass
+class InertiaErrorConfig:
+    """The true moments of inertia are ``scale`` times the nominal ones: every angular
+    acceleration (about body x, y, z) is divided by ``scale``."""
+
+    enabled: bool = False
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+@dataclass
 class SensorConfig:
     """Estimator-like measurement errors: per channel an Ornstein-Uhlenbeck (colored)
     error with stationary std ``*_std`` and correlation time ``*_time`` (0: white,
@@ -195,6 +220,8 @@ class SensorConfig:
     att_time: float = 0.5
     rate_time: float = 0.0
     rotor_speed_time: float = 0.0
+    rate_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad/s, constant gyro bias (p, q, r)
+    att_offset_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # deg, constant attitude error (body rotation vector)
 
 
 @dataclass
@@ -209,7 +236,7 @@ class GroundConfig:
 
 _EFFECTS = (
     "translational_lift", "rotor_speed", "flapping", "torque", "quadratic_drag", "wind",
-    "ground_effect", "payload", "cg_offset", "cyclic_cross_coupling", "actuator_lag",
+    "ground_effect", "payload", "cg_offset", "cyclic_cross_coupling", "actuator_lag", "controls", "inertia_error",
 )  # fmt: skip
 
 
@@ -235,6 +262,8 @@ class SimConfig:
     cg_offset: CgOffsetConfig = field(default_factory=CgOffsetConfig)
     cyclic_cross_coupling: CyclicCrossCouplingConfig = field(default_factory=CyclicCrossCouplingConfig)
     actuator_lag: ActuatorLagConfig = field(default_factory=ActuatorLagConfig)
+    controls: ControlsConfig = field(default_factory=ControlsConfig)
+    inertia_error: InertiaErrorConfig = field(default_factory=InertiaErrorConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
 
@@ -261,6 +290,10 @@ class SimConfig:
             raise ValueError("flapping.time_constant and actuator_lag.time_constant must be > 0")
         if self.rotor_speed.rotor_inertia <= 0 or self.wind.turbulence_time_constant <= 0:
             raise ValueError("rotor_speed.rotor_inertia and wind.turbulence_time_constant must be > 0")
+        if min(self.inertia_error.scale) <= 0 or min(self.controls.limit) <= 0:
+            raise ValueError(f"inertia_error.scale and controls.limit must be > 0, got {self.inertia_error.scale}, {self.controls.limit}")
+        if self.payload.initial_mass < 0 or self.payload.max_mass < 0:
+            raise ValueError("payload.initial_mass and payload.max_mass must be >= 0 (0: nominal / no limit)")
 
     @classmethod
     def all_off(cls, **overrides: Any) -> "SimConfig":

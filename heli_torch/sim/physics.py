@@ -41,6 +41,12 @@ Each effect replaces or adds a term (see :mod:`.config` for which):
 * cg_offset: moment ``(-c) x F_rotor``.
 * cyclic_cross_coupling: the cyclic moment (or flap target) rotated by ``psi``.
 * actuator_lag: ``u_a dot = (u_cmd - u_a) / tau_a``.
+* rotor_speed.cyclic_torque, collective_torque: the rotor load grows by
+  ``k_c (u_1^2 + u_2^2) + k_0 u_4^2`` (pitch raises the blades' profile drag, ~ alpha^2),
+  so cyclic and collective droop Omega beyond the induced power.
+* inertia_error: angular accelerations divided by ``scale`` (true inertia = scale x
+  nominal; the crude-form moments are per nominal inertia).
+* controls (in :mod:`.simulator`): servos at ``clip(scale u, -limit, limit)``.
 
 Gravity enters in :meth:`HeliPhysics.derivative`; the ground, crashes and the
 integration loop live in :mod:`.simulator`.
@@ -212,6 +218,7 @@ class HeliPhysics:
         self._lift, self._rspeed, self._flap = cfg.translational_lift.enabled, rs.enabled, f.enabled
         self._torq, self._drag, self._wind = t.enabled, cfg.quadratic_drag.enabled, cfg.wind.enabled
         self._ge, self._cg, self._act = ge.enabled, cfg.cg_offset.enabled, cfg.actuator_lag.enabled
+        self._inertia = cfg.inertia_error.enabled
         self._build_consts()
 
     # ---- pieces ---------------------------------------------------------------------
@@ -307,7 +314,7 @@ class HeliPhysics:
             "gyro_a": _Index([1, 0, 0]), "gyro_b": _Index([2, 2, 1]), "n_a": _Index([1, 0, 2]), "n_b": _Index([4, 3, 3]),
             "tail_f": [0.0, 1.0 / self.m0, 0.0], "qm": [0.0, 0.0, -1.0 / self.Izz],
             "tail_m": [c.torque.tail_height / self.Ixx, 0.0, -c.torque.tail_arm / self.Izz],
-            "g": [0.0, 0.0, self.g],
+            "g": [0.0, 0.0, self.g], "inv_inertia_scale": [1.0 / v for v in c.inertia_error.scale],
         }  # fmt: skip
         self._cache: dict = {}
 
@@ -393,6 +400,10 @@ class HeliPhysics:
             if self._torq:  # ideal induced power of the tail rotor (figure of merit 0.7), on the main shaft
                 f_t = (u3 + self.u3_0) * s * self.k_t
                 q_load = q_main + f_t.abs() ** 1.5 * self._tail_k / om
+            if rs.cyclic_torque != 0.0:  # profile drag of the cyclic pitch change, ~ (theta_1c^2 + theta_1s^2)
+                q_load = q_load + rs.cyclic_torque * (u[:, 0:1] ** 2 + u[:, 1:2] ** 2)
+            if rs.collective_torque != 0.0:  # profile drag rising with the collective pitch, ~ theta_0^2
+                q_load = q_load + rs.collective_torque * u4 * u4
             snap.om_dot = (q_eng - q_load) * (1.0 / rs.rotor_inertia)
             # conditional integration (anti-windup): hold xi while the output saturates
             sat = ((q_pi >= q_max) & (err > 0)) | ((q_pi <= 0) & (err < 0))
@@ -439,6 +450,8 @@ class HeliPhysics:
             F = torch.addcmul(F, f_t, cst["tail_f"])
             M = torch.addcmul(M, f_t, cst["tail_m"]) + snap.m_torque
         F = F * env.mass_ratio
+        if self._inertia:  # true inertia = scale x nominal: every moment accelerates 1/scale as much
+            M = M * cst["inv_inertia_scale"]
 
         zero = torch.zeros_like(s)
         inner = [

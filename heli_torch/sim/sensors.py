@@ -6,6 +6,9 @@ with stationary std and correlation time from :class:`SensorConfig`: position,
 velocity (NED), attitude (a body rotation vector, ``q_meas = q * exp(e_att)``, so the
 measured quaternion is unit), body rates, and the rotor-speed tachometer. Errors are
 drawn from their stationary distribution at reset and advanced once per ``step``.
+Constant errors add to them: a gyro bias ``rate_bias`` (rad/s) and an attitude offset
+``att_offset_deg`` (a body rotation vector, ``q_meas = q * exp(e_att + offset)``), the
+mismatches of a miscalibrated IMU or estimator.
 """
 
 from __future__ import annotations
@@ -36,6 +39,11 @@ class Sensors:
         self.std = torch.tensor(std, dtype=dtype, device=device)
         self.tau = torch.tensor(tau, dtype=dtype, device=device)
         self.err = torch.zeros(batch_size, 13, dtype=dtype, device=device)
+        if len(cfg.rate_bias) != 3 or len(cfg.att_offset_deg) != 3:
+            raise ValueError(f"rate_bias and att_offset_deg need 3 values, got {cfg.rate_bias}, {cfg.att_offset_deg}")
+        self.rate_bias = torch.tensor(cfg.rate_bias, dtype=dtype, device=device)
+        self.att_offset = torch.deg2rad(torch.tensor(cfg.att_offset_deg, dtype=dtype, device=device))
+        self._biased = bool(self.rate_bias.abs().sum() > 0 or self.att_offset.abs().sum() > 0)
 
     def reset(self) -> None:
         if self.cfg.enabled:
@@ -50,6 +58,8 @@ class Sensors:
         if not self.cfg.enabled:
             return {"state": x.clone(), "rotor_speed": omega.clone()}
         e = self.err
+        if self._biased:  # constant errors on top of the colored ones
+            e = torch.cat((e[..., 0:6], e[..., 6:9] + self.att_offset, e[..., 9:12] + self.rate_bias, e[..., 12:]), -1)
         q = quat_normalize(quat_mul(x[..., 6:10], quat_exp(e[..., 6:9])))
         state = torch.cat((x[..., 0:6] + e[..., 0:6], q, x[..., 10:13] + e[..., 9:12]), -1)
         return {"state": state, "rotor_speed": omega + e[..., 12]}

@@ -86,7 +86,9 @@ class HeliSim:
         B, kw = self.batch_size, dict(dtype=dtype, device=self.device)
         self.wind = Wind(self.config.wind, B, self.generator, dtype, self.device)
         self.sensors = Sensors(self.config.sensors, B, self.generator, dtype, self.device)
-        self.mass = torch.full((B,), float(self.config.mass), **kw)
+        pl = self.config.payload
+        m_init = pl.initial_mass if pl.enabled and pl.initial_mass > 0 else self.config.mass
+        self.mass = torch.full((B,), float(m_init), **kw)
         self._engine = torch.full((B,), bool(self.config.rotor_speed.engine_on), dtype=torch.bool, device=self.device)
         g = self.config.ground
         self._cos_crash = math.cos(math.radians(g.crash_tilt_deg))
@@ -177,11 +179,16 @@ class HeliSim:
                    (self.config.mass / self.mass)[:, None], self._engine.to(self.dtype)[:, None])  # fmt: skip
 
     def step(self, action: Tensor, dt: float) -> None:
-        """Advance ``dt`` s with ``action (B, 4)`` (clipped to [-1, 1]) held, in
-        ``ceil(dt physics_hz)`` equal RK4 substeps."""
+        """Advance ``dt`` s with ``action (B, 4)`` (clipped to [-1, 1]; through the servo
+        mapping of ``config.controls`` when enabled) held, in ``ceil(dt physics_hz)``
+        equal RK4 substeps."""
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         u = self._check(action, 4, "action").clamp(-1.0, 1.0)
+        c = self.config.controls
+        if c.enabled:  # servo throw and travel limit: u_applied = clip(scale u, -limit, limit)
+            lim = u.new_tensor(c.limit)
+            u = torch.maximum(torch.minimum(u * u.new_tensor(c.scale), lim), -lim)
         n = max(1, math.ceil(dt * self.config.physics_hz - 1e-9))
         h = dt / n
         cfg = self.config
@@ -193,6 +200,8 @@ class HeliSim:
                 env.wind = self.wind.velocity
             if cfg.payload.enabled and cfg.payload.mass_rate != 0.0:
                 self.mass = (self.mass + cfg.payload.mass_rate * h).clamp(min=cfg.payload.min_mass)
+                if cfg.payload.max_mass > 0:
+                    self.mass = self.mass.clamp(max=cfg.payload.max_mass)
                 env = self._env(u)
             Z0 = self._Z
             snap = self.physics.snapshot(Z0, env)

@@ -22,6 +22,15 @@ state with the same seed, so the same wind and sensor noise):
   controller's own flights pooled with the demos (paper section 6: "the data from the
   autonomous flights"), the flights aligned on the clock (``tau = t / dt_hidden``).
 
+``model.params`` (optional) replaces the crude model of rows (b) and (c): a crude-parameter
+JSON or ``diagnose.py``'s ``augmented_model.json`` (the crude model plus discovered
+terms), to fly the same target with a model that knows what discovery found.
+
+The env: ``env.id`` (``HeliTorch-v0`` by default, or any gymnasium env of the project's
+conventions, ``env.entry_point=MODULE:CLASS`` to register it); ``HeliTorch-v0`` gets
+``dt`` and ``max_episode_steps`` defaults (:data:`PROJECT_ENV_DEFAULTS`), any other env
+only the ``env.kwargs`` given.
+
 Outputs in ``out_dir``: ``metrics.json`` (per row: RMS position / attitude error against
 the row's target on the clock and against the intended trajectory after the best time
 alignment when the sidecar is there, position spread, control effort, crash, timings;
@@ -45,7 +54,7 @@ from torch import Tensor
 
 from .common import CommandError, prepare_out_dir, write_json
 
-__all__ = ["run_eval", "make_env", "Flight", "fly", "score_flight", "ROWS", "format_table"]
+__all__ = ["run_eval", "make_env", "Flight", "fly", "score_flight", "ROWS", "format_table", "PROJECT_ENV_DEFAULTS"]
 
 ROWS = ("demos", "hand", "crude", "local", "refit")
 ROW_LABELS = {
@@ -56,20 +65,31 @@ ROW_LABELS = {
 }
 
 
+# kwargs the project's own env gets unless the user gives them; any other env gets only
+# the user's env.kwargs (a foreign env need not know dt or max_episode_steps)
+PROJECT_ENV_DEFAULTS = {"HeliTorch-v0": {"dt": 0.02, "max_episode_steps": 100000}}
+
+
 def make_env(spec: dict):
     """``gymnasium.make`` the environment: ``{"id", "entry_point" (optional,
-    "module:Class", registered on the fly), "kwargs"}``."""
+    "module:Class", registered on the fly), "kwargs"}``. ``HeliTorch-v0`` gets
+    :data:`PROJECT_ENV_DEFAULTS` under the given kwargs; another env only the given ones.
+    A constructor that rejects them is named in one line."""
     import gymnasium as gym
 
     import heli_torch.sim  # noqa: F401  (registers HeliTorch-v0)
 
-    env_id = spec.get("id", "HeliTorch-v0")
+    env_id = spec.get("id") or "HeliTorch-v0"
     if spec.get("entry_point"):
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=spec["entry_point"])
     elif env_id not in gym.registry:
         raise CommandError(f"env.id {env_id!r} is not registered; give env.entry_point=MODULE:CLASS")
-    return gym.make(env_id, **dict(spec.get("kwargs") or {})).unwrapped
+    kwargs = {**PROJECT_ENV_DEFAULTS.get(env_id, {}), **dict(spec.get("kwargs") or {})}
+    try:
+        return gym.make(env_id, **kwargs).unwrapped
+    except TypeError as e:
+        raise CommandError(f"env {env_id!r} cannot be made with env.kwargs {sorted(kwargs)}: {e}") from None
 
 
 # ----------------------------------------------------------------------------- flying
@@ -310,6 +330,11 @@ def run_eval(cfg: dict) -> dict:
     env = make_env(dict(cfg.get("env") or {}))
     seed = int(cfg.get("seed", 0))
     crude = L.crude_model(dtype)
+    if (cfg.get("model") or {}).get("params"):  # e.g. diagnose.py's augmented model, against the learned dir's crude one
+        from .train import load_dynamics
+
+        crude = load_dynamics({"params": cfg["model"]["params"]}, dtype)
+        print(f"eval: rows hand/crude fly with {type(crude).__name__} from {cfg['model']['params']}")
 
     demos_root = L.demos_root()
     all_demos = None  # every demo of the dataset, for row (a) and the figures: read once

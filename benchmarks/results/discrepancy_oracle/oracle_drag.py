@@ -7,7 +7,7 @@ from heli_torch.discrepancy import discover
 from heli_torch.discrepancy.augmented import AugmentedModel
 from heli_torch.discrepancy.evaluate import prediction_rmse
 from heli_torch.discrepancy.discover import _contribution_frames
-from heli_torch.discrepancy.scenarios import scenario_config, make_recordings
+from heli_torch.workflows.scenarios import scenario_config, make_recordings
 cfg = scenario_config(('quadratic_drag',))
 base = dict(cfg.base)
 for k in ('A_x', 'A_y', 'A_z'): base[k] = 0.0
