@@ -13,8 +13,8 @@ threads: 1            # control loops are per-op-overhead bound: 1 thread is fas
 env:
   id: HeliTorch-v0    # any gymnasium env of the project's conventions
   entry_point: null   # MODULE:CLASS to register env.id on the fly
-  kwargs: {}          # passed to gymnasium.make; HeliTorch-v0 gets dt=0.02, max_episode_steps=100000 unless given
-                      # here (heli_torch.workflows.evaluate.PROJECT_ENV_DEFAULTS); another env only what is given
+  kwargs: {}          # passed to gymnasium.make; HeliTorch-v0 gets dt=0.02 unless given here
+                      # (heli_torch.workflows.evaluate.PROJECT_ENV_DEFAULTS); another env only what is given
 model:
   params: null        # rows hand/crude fly with this model instead of the learned dir's: a crude-parameter JSON or
                       # diagnose.py's augmented_model.json (13-D: terms without hidden states)

@@ -8,12 +8,14 @@ correct exactly the map they were identified on), steps it with the action, and 
 the terms' accelerations over the step (:class:`TermCorrection`)::
 
     x^_{t+1} = env(reset x_t; step u_t)
-    Delta a  = 1/2 (Phi(x_t, u_t, z_t) + Phi(x^'_{t+1}, u_t, z_{t+1})) c       (Heun; body frame)
-    v_{t+1}  = v^_{t+1} + R(q) Delta a_uvw h,    w_{t+1} = w^_{t+1} + Delta a_pqr h
-    p_{t+1}  = p^_{t+1} + 1/2 R Delta a_uvw h^2,  q_{t+1} = q^_{t+1} exp(1/2 Delta a_pqr h^2 + (w_kin - w) h)
+    a_0      = Phi(x_t, u_t, z_t) c,   a_1 = Phi(x', u_t, z_{t+1}) c + crude(x') - crude(x^_{t+1})
+    v_{t+1}  = v^_{t+1} + 1/2 (R(q_t) a_0 + R(q') a_1)_uvw h,    w_{t+1} = w^_{t+1} + 1/2 (a_0 + a_1)_pqr h
+    p_{t+1}  = p^_{t+1} + 1/2 (v_{t+1} - v^_{t+1}) h,   q_{t+1} = q^_{t+1} exp(1/2 (w_{t+1} - w^_{t+1}) h + (w_kin - w) h)
 
-(``x^'`` the prediction with the first-stage correction; ``w_kin`` the sensor terms'
-corrected rates; hidden states exact under the hold of their inputs). Deviations: the
+(Heun; ``x'`` the prediction with the first-stage correction; ``crude(x') - crude(x^)``
+the simulator's own response to the correction through the model's crude part, its
+fitted stand-in; ``w_kin`` the sensor terms' corrected rates; hidden states exact under
+the hold of their inputs). Deviations: the
 inner env's own internal states (rotor speed, servo positions, inflow) restart at its
 equilibrium every step, as in the replay the terms were fitted on; the reward is the
 inner env's, at its uncorrected state.
@@ -85,26 +87,36 @@ class TermCorrection:
                     w = w + (wk - x[..., 10:13])
         return w - x[..., 10:13]
 
-    def _apply(self, xn: Tensor, a: Tensor, dw_kin: Tensor) -> Tensor:
+    def _apply(self, xn: Tensor, dv: Tensor, da: Tensor, dw_kin: Tensor) -> Tensor:
+        """``xn`` plus a velocity change ``dv`` (NED), an angular-rate change ``da h`` and
+        the attitude turned by the sensor terms' kinematics."""
         h = self.dt
-        q = xn[..., 6:10]
-        dv = quat_rotate(q, a[..., :3]) * h
-        dq = quat_exp(0.5 * a[..., 3:6] * h * h + dw_kin * h)
-        return torch.cat((xn[..., 0:3] + 0.5 * dv * h, xn[..., 3:6] + dv, quat_normalize(quat_mul(q, dq)),
-                          xn[..., 10:13] + a[..., 3:6] * h), -1)  # fmt: skip
+        dq = quat_exp(0.5 * da * h * h + dw_kin * h)
+        return torch.cat((xn[..., 0:3] + 0.5 * dv * h, xn[..., 3:6] + dv, quat_normalize(quat_mul(xn[..., 6:10], dq)),
+                          xn[..., 10:13] + da * h), -1)  # fmt: skip
 
     def step(self, x: Tensor, u: Tensor, xn: Tensor) -> Tensor:
-        """The corrected next state ``(B, 13)`` from the simulator's ``xn`` after ``x``, ``u``."""
+        """The corrected next state ``(B, 13)`` from the simulator's ``xn`` after ``x``, ``u``.
+
+        Heun: the terms at the start and at the first-stage end, each rotated to NED with
+        its own attitude; at the end the simulator's own response to the correction is
+        added through the model's crude part (the simulator's fitted stand-in):
+        ``crude(x', u) - crude(x^, u)``, which makes the correction second order."""
+        from ..dynamics.crude import crude_accel
+
+        h = self.dt
         x, u, xn = x[..., :STATE_DIM].double(), u.double(), xn[..., :STATE_DIM].double()
-        a0, zr = self._terms(x, u, self.z)
-        z1 = self.z
-        if self.z.shape[-1]:
-            z1 = self._advance(x, u)
+        a0, _ = self._terms(x, u, self.z)
+        z1 = self._advance(x, u) if self.z.shape[-1] else self.z
         k0 = self._kin(x)
-        x1 = self._apply(xn, a0, k0)
+        v0 = quat_rotate(x[..., 6:10], a0[..., :3])
+        x1 = self._apply(xn, v0 * h, a0[..., 3:6], k0)
         a1, _ = self._terms(x1, u, z1)
+        th = self.model.theta.to(x)
+        a1 = a1 + crude_accel(x1, u, th) - crude_accel(xn, u, th)
+        v1 = quat_rotate(x1[..., 6:10], a1[..., :3])
         self.z = z1
-        return self._apply(xn, 0.5 * (a0 + a1), 0.5 * (k0 + self._kin(x1)))
+        return self._apply(xn, 0.5 * (v0 + v1) * h, 0.5 * (a0[..., 3:6] + a1[..., 3:6]), 0.5 * (k0 + self._kin(x1)))
 
     def _advance(self, x: Tensor, u: Tensor) -> Tensor:
         """Hidden states one step on, exact under the hold of their inputs (clocks tick)."""

@@ -28,8 +28,8 @@ terms), to fly the same target with a model that knows what discovery found.
 
 The env: ``env.id`` (``HeliTorch-v0`` by default, or any gymnasium env of the project's
 conventions, ``env.entry_point=MODULE:CLASS`` to register it); ``HeliTorch-v0`` gets
-``dt`` and ``max_episode_steps`` defaults (:data:`PROJECT_ENV_DEFAULTS`), any other env
-only the ``env.kwargs`` given.
+its ``dt`` default (:data:`PROJECT_ENV_DEFAULTS`), any other env only the ``env.kwargs``
+given.
 
 Outputs in ``out_dir``: ``metrics.json`` (per row: RMS position / attitude error against
 the row's target on the clock and against the intended trajectory after the best time
@@ -66,8 +66,10 @@ ROW_LABELS = {
 
 
 # kwargs the project's own env gets unless the user gives them; any other env gets only
-# the user's env.kwargs (a foreign env need not know dt or max_episode_steps)
-PROJECT_ENV_DEFAULTS = {"HeliTorch-v0": {"dt": 0.02, "max_episode_steps": 100000}}
+# the user's env.kwargs (a foreign env need not know dt). (max_episode_steps is not one:
+# gymnasium.make takes it for its TimeLimit wrapper, and eval flies the unwrapped env for
+# the flight's duration, ignoring truncation.)
+PROJECT_ENV_DEFAULTS = {"HeliTorch-v0": {"dt": 0.02}}
 
 
 def make_env(spec: dict):
