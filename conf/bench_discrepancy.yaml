@@ -3,9 +3,12 @@
 defaults:
   - _self_
 
-effect: translational_lift   # an effect id (heli_torch.discrepancy.EFFECTS), "none", or "a+b" for a pair
+effect: translational_lift   # effect spec (heli_torch.workflows.scenarios): an id, "none", "a+b(+c)", "name@variant"
 seed: 0
-quick: false                 # smaller recordings (4 flights + 2 low hovers of 20 s instead of 6 + 2 of 30 s)
+flights: excitation          # excitation (identification flights + 2 low hovers) or missions (foreign-kind missions)
+mode: identify               # the simulation diagnosed: identify | sim (crude form, fixed) | env (HeliTorch-v0 effects off) | file (foreign)
+foreign: null                # a pack of /work/shared/foreign (none, wind, translational_lift, ground_effect) instead of a simulation
+quick: true                  # smaller recordings (4 flights + 2 low hovers of 20 s, or 3 missions of 80 s)
 results_dir: ${oc.env:HELI_TORCH_ROOT,.}/benchmarks/results/discrepancy
 summarise: false             # read results_dir and print the table instead of running a case
 sindy_threshold: 0.1         # PySINDy STLSQ threshold (normalised columns)

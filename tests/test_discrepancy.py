@@ -140,7 +140,7 @@ def test_changing_wind_is_recovered_per_flight():
     k2 = ("changing_wind", 30.0)
     th2, _ = fit_columns(d2, d2.columns([k2]))
     v = th2[d2.n_crude :].reshape(3, d2.n_basis[k2], 2)
-    assert torch.allclose(v, torch.tensor(winds, dtype=th.dtype)[:, None].expand_as(v), atol=0.05)
+    assert torch.allclose(v, torch.tensor(winds, dtype=th.dtype)[:, None].expand_as(v), atol=0.1)  # knot 2 at 30 s: extrapolated
 
 
 @pytest.mark.parametrize("frames", [2, -2])
@@ -298,22 +298,24 @@ def test_sensor_terms_act_in_recorded_coordinates():
 
 
 def test_backward_retest_drops_a_term_that_stood_in_for_a_missing_one():
-    """Data with a steady wind: quadratic drag alone explains part of it (a stand-in);
-    once the wind's own term is in, the re-test removes the drag and keeps the wind."""
-    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": [3.0, -2.0]}], CONSTS)
-    fl = _fly(m, K=4, T=12.0, seed=2)
-    d = build_design(_noisy(fl), fl.actions, DT, None, CONSTS, terms=["wind", "quadratic_drag"])
+    """A log whose actions are 2 frames ahead of the state: a servo lag alone explains
+    much of it (a stand-in: a lag is a smoothed delay); once the latency's own term is in,
+    the re-test removes the lag and keeps the latency."""
+    fl = _fly(AugmentedModel(DEFAULT_PARAMS, [], CONSTS), K=4, T=12.0, seed=2)
+    s, a = _noisy(fl)[:, :-2], fl.actions[:, 2:]
+    d = build_design(s, a, DT, None, CONSTS, terms=[("actuator_lag", 0.05), ("recording_latency", 0.04)])
     opts = SelectionOptions()
     st = _Stepwise(d, opts)
-    drag, wind = ("quadratic_drag", None), ("wind", None)
-    from heli_torch.discrepancy.select import _gain, _rows_of
-
-    assert _gain(st.cv([]), st.cv([drag]), _rows_of("quadratic_drag")) > opts.min_gain  # it helps alone
-    st.chosen = [drag, wind]
+    lag, lat = ("actuator_lag", 0.05), ("recording_latency", 0.04)
+    g_alone = st.gains([], [lag], "actuator_lag")
+    assert min(g_alone) > opts.min_gain, g_alone  # it helps alone, held out and in sample
+    st.chosen = [lag, lat]
     removed, gain, history = set(), {}, []
     _backward(st, removed, gain, history)
-    assert st.chosen == [wind] and removed == {"quadratic_drag"}
-    assert history[-1][0]["term"] == "quadratic_drag" and "removed_cv_gain" in history[-1][0]
+    assert st.chosen == [lat] and removed == {"actuator_lag"}
+    assert history[-1][0]["term"] == "actuator_lag" and "removed_cv_gain" in history[-1][0]
+    sel = select_terms(d, None, opts)  # and the whole selection names the latency alone
+    assert [k[0] for k in sel.terms] == ["recording_latency"]
 
 
 def _noisy(fl, std=(0.01, 0.02, 0.005), seed=0):

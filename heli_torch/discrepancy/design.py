@@ -190,6 +190,7 @@ def build_design(
     min_height: float = 0.3,
     sigma: Tensor | None = None,
     baseline: Tensor | None = None,
+    burn_in_s: float = 1.0,
 ) -> Design:
     """Build the joint design of the crude model and the candidate ``terms`` (default
     all of :data:`.terms.TERMS`, each at every grid value; an entry ``(name, eta)`` at
@@ -207,6 +208,11 @@ def build_design(
         baseline: ``(K, N-1, 6)`` a fixed simulation model's interval-average prediction
             (:func:`crude_interval_accel`, :func:`.replay.replay_interval_accel`); None:
             the crude model is refitted with every term.
+        burn_in_s: the first seconds of every episode are left out: the hidden states
+            (servo positions, rotor speed) start from an equilibrium with the first
+            recorded input, which a recording need not have begun in (measured: a
+            servo lag's residual is 20x larger in the first second of excitation
+            flights than after it).
 
     Raises:
         ValueError: bad shapes or values (from the shared checks), or too few windows.
@@ -224,7 +230,8 @@ def build_design(
     if baseline is not None and tuple(baseline.shape) != (K, N - 1, 6):
         raise ValueError(f"baseline must have shape {(K, N - 1, 6)} (one prediction per interval), got {tuple(baseline.shape)}")
     dev = x.device
-    fvalid = (torch.arange(N, device=dev)[None, :] < lengths[:, None]) & (-x[..., 2] > min_height)
+    frame = torch.arange(N, device=dev)[None, :]
+    fvalid = (frame < lengths[:, None]) & (frame * h >= burn_in_s) & (-x[..., 2] > min_height)
     ivalid = (fvalid[:, :-1] & fvalid[:, 1:]).to(_D)
     wk = kernel_weights("box", k, _D, dev)
     valid = window_filter(ivalid, wk) > 1.0 - 1e-9  # (K, M)

@@ -264,7 +264,7 @@ def discover(
         cf = _contribution_frames(augmented, i, xt, ut, dt)
         mag = cf.abs().mean((0, 1)) / design.sigma
         top = max(term.axes, key=lambda a: float(mag[a]))
-        affected = AXIS_KEYS[top] if top < 6 else "att"
+        affected = term.primary_axis or (AXIS_KEYS[top] if top < 6 else "att")
         t = terms[i]
         f = {
             "effect": name, "kind": term.kind, "explanation": term.explanation, "axes": [AXES[a] for a in term.axes],

@@ -1,7 +1,7 @@
 r"""Prediction error of a model on recordings: one-step and multi-step, per axis.
 
-From start frames ``t0`` (every ``stride``-th frame with ``t0 + H`` inside the episode
-and the helicopter off the ground) the model is rolled out ``H = round(horizon_s / dt)``
+From start frames ``t0`` (every ``stride``-th frame from ``burn_in_s`` on, with
+``t0 + H`` inside the episode and the helicopter off the ground) the model is rolled out ``H = round(horizon_s / dt)``
 frames from the recorded state under the recorded controls (corrected by the model's
 ``"recording"`` terms, :meth:`~.augmented.AugmentedModel.correct_actions`); hidden
 states of an :class:`~.augmented.AugmentedModel` start from their values filtered from
@@ -44,6 +44,7 @@ def rollout_errors(
     stride: int | None = None,
     min_height: float = 0.3,
     chunk: int = 2048,
+    burn_in_s: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Horizon errors ``(B, 7)`` with the episode ``(B,)`` and start frame ``(B,)`` of
     each rollout (module docstring). Rollouts that diverge give non-finite rows."""
@@ -62,7 +63,7 @@ def rollout_errors(
         if L <= H:
             continue
         okc = torch.cumsum((~ok[k, :L]).to(torch.long), 0)
-        s = torch.arange(0, L - H, stride)
+        s = torch.arange(min(int(round(burn_in_s / dt)), max(L - H - 1, 0)), L - H, stride)
         good = (okc[s + H] - okc[s] + (~ok[k, s]).long()) == 0
         s = s[good]
         ep.append(torch.full_like(s, k))

@@ -23,7 +23,12 @@ pieces, each held out in turn,
 
 The best term is accepted if its coefficients have their physical signs (a lag or a
 lift gain is positive), if it lowers ``CV`` on its own rows by at least ``min_gain``
-(relative) *and* its coefficients pass a Wald test
+(relative to the model without it), if it is *material*: in sample it removes at least
+``min_gain`` of the baseline's residual on those rows (the bar ``unexplained`` uses; a
+gain relative to what is left after a large effect can be a few per cent of almost
+nothing: measured, an inertia offset taking 7 % of the residual left after a servo lag
+against a fixed simulator, 0.03 % of the baseline's, the closed-loop correlation of
+rate noise with the model's inputs), *and* its coefficients pass a Wald test
 ``c^T Cov(c)^-1 c > chi2_{J, 1 - alpha}`` with the sandwich covariance whose score
 covariance comes from the residual spectrum (:func:`heli_torch.dynamics._lsq.spectral_meat`,
 valid for the strongly correlated residuals of overlapping windows and colored sensor
@@ -32,7 +37,7 @@ pilot's correlation of inputs with the state does not predict held-out blocks.
 (Deviation from instrumental variables: not used; the block CV plays their role.)
 
 **Backward re-test.** After each acceptance every term in the model is tested again
-with all the others in: its ``eta`` re-chosen on the grid, then the same three tests
+with all the others in: its ``eta`` re-chosen on the grid, then the same tests
 against the model without it (for a refinement, the model with the term it refined);
 a term that fails is removed (the weakest first, then the test repeats) and never
 re-enters. A term that was accepted only because another effect was missing (a
@@ -148,6 +153,17 @@ def _cv_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
     th = _solve(Gt - Gf, bt - bf, ridge)  # (S, C) trained without fold s
     sse = yy - 2 * (bs * th[:, None]).sum(-1) + torch.einsum("sp,srpq,sq->sr", th, Gs, th)
     return sse.sum(0)
+
+
+def _sse_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
+    """In-sample sum of squares per row ``(9,)`` (noise units) of the fit on all blocks."""
+    G, b, yy = design.stats()
+    if not cols:
+        return yy.sum(0)
+    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
+    Gs, bs = G[:, :, ci][..., ci].sum(0), b[:, :, ci].sum(0)  # (9, C, C), (9, C)
+    th = _solve(Gs.sum(0), bs.sum(0), ridge)
+    return yy.sum(0) - 2 * bs @ th + torch.einsum("p,rpq,q->r", th, Gs, th)
 
 
 def _wald(design: Design, cols: list[int], sub: list[int], ridge: float) -> tuple[Tensor, Tensor, float]:
@@ -275,6 +291,19 @@ class _Stepwise:
             self._cv[k] = _cv_rows(self.d, self.d.columns(list(keys)), self.o.ridge)
         return self._cv[k]
 
+    def sse(self, keys) -> Tensor:
+        k = ("sse",) + tuple(sorted(keys, key=str))
+        if k not in self._cv:
+            self._cv[k] = _sse_rows(self.d, self.d.columns(list(keys)), self.o.ridge)
+        return self._cv[k]
+
+    def gains(self, without: list, with_: list, name: str) -> tuple[float, float]:
+        """Improvement on ``name``'s rows of ``with_`` over ``without``: held out (block CV,
+        relative to ``without``) and in sample, relative to the baseline's residual."""
+        rows = _rows_of(name)
+        s0, s1, sb = self.sse(without), self.sse(with_), self.sse([])
+        return _gain(self.cv(without), self.cv(with_), rows), float((s0[rows] - s1[rows]).sum() / sb[rows].sum().clamp(min=1e-300))
+
     def without(self, key) -> list:
         """The model with ``key`` taken out (a refinement reverts to what it replaced)."""
         rest = [k for k in self.chosen if k != key]
@@ -332,6 +361,9 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
         for g, key, base in scores:
             if g < opts.min_gain:
                 break
+            g_in = st.gains(st.chosen, base + [key], key[0])[1]
+            if g_in < opts.min_gain:  # immaterial: explains less than min_gain of the baseline residual there
+                continue
             ok, _, _ = st.test(base + [key], key)
             if ok:
                 accepted = (g, key, base)
@@ -389,9 +421,8 @@ def _backward(st: _Stepwise, removed: set, gain: dict, history: list) -> None:
                 history.append([{"term": key[0], "eta": best[1], "re_chosen_from": key[1]}])
         fails = []
         for key in st.chosen:
-            rest = st.without(key)
-            g = _gain(st.cv(rest), st.cv(st.chosen), _rows_of(key[0]))
-            ok = g >= o.min_gain and st.test(st.chosen, key)[0]
+            g, g_in = st.gains(st.without(key), st.chosen, key[0])
+            ok = g >= o.min_gain and g_in >= o.min_gain and st.test(st.chosen, key)[0]
             gain[key[0]] = g
             if not ok:
                 fails.append((g, key))

@@ -34,7 +34,7 @@ plug-in that keeps every term linear; deviation from a joint nonlinear fit):
 =========================  =====================================  ============================
 effect                     Phi (rows: columns)                    eta
 =========================  =====================================  ============================
-translational_lift         w: v_i(T^, V, V_c)                     v_h0 (m/s), hover induced v.
+translational_lift         w: v_i(T^, V, V_c) - v_h(T^)           v_h0 (m/s), hover induced v.
 ground_effect              w: -T^ (k/(1-k)), k=(R/4z_r)^2         R (m), rotor radius
 rotor_speed_droop          w,p,q,r: (T^, -C_i u_i) d_j            tau, omega_i: governor lag,
                            d_j = H(s) (P, u_4^2, u_1^2 + u_2^2)   integral
@@ -199,6 +199,9 @@ class Term:
             :func:`heli_torch.discrepancy.design.build_design`.
         refines: a candidate only once this term is in the model, which it then replaces
             (it contains it: a steady wind is a changing wind that does not change).
+        primary_axis: the prediction axis (``u .. r``, ``att``) it corrects, where its
+            largest contribution is not (a gyro bias: the attitude, its rate rows being
+            the crude offsets' when refitted).
     """
 
     name: str
@@ -218,6 +221,7 @@ class Term:
     sequence: bool = False
     per_episode: bool = False
     refines: str | None = None
+    primary_axis: str | None = None  # the prediction axis it corrects (default: its largest contribution)
 
     def taus(self, eta) -> tuple[float, ...]:
         """Time constants (s) of first-order hidden filters for hyper value ``eta``:
@@ -281,14 +285,17 @@ def _body_vel(x: Tensor) -> Tensor:
 def _phi_tl(x, u, z, t, c, v_h0):
     r"""Blade-element + momentum thrust ``T = k_1 theta - k_2 (v_i + V_c)``: at a given
     collective, thrust falls with the induced velocity. The crude model is linear in
-    ``u_4`` and ``w``; what it misses is the inflow's drop with airspeed (translational
-    lift) and its nonlinear change with climb: ``a_w += k_2 v_i(T^, V, V_c; v_h0)``,
-    ``k_2 = rho A Omega R a sigma / (4 m) > 0`` (1/s)."""
+    ``u_4`` and ``w`` and holds the hover thrust; what it misses is the inflow's change
+    away from hover: its drop with airspeed (translational lift) and its nonlinear change
+    with climb, ``a_w += k_2 (v_i(T^, V, V_c; v_h0) - v_h(T^))``, zero in hover (``v_h =
+    v_h0 sqrt(T^/g)``), ``k_2 = rho A Omega R a sigma / (4 m) > 0`` (1/s). (Measured, the
+    form with ``v_i`` alone: against a fixed model its hover part, ``k_2 v_h``, ~20 % of
+    the hover thrust, had to be cancelled by a spurious collective ``control_scaling``.)"""
     vb = _body_vel(x)
     T = _thrust(u, c)
     V = torch.sqrt(vb[..., 0] ** 2 + vb[..., 1] ** 2)
     out = _cols(x, 1)
-    out[..., W, 0] = induced_velocity(T, V, -vb[..., 2], v_h0)
+    out[..., W, 0] = induced_velocity(T, V, -vb[..., 2], v_h0) - float(v_h0) * torch.sqrt(T.abs() / GRAVITY)
     return out
 
 
@@ -560,7 +567,7 @@ TERMS: dict[str, Term] = {
              "rolling moment proportional to thrust.", (P_, Q_), ("roll_per_thrust", "pitch_per_thrust"), _phi_cg),
         Term("gyro_bias", "The rate gyros read a constant offset: the attitude turns at the recorded rate minus "
              "the bias, and the rate damping acts on the true rate.", (P_, Q_, R_, KP, KQ, KR),
-             ("bias_p_rad_s", "bias_q_rad_s", "bias_r_rad_s"), _phi_gyro, kind="sensor"),
+             ("bias_p_rad_s", "bias_q_rad_s", "bias_r_rad_s"), _phi_gyro, kind="sensor", primary_axis="att"),
         Term("attitude_offset", "The recorded attitude is turned by a constant roll and pitch offset (a misaligned "
              "IMU or estimator): the thrust, level in the recorded axes in hover, pushes sideways and forwards.",
              (U, V_, W, KP, KQ, KR), ("roll_offset_rad", "pitch_offset_rad"), _phi_att, kind="sensor"),

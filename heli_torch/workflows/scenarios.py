@@ -20,8 +20,8 @@ Two kinds of flights:
 An effect is named by its discovery id (:data:`SIM_EFFECT`), optionally with a variant,
 ``"rotor_speed_droop@lag"`` (:data:`VARIANTS`). Two mismatches are made from the
 recordings rather than the physics: ``recording_latency`` (actions logged ``n`` frames
-ahead of, or behind, the state) and ``changing_wind`` (a steady wind in some flights
-and not in others, changing during a flight).
+ahead of, or behind, the state) and ``changing_wind`` (a wind in some flights and not
+in others, turning slowly during a flight).
 
 :func:`scenario_env` is the scenario world as a gymnasium env (``HeliTorch-v0`` with the
 scenario's config), for flying controllers in it (``eval.py env.id=HeliScenario-v0
@@ -163,13 +163,15 @@ class _ScheduledPlant:
 
 
 def _changing_wind(K: int, duration_s: float, over: dict):
-    """Wind of flight k at time t: even flights ``steady`` for the first half, then
-    ``later``; odd flights calm."""
+    """Wind of flight k at time t: even flights ``steady`` at the start, turning
+    linearly to ``later`` by the end; odd flights calm (present in part of the data,
+    changing during a flight)."""
     w1, w2 = torch.tensor(over["steady"], dtype=torch.float64), torch.tensor(over["later"], dtype=torch.float64)
     windy = (torch.arange(K) % 2 == 0).to(torch.float64)[:, None]
 
     def wind_at(t: float) -> Tensor:
-        return windy * (w1 if t < 0.5 * duration_s else w2)
+        a = min(max(t / duration_s, 0.0), 1.0)
+        return windy * ((1.0 - a) * w1 + a * w2)
 
     return wind_at
 
