@@ -15,6 +15,7 @@ terms as a gymnasium env (heli_torch.discrepancy.augmented_env.AugmentedEnv).
 """
 
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import hydra
@@ -22,6 +23,10 @@ from omegaconf import DictConfig
 
 HERE = Path(__file__).resolve().parent
 os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
+
+from heli_torch.workflows.config import register  # noqa: E402  (the schemas conf/*.yaml name)
+
+register()
 
 
 def run_diagnose(cfg: dict) -> dict:
@@ -32,7 +37,9 @@ def run_diagnose(cfg: dict) -> dict:
     from heli_torch.discrepancy.replay import EnvError
     from heli_torch.discrepancy.report import summary_lines
     from heli_torch.workflows.common import CommandError, prepare_out_dir
+    from heli_torch.workflows.config import DiagnoseConfig, typed
 
+    cfg = asdict(typed(DiagnoseConfig, cfg, "diagnose"))  # unknown keys and wrong types: one line
     model = cfg.get("model") or {}
     src = model.get("source", "identify")
     if src not in ("identify", "file", "sim", "env"):
@@ -121,4 +128,10 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    import sys
+
+    from heli_torch.workflows.common import preflight
+
+    if preflight(HERE / "conf", "diagnose", sys.argv[1:]):
+        sys.exit(2)
     main()

@@ -16,6 +16,10 @@ from omegaconf import DictConfig
 HERE = Path(__file__).resolve().parent
 os.environ.setdefault("HELI_TORCH_ROOT", str(HERE))
 
+from heli_torch.workflows.config import register  # noqa: E402  (the schemas conf/*.yaml name)
+
+register()
+
 
 @hydra.main(config_path="conf", config_name="eval", version_base=None)
 def main(cfg: DictConfig) -> None:
@@ -31,4 +35,10 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    import sys
+
+    from heli_torch.workflows.common import preflight
+
+    if preflight(HERE / "conf", "eval", sys.argv[1:]):
+        sys.exit(2)
     main()

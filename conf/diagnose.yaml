@@ -1,6 +1,8 @@
 # python diagnose.py [data.root=DIR out_dir=DIR key=value ...]   (Hydra)
 # With no arguments: a built-in demonstration (simulator recordings with a concealed effect).
+# The schema (keys, types, defaults) is heli_torch.workflows.config.DiagnoseConfig: an unknown key is an error.
 defaults:
+  - diagnose_schema
   - _self_
 
 data:

@@ -1,4 +1,9 @@
 # python eval.py [learned=DIR] [out_dir=DIR] [key=value ...]   (Hydra)
+# The schema (keys, types, defaults) is heli_torch.workflows.config.EvalConfig: an unknown key is an error.
+defaults:
+  - eval_schema
+  - _self_
+
 learned: null         # a train.py output dir; null = learn a flip first (or reuse out_dir/learned)
 out_dir: null         # null = the Hydra run dir
 overwrite: false

@@ -43,7 +43,7 @@ def test_yaml_values_are_the_schema_defaults(name):
     assert not set(schema) - set(conf) - {"priors_library"}, f"schema keys missing from conf/{name}.yaml"
     assert not set(conf) - set(schema), f"conf/{name}.yaml keys the schema does not know"
     for key, default in schema.items():
-        if key in ("priors_library", "learning"):  # filled in by the command; the library's defaults (below)
+        if key in ("priors_library", "learning", "train"):  # filled in by the command; the library's defaults (below); eval's train.py options
             continue
         _same(conf[key], default, key + ".")
 
@@ -71,6 +71,16 @@ def test_typed_refuses_unknown_keys_and_bad_types():
 @pytest.mark.parametrize("arg,word", [("foo=1", "foo"), ("dataset.keep_best=abc", "abc"), ("learning.max_iter=3", "max_iter")])
 def test_train_command_line_errors_are_one_line(arg, word, tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "train.py"), arg, f"out_dir={tmp_path / 'o'}"], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and word in lines[0] and lines[0].startswith("error:"), r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("command,arg,word", [("eval.py", "contrl.dt=0.1", "contrl"), ("diagnose.py", "model.source=simulator", "model.source")])
+def test_eval_and_diagnose_command_line_errors_are_one_line(command, arg, word, tmp_path):
+    """An unknown key (refused when the command line is composed) and a bad value (refused by
+    the schema before anything runs) are one line on stderr, exit status 2, nothing written."""
+    r = subprocess.run([sys.executable, str(ROOT / command), arg, f"out_dir={tmp_path / 'o'}"], capture_output=True, text=True, timeout=300)
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and word in lines[0] and lines[0].startswith("error:"), r.stderr
     assert not (tmp_path / "o").exists()

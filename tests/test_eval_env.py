@@ -48,6 +48,9 @@ def _eval_config(overrides: list[str]) -> dict:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf, open_dict
 
+    from heli_torch.workflows.config import register
+
+    register()  # conf/eval.yaml names its schema (eval.py registers it at import)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
         cfg = compose(config_name="eval", overrides=overrides, return_hydra_config=True)
         HydraConfig.instance().set_config(cfg)

@@ -187,8 +187,7 @@ class DiagnoseConfig:
             raise CommandError(f"horizon_s must be > 0 (s), got {self.horizon_s}")
 
 
-SCHEMAS = {"train": TrainConfig}
-# eval and diagnose join SCHEMAS when their conf/*.yaml list the schema first (see register)
+SCHEMAS = {"train": TrainConfig, "eval": EvalConfig, "diagnose": DiagnoseConfig}
 
 
 def typed(schema, cfg, what: str = "config"):

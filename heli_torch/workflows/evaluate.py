@@ -310,10 +310,16 @@ def _flight_recording(flight: Flight, dt_hidden: float):
 
 
 def run_eval(cfg: dict) -> dict:
+    """Run eval.py as configured (conf/eval.yaml, schema :class:`heli_torch.workflows.config.EvalConfig`:
+    an unknown key or a value of the wrong type is a one-line error); returns the metrics."""
+    from dataclasses import asdict
+
     from ..data import read_ground_truth, truth_paths, write_dataset
     from ..dynamics import TimeVaryingCrudeModel
     from ..models.local import LocalModelConfig, fit_local_models, load_local_models, save_local_models
+    from .config import EvalConfig, typed
 
+    cfg = asdict(typed(EvalConfig, cfg, "eval"))
     dtype = torch.float64
     torch.set_num_threads(int(cfg.get("threads") or 1))
     rows = _rows(cfg)
