@@ -160,3 +160,100 @@ def test_float32_learns_what_float64_learns(demos, tmp_path):
         runs[dt] = load_demos(tmp_path / dt / "trajectory").state[0].double()
     assert runs["float32"].shape == runs["float64"].shape
     assert torch.allclose(runs["float32"][:, 0:3], runs["float64"][:, 0:3], atol=0.02)
+
+
+# ----------------------------------------------------------------------------- eval.py
+
+
+@pytest.fixture(scope="module")
+def learned_dir(demos, tmp_path_factory):
+    root, _ = demos
+    out = tmp_path_factory.mktemp("optev") / "learned"
+    run_train(_cfg(root, out, {}))
+    return out
+
+
+def _eval_cfg(learned, out, over):
+    base = {"learned": str(learned), "out_dir": str(out), "compare": ["crude"], "control": {"horizon": 20}}
+    return _merge(base, over)
+
+
+EVAL_RUNS = {
+    "compare as a string": ({"compare": "crude,local"}, lambda m: list(m["rows"]) == ["crude", "local"]),
+    "refits=0": ({"compare": ["local", "refit"], "refits": 0}, lambda m: list(m["rows"]) == ["local"]),
+    "refits=1": ({"compare": ["local", "refit"], "refits": 1}, lambda m: list(m["rows"]) == ["local", "refit1"]),
+    "control.horizon=10, iters_per_step=2": ({"control": {"horizon": 10, "iters_per_step": 2}}, None),
+    "control.weights (partial)": ({"control": {"weights": {"pos": 2.0}}}, None),
+    "env.kwargs.dt": ({"env": {"kwargs": {"dt": 0.01}}}, lambda m: m["env_dt_s"] == 0.01),
+    "model.params": ({"model": {"params": "conf/identified/sim_crude.json"}}, None),
+}
+
+
+@pytest.mark.parametrize("name", list(EVAL_RUNS))
+def test_documented_eval_option_runs(name, learned_dir, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from heli_torch.workflows.evaluate import run_eval
+
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    over, check = EVAL_RUNS[name]
+    m = run_eval(_eval_cfg(learned_dir, tmp_path / "ev", over))
+    assert m["rows"], name
+    for row, r in m["rows"].items():
+        assert not r["crashed"] and r["vs_target"]["rms_pos_m"] < 1.0, (name, row, r["vs_target"])
+    if check is not None:
+        assert check(m), (name, list(m["rows"]))
+
+
+EVAL_REFUSED = {
+    "compare=[bogus]": ({"compare": ["bogus"]}, "bogus"),
+    "control.weights.poss": ({"control": {"weights": {"poss": 1.0}}}, "poss"),
+    "control.dt=0": ({"control": {"dt": 0.0}}, "dt"),
+    "control.horizn": ({"control": {"horizn": 10}}, "horizn"),
+    "an unknown key": ({"seeed": 1}, "seeed"),
+    "learned=missing": ({"learned": "no/such/dir"}, "no/such/dir"),
+    "env.id unknown": ({"env": {"id": "NoSuchHeli-v0"}}, "NoSuchHeli-v0"),
+    "model.params missing": ({"model": {"params": "no/such/model.json"}}, "model.json"),
+}
+
+
+@pytest.mark.parametrize("name", list(EVAL_REFUSED))
+def test_bad_eval_option_is_refused_in_one_line(name, learned_dir, tmp_path):
+    from heli_torch.workflows.evaluate import run_eval
+
+    over, word = EVAL_REFUSED[name]
+    with pytest.raises((CommandError, ValueError, FileNotFoundError)) as e:
+        run_eval(_eval_cfg(learned_dir, tmp_path / "ev", over))
+    msg = str(e.value)
+    assert word in msg and "\n" not in msg.strip(), f"{name}: {msg!r}"
+    assert not (tmp_path / "ev" / "metrics.json").exists()
+
+
+# ----------------------------------------------------------------------------- diagnose.py (refusals; the runs: tests/test_discrepancy*.py)
+
+DIAGNOSE_REFUSED = {
+    "model.source=simulator": ({"model": {"source": "simulator"}}, "model.source"),
+    "model.source=file without params": ({"model": {"source": "file"}}, "model.params"),
+    "model.source=env without env.id": ({"model": {"source": "env"}}, "env.id"),
+    "holdout=1.5": ({"holdout": 1.5}, "holdout"),
+    "horizon_s=0": ({"horizon_s": 0.0}, "horizon_s"),
+    "selection.min_gian": ({"selection": {"min_gian": 0.1}}, "min_gian"),
+    "an unknown key": ({"dta": {"root": "x"}}, "dta"),
+    "demo.episodes=six": ({"demo": {"episodes": "six"}}, "episodes"),
+}
+
+
+@pytest.mark.parametrize("name", list(DIAGNOSE_REFUSED))
+def test_bad_diagnose_option_is_refused_in_one_line(name, tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from diagnose import run_diagnose
+
+    over, word = DIAGNOSE_REFUSED[name]
+    with pytest.raises((CommandError, ValueError)) as e:
+        run_diagnose(_merge({"out_dir": str(tmp_path / "dg")}, over))
+    msg = str(e.value)
+    assert word in msg and "\n" not in msg.strip(), f"{name}: {msg!r}"
+    assert not (tmp_path / "dg").exists()
