@@ -132,7 +132,7 @@ def test_quaternion_norm_stays_one_over_many_steps():
     x = _random_states(8, g)
     x[:, 10:13] *= 3.0
     u = torch.rand(8, 4, generator=g, dtype=D) * 2 - 1
-    for _ in range(10_000):
+    for _ in range(2_000):  # 20 s of fast rotation; the norm is restored every step, so more steps test nothing new
         x = m.step(x, u, 0.01)
     assert torch.isfinite(x).all()
     assert (x[:, 6:10].norm(dim=-1) - 1).abs().max() < 1e-12
@@ -146,7 +146,7 @@ def test_integrator_reaches_order_four():
     u = torch.tensor([[0.1, -0.05, 0.02, 0.3]], dtype=D).expand(3, 4)
     T = 1.0
     ref = x0
-    n_ref = 4096
+    n_ref = 1024  # its own error, ~(1/1024)^4, is 4096x below the finest step's below
     for _ in range(n_ref):
         ref = m.step(ref, u, T / n_ref)
     errs, hs = [], []
