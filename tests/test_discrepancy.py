@@ -318,6 +318,45 @@ def test_backward_retest_drops_a_term_that_stood_in_for_a_missing_one():
     assert [k[0] for k in sel.terms] == ["recording_latency"]
 
 
+def _two_value_design(c_a: float, c_b: float):
+    """A fixed-baseline design whose one term (``actuator_lag``, sign +1) has two grid
+    values: residual ``y = c_a x_a + c_b x_b + noise`` on ``acc_p`` with independent
+    columns ``x_a`` (value 0.03) and ``x_b`` (value 0.08), so with ``|c_a| > |c_b|`` the
+    value 0.03 has the better CV and its coefficient has the sign of ``c_a``."""
+    from heli_torch.discrepancy.design import Design
+
+    g = torch.Generator().manual_seed(0)
+    K, M = 2, 400
+    xa, xb = (torch.randn(K, M, generator=g, dtype=torch.float64) for _ in range(2))
+    X = torch.zeros(K, M, 9, 2, dtype=torch.float64)
+    X[..., 3, 0], X[..., 3, 1] = xa, xb
+    Y = torch.zeros(K, M, 9, dtype=torch.float64)
+    Y[..., 3] = c_a * xa + c_b * xb + 0.1 * torch.randn(K, M, generator=g, dtype=torch.float64)
+    seg = (torch.arange(M)[None, :] // 100 + 4 * torch.arange(K)[:, None]).long()
+    return Design(Y=Y, X=X, valid=torch.ones(K, M, dtype=torch.bool), sigma=torch.ones(9, dtype=torch.float64),
+                  blocks={("actuator_lag", 0.03): (0, 1), ("actuator_lag", 0.08): (1, 1)},
+                  quat_c=torch.zeros(K, M, 4, dtype=torch.float64), t_c=torch.arange(M, dtype=torch.float64),
+                  regime={}, seg=seg, dt=0.1, window=1, consts=CONSTS, n_segments=4 * K, refit=False)  # fmt: skip
+
+
+def test_backward_retest_re_chooses_only_values_that_pass_the_acceptance_tests():
+    """The value with the better CV has an unphysical sign (y = -x_a + x_b / 2): the
+    forward step accepts 0.08; the re-test must keep it there, not move it to 0.03 (which
+    fails the sign test) and remove the term. With y = +x_a + x_b / 2 it does move to 0.03."""
+    a, b = ("actuator_lag", 0.03), ("actuator_lag", 0.08)
+    d = _two_value_design(-1.0, 0.5)
+    st = _Stepwise(d, SelectionOptions())
+    assert not st.test([a], a)[0] and st.accepts([], [b], b)[0]  # the construction holds
+    assert st.gains([], [a], "actuator_lag")[0] > st.gains([], [b], "actuator_lag")[0]
+    sel = select_terms(d, None, SelectionOptions())
+    assert sel.terms == [b], (sel.terms, sel.history)
+    for c_a, want in ((-1.0, b), (1.0, a)):
+        st = _Stepwise(_two_value_design(c_a, 0.5), SelectionOptions())
+        st.chosen, removed = [b], set()
+        _backward(st, removed, {}, [])
+        assert st.chosen == [want] and not removed, (c_a, st.chosen, removed)
+
+
 def _noisy(fl, std=(0.01, 0.02, 0.005), seed=0):
     g = torch.Generator().manual_seed(seed)
     s = fl.states.clone()

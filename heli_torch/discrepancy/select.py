@@ -37,7 +37,8 @@ pilot's correlation of inputs with the state does not predict held-out blocks.
 (Deviation from instrumental variables: not used; the block CV plays their role.)
 
 **Backward re-test.** After each acceptance every term in the model is tested again
-with all the others in: its ``eta`` re-chosen on the grid, then the same tests
+with all the others in: its ``eta`` re-chosen on the grid (the best CV among the values
+that pass every acceptance test, else the value it has), then the same tests
 against the model without it (for a refinement, the model with the term it refined);
 a term that fails is removed (the weakest first, then the test repeats) and never
 re-enters. A term that was accepted only because another effect was missing (a
@@ -311,6 +312,12 @@ class _Stepwise:
             rest.append(self.replaced[key[0]])
         return rest
 
+    def accepts(self, without: list, with_: list, key) -> tuple[bool, float]:
+        """Every acceptance test of ``key`` in the model ``with_`` against ``without``
+        (module docstring): CV gain, materiality, physical signs and Wald; with the CV gain."""
+        g, g_in = self.gains(without, with_, key[0])
+        return g >= self.o.min_gain and g_in >= self.o.min_gain and self.test(with_, key)[0], g
+
     def test(self, keys: list, key) -> tuple[bool, Tensor, float]:
         """Physical signs and Wald test of ``key``'s coefficients in the model ``keys``."""
         cols = self.d.columns(keys)
@@ -361,11 +368,7 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
         for g, key, base in scores:
             if g < opts.min_gain:
                 break
-            g_in = st.gains(st.chosen, base + [key], key[0])[1]
-            if g_in < opts.min_gain:  # immaterial: explains less than min_gain of the baseline residual there
-                continue
-            ok, _, _ = st.test(base + [key], key)
-            if ok:
+            if st.accepts(st.chosen, base + [key], key)[0]:
                 accepted = (g, key, base)
                 break
         if accepted is None:
@@ -408,21 +411,24 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
 
 def _backward(st: _Stepwise, removed: set, gain: dict, history: list) -> None:
     """Re-test every term of the model with all the others in (module docstring):
-    re-choose its ``eta``, then drop the weakest failing term, until all pass."""
-    d, o = st.d, st.o
+    re-choose its ``eta`` (the best CV among the grid values that pass every acceptance
+    test of the forward step, else the value it has), then drop the weakest failing term,
+    until all pass."""
+    d = st.d
     changed = True
     while changed and st.chosen:
         changed = False
-        for i, key in enumerate(list(st.chosen)):  # eta re-chosen with the others in
+        for key in list(st.chosen):  # eta re-chosen with the others in
             others = [k for k in st.chosen if k != key]
-            best = min((k for k in d.blocks if k[0] == key[0]), key=lambda k: float(st.cv(others + [k])[_rows_of(key[0])].sum()))
+            without, rows = st.without(key), _rows_of(key[0])
+            grid = sorted((k for k in d.blocks if k[0] == key[0]), key=lambda k: float(st.cv(others + [k])[rows].sum()))
+            best = next((k for k in grid if st.accepts(without, others + [k], k)[0]), key)
             if best != key:
                 st.chosen = [best if k == key else k for k in st.chosen]
                 history.append([{"term": key[0], "eta": best[1], "re_chosen_from": key[1]}])
         fails = []
         for key in st.chosen:
-            g, g_in = st.gains(st.without(key), st.chosen, key[0])
-            ok = g >= o.min_gain and g_in >= o.min_gain and st.test(st.chosen, key)[0]
+            ok, g = st.accepts(st.without(key), st.chosen, key)
             gain[key[0]] = g
             if not ok:
                 fails.append((g, key))
