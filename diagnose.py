@@ -41,9 +41,7 @@ def run_diagnose(cfg: dict) -> dict:
 
     cfg = asdict(typed(DiagnoseConfig, cfg, "diagnose"))  # unknown keys and wrong types: one line
     model = cfg.get("model") or {}
-    src = model.get("source", "identify")
-    if src not in ("identify", "file", "sim", "env"):
-        raise CommandError(f"model.source must be identify, file, sim or env; got {src!r}")
+    src = model["source"]  # one of identify, file, sim, env (DiagnoseModel checks it)
     sel = cfg.get("selection") or {}
     known = set(vars(SelectionOptions()))
     if set(sel) - known:

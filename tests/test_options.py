@@ -107,7 +107,7 @@ def test_documented_train_option_runs(name, demos, tmp_path, monkeypatch):
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # model.params paths are relative to the project, as in the README
     root, s = demos
     over, check = RUNS[name]
-    typed(TrainConfig, {k: v for k, v in over.items()})  # the schema accepts it
+    typed(TrainConfig, over)  # the schema accepts it
     out = tmp_path / "o"
     summary = run_train(_cfg(root, out, over))
     assert np.isfinite(summary["objective"]).all()

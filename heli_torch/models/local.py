@@ -130,9 +130,7 @@ def fit_local_models(
     cfg = config or LocalModelConfig()
     if cfg.sigma_s <= 0:
         raise ValueError(f"sigma_s must be > 0 s, got {cfg.sigma_s}")
-    cv = isinstance(cfg.ridge, str)
-    if cv and cfg.ridge != "cv":
-        raise ValueError(f"ridge must be a number of samples >= 0 or 'cv', got {cfg.ridge!r}")
+    cv = isinstance(cfg.ridge, str)  # "cv" (LocalModelConfig refuses any other string)
     if cv and state.shape[0] < 2:
         raise ValueError("ridge='cv' needs at least 2 demos (leave-one-demo-out)")
     sources = [AlignedRecording(state, action, lengths, tau, dt), *extra]

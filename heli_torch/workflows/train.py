@@ -292,7 +292,7 @@ def _local_model_config(d: dict | None):
 # --------------------------------------------------------------------------- model.learn=true (issue 13)
 
 
-def learnable_model(model, lcfg: TrajectoryLearningConfig, flag):
+def learnable_model(model, lcfg: TrajectoryLearningConfig):
     """``model.learn=true``: the selected crude model's parameters become trainable and
     trajectory learning learns them with the trajectory (``learn_model``: gradient steps
     on the smoother's likelihood inside EM, heli_torch.inference.learning)."""
@@ -300,8 +300,6 @@ def learnable_model(model, lcfg: TrajectoryLearningConfig, flag):
 
     from ..dynamics import CrudeModel
 
-    if not isinstance(flag, bool):
-        raise CommandError(f"model.learn must be true or false, got {flag!r}")
     if type(model) is not CrudeModel:
         raise CommandError(f"model.learn=true learns the crude model's parameters; the selected model is a {type(model).__name__}")
     learnable = CrudeModel(model.params, rotor=model.rotor, omega0=model.omega0, learnable=True, dtype=model.theta.dtype)
@@ -381,7 +379,7 @@ def run_train(cfg: dict) -> dict:
     lcfg = learning_config(c.learning, priors, dtype)
     resume = c.resume
     if learn_model:
-        model, lcfg = learnable_model(model, lcfg, learn_model)
+        model, lcfg = learnable_model(model, lcfg)
 
     ckpt_path = out / CHECKPOINT
     resume_state = None
@@ -409,7 +407,7 @@ def run_train(cfg: dict) -> dict:
     )
     fits = _demo_report(demos, learned)
     dropped = []
-    if keep_best is not None and keep_best < len(demos):
+    if keep_best is not None:  # fewer than the demos (refused above otherwise)
         # the paper learned from the pilot's best 5 of 10: rank by fit, learn again from the best
         order = sorted(range(len(demos)), key=lambda k: fits[k]["fit_ratio"])
         keep = sorted(order[:keep_best])
