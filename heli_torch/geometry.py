@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "so3_left_jacobian_inv",
     "quat_mul",
     "quat_conj",
     "quat_rotate",
@@ -189,3 +190,20 @@ def quat_angle_between(q1: Tensor, q2: Tensor) -> Tensor:
     """Geodesic angle (rad) between two rotations, in ``[0, pi]``."""
     d = (q1 * q2).sum(-1).abs().clamp(max=1.0)
     return 2 * torch.acos(d)
+
+
+def so3_left_jacobian_inv(e: Tensor) -> Tensor:
+    """``J_l^{-1}(e) = I - 1/2 [e]x + (1/th^2 - (1 + cos th) / (2 th sin th)) [e]x^2``,
+    with the series ``1/12 + th^2/720`` for the last coefficient near zero.
+    ``log(exp(a) exp(e)) = e + J_l^{-1}(e) a + O(a^2)``."""
+    th2 = (e * e).sum(-1)
+    small = th2 < 1e-8
+    th = torch.sqrt(torch.where(small, torch.ones_like(th2), th2))
+    coef = torch.where(
+        small,
+        1.0 / 12 + th2 / 720,
+        1.0 / torch.where(small, torch.ones_like(th2), th2) - (1 + torch.cos(th)) / (2 * th * torch.sin(th)),
+    )
+    eye = torch.eye(3, dtype=e.dtype, device=e.device)
+    S2 = e[..., :, None] * e[..., None, :] - th2[..., None, None] * eye  # [e]x^2 = e e^T - |e|^2 I
+    return eye - 0.5 * skew(e) + coef[..., None, None] * S2

@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .geometry import quat_exp, quat_log, quat_mul, quat_conj, quat_normalize
+from .geometry import quat_exp, quat_log, quat_mul, quat_conj, quat_normalize, so3_left_jacobian_inv
 
 GRAVITY = 9.80665  # m/s^2, standard gravity, +down in NED
 
@@ -69,7 +69,7 @@ __all__ = [
     "GRAVITY", "STATE_DIM", "TANGENT_DIM", "CONTROL_DIM", "ROTOR_STATE_DIM",
     "POS", "VEL", "QUAT", "RATE", "OMEGA", "T_POS", "T_VEL", "T_ROT", "T_RATE",
     "STATE_NAMES", "TANGENT_NAMES", "CONTROL_NAMES", "ACCEL_NAMES",
-    "boxplus", "boxminus", "make_state", "hover_state", "split_state", "tangent_dim",
+    "boxplus", "boxminus", "retraction_jacobian", "make_state", "hover_state", "split_state", "tangent_dim",
 ]  # fmt: skip
 
 
@@ -117,6 +117,15 @@ def boxminus(x1: Tensor, x0: Tensor) -> Tensor:
     """
     dphi = quat_log(quat_mul(quat_conj(x0[..., QUAT]), x1[..., QUAT]))
     return torch.cat((x1[..., :6] - x0[..., :6], dphi, x1[..., 10:] - x0[..., 10:]), dim=-1)
+
+
+def retraction_jacobian(a: Tensor, b: Tensor) -> Tensor:
+    """``d[(a [+] d) [-] b] / dd`` at d = 0 on the attitude block ``(..., 3, 3)``:
+    with ``phi = log(q_b^-1 q_a)``, ``log(exp(phi) exp(d)) = phi + J_r^{-1}(phi) d +
+    O(d^2)`` and ``J_r^{-1}(phi) = J_l^{-1}(-phi)``. Every other entry of the
+    Jacobian is the identity (vector parts add), so this block is all of it."""
+    phi = quat_log(quat_mul(quat_conj(b[..., QUAT]), a[..., QUAT]))
+    return so3_left_jacobian_inv(-phi)
 
 
 def normalize_state(x: Tensor) -> Tensor:

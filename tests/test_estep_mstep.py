@@ -151,3 +151,54 @@ def test_em_raises_when_the_smoother_fails(monkeypatch, smoother):
     with pytest.raises(RuntimeError, match="factorisation failed at iteration 0"):
         learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(),
                          TrajectoryLearningConfig(max_iters=2, smoother=smoother))  # fmt: skip
+
+
+@pytest.mark.parametrize("bias,drift,soft", [(True, True, False), (False, True, True), (True, False, False)])
+def test_structured_observations_and_slot_moments_equal_the_per_slot_sums(bias, drift, soft):
+    """build_observations forms J_t, h_t, yy from each demo's fixed map plus the attitude
+    correction, and the M-step sums E[r r^T] per demo the same way: both against the
+    plain per-slot sums over the slot Jacobians H (sum_slots w H^T Lam H, ...), at
+    large attitude errors, a full observation covariance and uneven (soft) weights."""
+    from heli_torch.inference.mstep import _slot_second_moments, demo_second_moments, observation_second_moment
+    from heli_torch.inference.observations import build_observations, slots_from_tau
+    from heli_torch.inference.trajectory import HiddenTrajectory, Layout
+    from heli_torch.state import boxplus
+
+    g = torch.Generator().manual_seed(11)
+    K, N, T = 3, 9, 14
+    lay = Layout(K, bias=bias, drift=drift)
+    n = lay.dim
+    s = boxplus(torch.tensor([0, 0, -5, 1, 0, 0, 1, 0, 0, 0, 0, 0, 0], dtype=D).expand(T, 13), 0.9 * torch.randn(T, 12, generator=g, dtype=D))
+    z = HiddenTrajectory(s, torch.randn(T, 4, generator=g, dtype=D), torch.randn(T, 6, generator=g, dtype=D),
+                         torch.randn(K, T, 3, generator=g, dtype=D))  # fmt: skip
+    ds = boxplus(s[:N].expand(K, N, 13), 0.7 * torch.randn(K, N, 12, generator=g, dtype=D))
+    tau = torch.stack([torch.sort(torch.randperm(T, generator=g)[:N]).values for _ in range(K)])
+    slots = slots_from_tau(ds, torch.randn(K, N, 4, generator=g, dtype=D), torch.randn(K, N, 6, generator=g, dtype=D), tau, T)
+    if soft:
+        slots.w = slots.w * (0.2 + torch.rand(T, K, generator=g, dtype=D))
+    rows = 22 if bias else 16
+    Sigma = _spd((), rows, g, 0.3)
+    L = torch.linalg.cholesky(Sigma)
+    obs = build_observations(z, slots, lay, L, [])
+    # the plain sums over slots
+    Lam = torch.cholesky_inverse(L)
+    J = torch.zeros(T, n, n, dtype=D)
+    h = torch.zeros(T, n, dtype=D)
+    yy = torch.zeros((), dtype=D)
+    for m in range(obs.slot_t.shape[0]):
+        Hf = torch.zeros(rows, n, dtype=D)
+        Hf[:, obs.slot_cols[m]] = obs.slot_H[m, :rows]
+        t, w, r = obs.slot_t[m], obs.slot_w[m], obs.slot_r[m, :rows]
+        J[t] += w * Hf.T @ Lam @ Hf
+        h[t] += w * Hf.T @ Lam @ r
+        yy += w * r @ Lam @ r
+    assert not torch.allclose(obs.slot_H[:, 6:9, 6:9], torch.eye(3, dtype=D).expand_as(obs.slot_H[:, 6:9, 6:9]), atol=0.05)
+    torch.testing.assert_close(obs.J, J, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(obs.h, h, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(obs.yy, yy, rtol=1e-10, atol=1e-10)
+    mean = 0.3 * torch.randn(T, n, generator=g, dtype=D)
+    cov = _spd((T,), n, g, 0.2)
+    ref = _slot_second_moments(obs, mean, cov, rows) * obs.slot_w[:, None, None]
+    per_demo = torch.stack([ref[obs.slot_k == k].sum(0) for k in range(K)])
+    torch.testing.assert_close(demo_second_moments(obs, mean, cov, rows, K), per_demo, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(observation_second_moment(obs, mean, cov, rows)[0], ref.sum(0), rtol=1e-10, atol=1e-10)

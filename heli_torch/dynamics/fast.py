@@ -212,34 +212,44 @@ class CrudeKernel:
         return torch.cat((xn[..., :6], q / q.norm(dim=-1, keepdim=True), xn[..., 10:]), -1)
 
     # ---- native linearisation ------------------------------------------------------------
-    def linearize_fd(self, x: Tensor, u: Tensor, dt: float, t: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor] | None:
+    def linearize_fd(
+        self, x: Tensor, u: Tensor, dt: float, t: Tensor | None = None, bias: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor] | tuple[Tensor, Tensor, Tensor, Tensor] | None:
         """:func:`heli_torch.control.linearize_fd` natively: tangent Jacobians of the step by
         central differences, ``A e_j ~ (f(x [+] h e_j) [-] f(x) - f(x [+] (-h e_j)) [-] f(x)) / 2h``
         with ``h = eps^(1/3)`` (truncation ``O(h^2)``, ~1e-10 relative in float64).
 
         ``x (N, n)``, ``u (N, m)``, ``t (N,)`` -> ``(x_next (N, n), A (N, n-1, n-1),
         B (N, n-1, m))``, or None where the native code cannot run (see
-        :meth:`closed_loop_rollout`)."""
-        if not self._native_ok(x, u):
+        :meth:`closed_loop_rollout`). With ``bias (N, nb)`` (the paper's beta_t, added to
+        the predicted accelerations as in :meth:`DynamicsModel.derivative`, nb <= the
+        model's acceleration count) the step is ``f(x, u, beta)`` and its Jacobian
+        ``G (N, n-1, nb)`` in beta is returned fourth."""
+        if not self._native_ok(x, u) or (bias is not None and not self._native_ok(bias)):
             return None
         lib = _native()
         N, n = x.shape
         m = u.shape[-1]
         if n != self.state_dim or m != 4 or u.shape[0] != N:
             return None
+        nb = 0 if bias is None else bias.shape[-1]
+        if bias is not None and (bias.shape[0] != N or not 1 <= nb <= self.state_dim - 7):
+            return None
         tt = torch.zeros(N, dtype=torch.int64) if t is None else torch.as_tensor(t).to(torch.int64).expand(N)
         xc, uc, tc = x.contiguous(), u.to(x.dtype).contiguous(), tt.contiguous()
+        bc = None if bias is None else bias.to(x.dtype).contiguous()
         th = self.theta.to(x.dtype).contiguous()
         xn = x.new_empty(N, n)
         A = x.new_empty(N, n - 1, n - 1)
         Bm = x.new_empty(N, n - 1, m)
+        G = None if bias is None else x.new_empty(N, n - 1, nb)
         h = torch.finfo(x.dtype).eps ** (1.0 / 3.0)
         fn = lib.linearize_f64 if x.dtype == torch.float64 else lib.linearize_f32
         p = ctypes.c_void_p
-        fn(N, n, m, self.T, th.shape[-1], int(self.rotor), self.omega0, float(dt), h,
-           p(th.data_ptr()), p(tc.data_ptr()), p(xc.data_ptr()), p(uc.data_ptr()),
-           p(xn.data_ptr()), p(A.data_ptr()), p(Bm.data_ptr()))  # fmt: skip
-        return xn, A, Bm
+        ptr = lambda a: None if a is None else p(a.data_ptr())  # noqa: E731
+        fn(N, n, m, nb, self.T, th.shape[-1], int(self.rotor), self.omega0, float(dt), h,
+           ptr(th), ptr(tc), ptr(xc), ptr(uc), ptr(bc), ptr(xn), ptr(A), ptr(Bm), ptr(G))  # fmt: skip
+        return (xn, A, Bm) if G is None else (xn, A, Bm, G)
 
     @staticmethod
     def _native_ok(*ts: Tensor) -> bool:

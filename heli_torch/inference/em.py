@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..state import boxminus, boxplus
+from ..state import boxminus, boxplus, retraction_jacobian
 from .alignment import estimate_step_probs, soft_alignment_posterior
 from .alignment_step import alignment_cost, alignment_view, hard_alignment_step, monotone_round
 from .extended import InformationObservations, extended_smoother_information
@@ -109,6 +109,59 @@ def z_dynamics(model: DynamicsModel, layout: Layout, dt: float) -> Callable[[Ten
 
 
 ATTITUDE = slice(6, 9)  # the tangent entries where boxplus is not addition
+
+
+def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
+    """The ``jacobian`` hook of :func:`~.extended.linearize_dynamics` for
+    :func:`z_dynamics`: the same ``(f(x_a), r0, E_a)`` from the block structure of
+    z and the crude model's native central differences, or None where those cannot
+    run (no native code, autograd on the parameters, not a 13-state crude model, or a
+    device other than the CPU): then the forward-mode code runs.
+
+    With x_a = zbar_t, x_b = zbar_{t+1}, y = f(s_a [+] ds, u_a + du, beta_a + dbeta)
+    and its step e = y [-] f(s_a, u_a, beta_a) ~ A ds + B du + G dbeta (the native
+    differences, :meth:`~heli_torch.dynamics.fast.CrudeKernel.linearize_fd`), the residual
+    r = x_b [-] f(x_a [+] d) has, in the first ``active`` columns:
+
+        state rows:  position, velocity, rates  -[A B G];
+                     attitude  M [A B G]_att,  M = d/de log((q_f exp(e))^-1 q_b) at 0
+        control and bias rows: -I (random walks); drift rows: 0,
+
+    with phi = log(q_f^-1 q_b), the SO(3) Jacobian ``M = -J_l^{-1}(phi)``
+    (:func:`~heli_torch.geometry.so3_left_jacobian_inv`; D_c, the inverse right Jacobian,
+    comes from :func:`heli_torch.state.retraction_jacobian`). The generic path differentiates the whole
+    augmented step in 22 directions by forward mode: ~10x slower on the airshow."""
+    from ..dynamics.fast import fast_kernel
+    from ..geometry import so3_left_jacobian_inv
+
+    k = layout.base
+
+    def jac(x_a: Tensor, x_b: Tensor, t: Tensor):
+        if x_a.ndim != 2 or x_a.device.type != "cpu" or model.state_dim != 13:
+            return None
+        kern = fast_kernel(model, x_a.dtype, x_a.device)
+        if kern is None or kern.time_varying and t is None:
+            return None
+        s_a = x_a[:, :13].contiguous()
+        bias = x_a[:, 17:23].contiguous() if layout.bias else None
+        lin = kern.linearize_fd(s_a, x_a[:, 13:17].contiguous(), dt, t, bias)
+        if lin is None:
+            return None
+        fs, A, Bm = lin[:3]
+        ABG = torch.cat((A, Bm) if bias is None else (A, Bm, lin[3]), -1)  # (T-1, 12, k)
+        fa = torch.cat((fs, x_a[:, 13:]), -1)
+        r0 = z_boxminus(x_b, fa)
+        M = -so3_left_jacobian_inv(r0[:, ATTITUDE])  # r0's attitude: log(q_f^-1 q_b)
+        if not torch.isfinite(M).all():  # |phi| = pi exactly
+            return None
+        n = layout.dim
+        Ea = x_a.new_zeros(x_a.shape[0], n, k)
+        Ea[:, :12] = -ABG
+        Ea[:, ATTITUDE] = M @ ABG[:, ATTITUDE]
+        Ea[:, 12:k, 12:k] = -torch.eye(k - 12, dtype=x_a.dtype)
+        return fa, r0, Ea
+
+    return jac
 
 # old private names (benchmarks/bench_trajectory.py imports the first)
 _hard_alignment_step = hard_alignment_step
@@ -251,6 +304,7 @@ def learn_trajectory(
     use_info = cfg.smoother == "information" or (cfg.smoother == "auto" and dev.type == "cpu")
     method = "information" if use_info else "parallel"
     f_z = z_dynamics(model, layout, dt_h)
+    z_jac = z_jacobian(model, layout, dt_h)
     x_init0 = pack(z_init0, layout)[0]
 
     def e_step(z: HiddenTrajectory, slots, passes: int = 1):
@@ -267,6 +321,7 @@ def learn_trajectory(
             r = extended_smoother_information(
                 f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
                 iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
+                jacobian=z_jac, retraction_jacobian=retraction_jacobian,
             )  # fmt: skip
         return r, r.observations.extra
 

@@ -91,6 +91,10 @@ __all__ = [
 ]
 
 Fn = Callable[[Tensor, Tensor], Tensor]
+# jacobian(x_a, x_b, t) -> (f(x_a), x_b [-] f(x_a), E_a) or None (see linearize_dynamics)
+DynamicsJacobian = Callable[[Tensor, Tensor, Tensor], "tuple[Tensor, Tensor, Tensor] | None"]
+# retraction_jacobian(a, b) -> d[(a [+] d) [-] b]/dd at 0 on the curved block
+RetractionJacobian = Callable[[Tensor, Tensor], Tensor]
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -206,6 +210,15 @@ def _jacobian(fn: Callable[..., Tensor], *points: Tensor) -> Tensor:
     return cols.movedim(0, -1).contiguous()
 
 
+def _small_matmul(A: Tensor, B: Tensor) -> Tensor:
+    """``A @ B`` for a tiny inner size (the 3x3 attitude blocks): a sum of broadcast
+    products, several times faster than batched matmul over many tiny matrices."""
+    out = A[..., :, 0, None] * B[..., 0, None, :]
+    for j in range(1, A.shape[-1]):
+        out = out + A[..., :, j, None] * B[..., j, None, :]
+    return out
+
+
 def _embed(d: Tensor, where: slice, n: int) -> Tensor:
     """``d (..., k)`` placed at ``where`` of a zero ``(..., n)`` vector (differentiable,
     vmap-safe: no in-place writes)."""
@@ -237,6 +250,8 @@ def linearize_dynamics(
     *,
     active: int | None = None,
     curved: slice | None = None,
+    jacobian: "DynamicsJacobian | None" = None,
+    retraction_jacobian: "RetractionJacobian | None" = None,
 ) -> TangentDynamics:
     """The tangent dynamics ``dx_{t+1} = F_t dx_t + c_t + D_t^{-1} w_t`` about ``nominal
     (*B, T, nx)`` (module docstring), all t at once.
@@ -254,6 +269,18 @@ def linearize_dynamics(
         boxplus, boxminus: manifold ops, None for plain vectors (then nx = n).
         active: k <= n, see the module docstring (None: all n).
         curved: slice of the tangent where boxplus is not addition (None: all of it).
+        jacobian: optional ``jacobian(x_a, x_b, t) -> (f(x_a), r0, E_a)`` or None, the
+            same quantities the forward-mode code computes (``x_a = nominal[..., :-1,
+            :]``, ``x_b = nominal[..., 1:, :]``; ``r0 = x_b [-] f(x_a)``; ``E_a (..., n,
+            k)`` the first ``active`` columns of E) by a faster route that knows f
+            (trajectory learning's native central differences of the crude model,
+            :func:`heli_torch.inference.em.z_jacobian`). Returning None (e.g. under
+            autograd) uses the forward-mode code. Manifold states only.
+        retraction_jacobian: optional ``(a, b) -> d[(a [+] d) [-] b]/dd`` at d = 0 on the
+            ``curved`` block, in closed form (for the helicopter state the inverse right
+            Jacobian of SO(3), :func:`heli_torch.state.retraction_jacobian`); it gives D_c
+            (and D0 in :func:`linearize_prior`) instead of forward mode, which costs
+            ~50 ms per call on tiny inputs.
 
     Returns:
         :class:`TangentDynamics`.
@@ -276,26 +303,49 @@ def linearize_dynamics(
         F = Fa if k == n else torch.cat((Fa, torch.cat((Fa.new_zeros(*Fa.shape[:-2], k, n - k), eye_p.expand(*Fa.shape[:-2], n - k, n - k)), -2)), -1)
         return TangentDynamics(F, fa - x_b, Q, None, None)
     cs = _curved_slice(curved, n)
-    fa = f(x_a, t1)
-    r0 = boxminus(x_b, fa)  # (*B, T-1, n)
-    Ea = _jacobian(lambda d: boxminus(x_b, f(boxplus(x_a, _embed(d, slice(0, k), n)), t1)), x_a.new_zeros(*x_a.shape[:-1], k))
-    if k < n:  # carried entries: r = (x_b + d1) - (x_a + d0) there, nothing else depends on them
-        Ep = torch.cat((Ea.new_zeros(*Ea.shape[:-2], k, n - k), -eye_p.expand(*Ea.shape[:-2], n - k, n - k)), -2)
-        E = torch.cat((Ea, Ep), -1)
+    fast = None if jacobian is None else jacobian(x_a, x_b, t1)
+    if fast is not None:
+        fa, r0, Ea = fast
     else:
-        E = Ea
-    kc = cs.stop - cs.start
-    Dc = _jacobian(lambda d: boxminus(boxplus(x_b, _embed(d, cs, n)), fa)[..., cs], x_a.new_zeros(*x_a.shape[:-1], kc))
-    F = -_unmap(Dc, cs, E)
-    c = -_unmap(Dc, cs, r0.unsqueeze(-1)).squeeze(-1)
+        fa = f(x_a, t1)
+        r0 = boxminus(x_b, fa)  # (*B, T-1, n)
+        Ea = _jacobian(lambda d: boxminus(x_b, f(boxplus(x_a, _embed(d, slice(0, k), n)), t1)), x_a.new_zeros(*x_a.shape[:-1], k))
+    Dc = _retraction_block(x_b, fa, boxplus, boxminus, cs, n, retraction_jacobian)
+    # D = I except the block Dc on cs, so with Di = Dc^{-1}:
+    #   F = -D^{-1} E:            rows outside cs: -E;  rows cs: -Di E[cs]
+    #   c = -D^{-1} r0:           likewise
+    #   Q' = D^{-1} Q D^{-T}:     Q outside rows/columns cs; rows cs: X = Di Q[cs, :],
+    #                             columns cs: X^T, block (cs, cs): Di Q[cs, cs] Di^T
+    # (the carried entries k.. of E: -I on their own rows, the promise of ``active``)
+    Di = torch.linalg.inv(Dc)
+    # (written into fresh tensors from sources that are not modified afterwards: autograd)
+    F = Ea.new_zeros(*Ea.shape[:-2], n, n)
+    F[..., :k] = -Ea
+    if k < n:
+        F[..., k:, k:] = eye_p
+    F[..., cs, :k] = -_small_matmul(Di, Ea[..., cs, :])
+    c = -r0.clone()
+    c[..., cs] = -_small_matmul(Di, r0[..., cs, None])[..., 0]
     Qf = Q.expand(*torch.broadcast_shapes(Q.shape[:-3], Dc.shape[:-3]), T - 1, n, n)
-    Qt = _sym(_unmap(Dc, cs, _unmap(Dc, cs, Qf).mT))  # D^-1 Q D^-T
+    X = _small_matmul(Di, Qf[..., cs, :])  # (..., kc, n)
+    X = torch.cat((X[..., : cs.start], _sym(_small_matmul(X[..., cs], Di.mT)), X[..., cs.stop :]), -1)
+    Qt = Qf.clone()
+    Qt[..., cs, :] = X
+    Qt[..., :, cs] = X.mT
     return TangentDynamics(F, c, Qt, Dc, cs)
+
+
+def _retraction_block(a: Tensor, b: Tensor, boxplus, boxminus, cs: slice, n: int, closed_form=None) -> Tensor:
+    """``d[(a [+] d) [-] b]/dd`` at d = 0 on the block ``cs``: ``closed_form(a, b)`` when
+    given, else forward mode."""
+    if closed_form is not None:
+        return closed_form(a, b)
+    return _jacobian(lambda d: boxminus(boxplus(a, _embed(d, cs, n)), b)[..., cs], a.new_zeros(*a.shape[:-1], cs.stop - cs.start))
 
 
 def linearize_prior(
     x0: Tensor, P0: Tensor, xbar0: Tensor, boxplus: Callable | None = None, boxminus: Callable | None = None,
-    *, curved: slice | None = None,
+    *, curved: slice | None = None, retraction_jacobian: "RetractionJacobian | None" = None,
 ) -> tuple[Tensor, Tensor]:
     """The prior ``x_0 = x0 [+] u``, ``u ~ N(0, P0)``, in the tangent at ``xbar0``:
     ``dx_0 ~ N(m0, P0')`` with ``D0 = d [(xbar0 [+] d) [-] x0] / d d``, ``m0 = -D0^{-1}
@@ -305,11 +355,10 @@ def linearize_prior(
     if boxplus is None:
         return x0 - xbar0, P0
     cs = _curved_slice(curved, n)
-    kc = cs.stop - cs.start
     batch = torch.broadcast_shapes(x0.shape[:-1], xbar0.shape[:-1])
     xb0 = xbar0.expand(*batch, xbar0.shape[-1])
     x0b = x0.expand(*batch, x0.shape[-1])
-    D0 = _jacobian(lambda d: boxminus(boxplus(xb0, _embed(d, cs, n)), x0b)[..., cs], xb0.new_zeros(*batch, kc))
+    D0 = _retraction_block(xb0, x0b, boxplus, boxminus, cs, n, retraction_jacobian)
     u0 = boxminus(xb0, x0b)
     m0 = -_unmap(D0, cs, u0.unsqueeze(-1)).squeeze(-1)
     P0f = P0.expand(*batch, n, n)
@@ -424,6 +473,8 @@ def extended_smoother_information(
     curved: slice | None = None,
     method: str = "information",
     timings: dict[str, float] | None = None,
+    jacobian: "DynamicsJacobian | None" = None,
+    retraction_jacobian: "RetractionJacobian | None" = None,
 ) -> ExtendedSmootherResult:
     """Iterated extended smoother with the observations in information form (module
     docstring): per linearisation, :func:`linearize_dynamics` and :func:`linearize_prior`
@@ -435,7 +486,8 @@ def extended_smoother_information(
         observe: ``observe(xbar (T, nx)) -> InformationObservations`` at that nominal.
         x0: (nx,) prior mean; P0: (n, n); Q: (T-1|1, n, n) process noise of w_t.
         nominal: (T, nx) first linearisation point, T >= 2.
-        boxplus, boxminus, active, curved: as :func:`linearize_dynamics`.
+        boxplus, boxminus, active, curved, jacobian, retraction_jacobian: as
+            :func:`linearize_dynamics`.
         iterations, tol: as :func:`extended_smoother`.
         method: ``"information"`` (:func:`~.kalman.information_smoother`, native on
             CPU without autograd) or ``"parallel"`` (J_t compressed to rows, then the
@@ -460,8 +512,9 @@ def extended_smoother_information(
     clock = time.perf_counter
     for it in range(1, iterations + 1):
         t0 = clock()
-        dyn = linearize_dynamics(f, nominal, Q, boxplus, boxminus, active=active, curved=curved)
-        m0, P0t = linearize_prior(x0, P0, nominal[0], boxplus, boxminus, curved=curved)
+        dyn = linearize_dynamics(f, nominal, Q, boxplus, boxminus, active=active, curved=curved, jacobian=jacobian,
+                                 retraction_jacobian=retraction_jacobian)  # fmt: skip
+        m0, P0t = linearize_prior(x0, P0, nominal[0], boxplus, boxminus, curved=curved, retraction_jacobian=retraction_jacobian)
         t1 = clock()
         obs = observe(nominal)
         t2 = clock()

@@ -384,29 +384,74 @@ def _slot_second_moments(obs: Observations, mean, cov, rows: int) -> Tensor:
     return res[:, :, None] * res[:, None, :] + Hm @ cov_c @ Hm.transpose(-1, -2)
 
 
+def demo_second_moments(obs: Observations, mean, cov, rows: int, K: int | None = None) -> Tensor:
+    """``sum_{slots of demo k} w E[(r0 - H dz)(.)^T]`` per demo, ``(K, rows, rows)``: what
+    :func:`_slot_second_moments` gives, summed, without forming it per slot.
+
+    With H = A_k + E (:func:`~.observations.build_observations`: A_k demo k's fixed map,
+    E only on the attitude block, ``dJ = J_l^{-1}(e) - I``) and C_t the smoothed
+    covariance at the slot's step,
+
+        E[(r0 - H dz)(.)^T] = res res^T + A_k C A_k^T + E C A_k^T + A_k C E^T + E C E^T,
+
+    ``res = r0 - H m_t``. The sum of the second term is ``A_k (sum_t W_kt C_t) A_k^T``
+    (one product over t); the others touch the attitude rows / columns only. ``K``: the
+    number of demos (default: from the drift columns, else the largest slot demo + 1)."""
+    from .observations import ATT_ROWS, _mm3, demo_maps
+
+    tt, kk, w = obs.slot_t, obs.slot_k, obs.slot_w
+    T, n = mean.shape
+    if K is None:
+        K = (n - rows) // 3 if n > rows else (int(kk.max()) + 1 if kk.numel() else 1)
+    A = demo_maps(rows, n, K, mean)  # (K, rows, n)
+    Hm = obs.slot_H[:, :rows]
+    res = obs.slot_r[:, :rows] - (Hm @ mean[tt[:, None], obs.slot_cols][:, :, None])[..., 0]  # (M, rows)
+    onehot = torch.nn.functional.one_hot(kk, K).to(mean.dtype) * w[:, None]  # (M, K)
+    # sum_m w res res^T per demo
+    R = torch.einsum("mk,mi,mj->kij", onehot, res, res)
+    Wkt = mean.new_zeros(K, T).index_put_((kk, tt), w, accumulate=True)
+    Csum = (Wkt @ cov.reshape(T, n * n)).reshape(K, n, n)
+    S = R + A @ Csum @ A.mT
+    dJ = Hm[:, ATT_ROWS, ATT_ROWS] - torch.eye(3, dtype=mean.dtype, device=mean.device)
+    Catt = cov[tt, ATT_ROWS, :]  # (M, 3, n): C_t's attitude rows
+    Gm = Catt[:, :, :rows]  # C[att] A_k^T: the shared columns, demo k's drift added to the position ones
+    if n > rows:
+        dcols = rows + 3 * kk[:, None, None] + torch.arange(3, device=kk.device)
+        Gm = torch.cat((Gm[:, :, :3] + Catt.gather(2, dcols.expand(-1, 3, 3)), Gm[:, :, 3:]), 2)
+    X = _mm3(dJ, Gm)  # (M, 3, rows): rows att of E C A^T
+    Y = _mm3(_mm3(dJ, Gm[:, :, ATT_ROWS]), dJ.mT)  # E C E^T on the attitude block
+    Xk = torch.einsum("mk,mir->kir", onehot, X)
+    Yk = torch.einsum("mk,mij->kij", onehot, Y)
+    S = S.clone()
+    S[:, ATT_ROWS, :] += Xk
+    S[:, :, ATT_ROWS] += Xk.mT
+    S[:, ATT_ROWS, ATT_ROWS] += Yk
+    return S
+
+
 def observation_second_moment(obs: Observations, mean, cov, rows: int, demo_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``sum_slots (w / s_k) E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
     the slot count ``sum w`` (``obs.slot_w`` already carries ``1 / s_k``, the per-demo
     noise scale of :func:`demo_noise_scales`, when ``demo_scale`` is given): the M-step
     ``Sigma^(y) = (1 / n) sum_slots E[r r^T] / s_k`` of ``Sigma^(y)_k = s_k Sigma^(y)``."""
-    S = _slot_second_moments(obs, mean, cov, rows)
+    S = demo_second_moments(obs, mean, cov, rows).sum(0)
     w = obs.slot_w
     n = w.sum() if demo_scale is None else (w * demo_scale[obs.slot_k]).sum()
-    return (S * w[:, None, None]).sum(0), n
+    return S, n
 
 
 def demo_noise_scales(obs: Observations, mean, cov, Sigma_y: Tensor, demo_scale: Tensor, rows: int) -> Tensor:
     """M-step of the per-demo observation noise scale ``s_k`` in ``Sigma^(y)_k = s_k
     Sigma^(y)`` (a demo flown worse than the others is trusted less):
     ``s_k = sum_{slots of k} w tr(Sigma^(y)^-1 E[r r^T]) / (rows sum w)``, then divided by
-    their geometric mean (``Sigma^(y)`` holds the common scale). ``(K,)``."""
-    S = _slot_second_moments(obs, mean, cov, rows)
-    Li = torch.linalg.inv(torch.linalg.cholesky(Sigma_y[:rows, :rows]))
-    e = (Li @ S @ Li.T).diagonal(dim1=-2, dim2=-1).sum(-1)  # tr(Sigma^-1 E[r r^T]) per slot
-    w = obs.slot_w * demo_scale[obs.slot_k]  # the alignment's weights (without 1/s_k)
+    their geometric mean (``Sigma^(y)`` holds the common scale). ``(K,)``. (``obs.slot_w``
+    carries ``1 / s_k``: the alignment's weights are ``slot_w s_k``.)"""
     K = demo_scale.shape[0]
-    num = torch.zeros(K, dtype=e.dtype, device=e.device).index_add_(0, obs.slot_k, w * e)
-    den = torch.zeros(K, dtype=e.dtype, device=e.device).index_add_(0, obs.slot_k, w) * rows
+    Sk = demo_second_moments(obs, mean, cov, rows, K) * demo_scale[:, None, None]  # weights slot_w s_k
+    Li = torch.linalg.inv(torch.linalg.cholesky(Sigma_y[:rows, :rows]))
+    num = (Li @ Sk @ Li.T).diagonal(dim1=-2, dim2=-1).sum(-1)  # sum_slots w tr(Sigma^-1 E[r r^T]) per demo
+    w = obs.slot_w * demo_scale[obs.slot_k]
+    den = torch.zeros(K, dtype=num.dtype, device=num.device).index_add_(0, obs.slot_k, w) * rows
     s = num / den.clamp(min=1e-12)
     s = torch.where(den > 0, s, torch.ones_like(s)).clamp(min=1e-6)
     return s / s.log().mean().exp()

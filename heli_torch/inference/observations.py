@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..geometry import quat_conj, quat_log, quat_mul, quat_normalize, quat_rotate_inv
+from ..geometry import quat_conj, quat_log, quat_mul, quat_normalize, quat_rotate_inv, so3_left_jacobian_inv
 from ..state import QUAT, RATE, VEL, boxplus
 from .priors import Prior
 from .trajectory import OBS_DIM, HiddenTrajectory, Layout
@@ -58,25 +58,6 @@ def observed_bias(model: DynamicsModel, state: Tensor, action: Tensor, dt: float
     valid = mask[:, 1:] & mask[:, :-1]
     g = torch.where(valid[..., None], g, torch.zeros_like(g))
     return torch.cat((g, torch.zeros_like(g[:, :1])), 1)
-
-
-def so3_left_jacobian_inv(e: Tensor) -> Tensor:
-    """``J_l^{-1}(e) = I - 1/2 [e]x + (1/th^2 - (1 + cos th) / (2 th sin th)) [e]x^2``,
-    with the series ``1/12 + th^2/720`` for the last coefficient near zero.
-    ``log(exp(a) exp(e)) = e + J_l^{-1}(e) a + O(a^2)``."""
-    from ..geometry import skew
-
-    th2 = (e * e).sum(-1)
-    small = th2 < 1e-8
-    th = torch.sqrt(torch.where(small, torch.ones_like(th2), th2))
-    coef = torch.where(
-        small,
-        1.0 / 12 + th2 / 720,
-        1.0 / torch.where(small, torch.ones_like(th2), th2) - (1 + torch.cos(th)) / (2 * th * torch.sin(th)),
-    )
-    S = skew(e)
-    eye = torch.eye(3, dtype=e.dtype, device=e.device)
-    return eye - 0.5 * S + coef[..., None, None] * (S @ S)
 
 
 @dataclass
@@ -258,6 +239,30 @@ def _prior_rows(z: HiddenTrajectory, priors: list[tuple[Prior, Tensor, Tensor]],
     return torch.cat(ys, 1), torch.cat(Hs, 1), torch.cat(ms, 1)
 
 
+ATT_ROWS = slice(6, 9)  # the attitude rows of a slot's residual (and tangent columns)
+
+
+def demo_maps(rows: int, n: int, K: int, like: Tensor) -> Tensor:
+    """``A_k (K, rows, n)``: a slot's observation Jacobian on the tangent without its
+    attitude correction (:func:`_demo_residuals`): the identity from each of the
+    ``rows`` residual rows to its shared block (the first ``rows`` tangent entries), and,
+    when the tangent has drift columns after them (``n > rows``: 3 per demo), demo k's
+    drift added to the position rows."""
+    A = like.new_zeros(K, rows, n)
+    i = torch.arange(rows, device=like.device)
+    A[:, i, i] = 1.0
+    if n > rows:
+        for k in range(K):
+            A[k, i[:3], rows + 3 * k + i[:3]] = 1.0
+    return A
+
+
+def _mm3(A: Tensor, B: Tensor) -> Tensor:
+    """``A @ B`` with an inner size of 3, as broadcast products (batched matmul of
+    many tiny matrices is slow)."""
+    return A[..., :, 0, None] * B[..., 0, None, :] + A[..., :, 1, None] * B[..., 1, None, :] + A[..., :, 2, None] * B[..., 2, None, :]
+
+
 def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs_chol: Tensor, priors) -> Observations:
     """Assemble the whitened observation model in information form.
 
@@ -271,18 +276,36 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     n = layout.dim
     r, H, tt, kk, w, cols = _demo_residuals(z, slots, layout)
     rows = OBS_DIM if layout.bias else 16
-    sw = w.sqrt()[:, None]
-    yw = torch.linalg.solve_triangular(obs_chol, r[:, :rows, None], upper=False)[..., 0] * sw
-    Hw = torch.linalg.solve_triangular(obs_chol, H[:, :rows, :], upper=False) * sw[..., None]
-    # J_t[cols, cols] += H'^T H', h_t[cols] += H'^T y' on each slot's c columns only
-    c = cols.shape[1]
-    J = r.new_zeros(T, n, n).index_put_(
-        (tt[:, None, None].expand(-1, c, c), cols[:, :, None].expand(-1, c, c), cols[:, None, :].expand(-1, c, c)),
-        Hw.transpose(-1, -2) @ Hw, accumulate=True,
-    )  # fmt: skip
-    h = r.new_zeros(T, n).index_put_((tt[:, None].expand(-1, c), cols), (Hw.transpose(-1, -2) @ yw[..., None])[..., 0], accumulate=True)
+    # With Lam = Sigma^(y)^-1, J_t = sum_slots w H^T Lam H, h_t = sum_slots w H^T Lam r0,
+    # yy = sum_slots w r0^T Lam r0. A slot's H (on the tangent) is A_k + E: A_k the
+    # fixed map of demo k (identity on the shared blocks, its drift added to the
+    # position rows: demo_maps) and E only on the attitude block, E = J_l^{-1}(e) - I.
+    # So J_t = sum_k W_kt A_k^T Lam A_k (one product over t) plus attitude rows and
+    # columns per slot, never a (slots, c, c) product or scatter.
+    Lam = torch.cholesky_inverse(obs_chol)
+    Lam = 0.5 * (Lam + Lam.mT)
+    A = demo_maps(rows, n, K, r)  # (K, rows, n)
+    Wkt = r.new_zeros(K, T).index_put_((kk, tt), w, accumulate=True)
+    G = A.mT @ Lam @ A  # (K, n, n)
+    J = (Wkt.T @ G.reshape(K, n * n)).reshape(T, n, n)
+    dJ = H[:, ATT_ROWS, ATT_ROWS] - torch.eye(3, dtype=r.dtype, device=r.device)  # (M, 3, 3)
+    AtL = (A.mT @ Lam[:, ATT_ROWS])[kk]  # (M, n, 3): A_k^T Lam[:, att]
+    X = _mm3(AtL, dJ) * w[:, None, None]  # (M, n, 3): w A^T Lam E on the attitude columns
+    Y = _mm3(_mm3(dJ.mT, Lam[ATT_ROWS, ATT_ROWS].expand_as(dJ)), dJ) * w[:, None, None]  # w E^T Lam E
+    Jatt = r.new_zeros(T, n, 3).index_add_(0, tt, X)
+    J[:, :, ATT_ROWS] += Jatt
+    J[:, ATT_ROWS, :] += Jatt.mT
+    J[:, ATT_ROWS, ATT_ROWS] += r.new_zeros(T, 3, 3).index_add_(0, tt, Y)
+    Lr = r[:, :rows] @ Lam  # (M, rows)
+    # A_k^T Lam r0 (+ its drift columns) + E^T Lam r0 on the attitude
+    hm = torch.cat((Lr[:, : ATT_ROWS.start], Lr[:, ATT_ROWS] + (dJ.mT @ Lr[:, ATT_ROWS, None])[..., 0], Lr[:, ATT_ROWS.stop :],
+                    Lr.new_zeros(Lr.shape[0], n - rows)), 1)  # fmt: skip
+    if layout.drift:
+        hm = hm.index_put((torch.arange(hm.shape[0], device=hm.device)[:, None], layout.base + 3 * kk[:, None] + torch.arange(3, device=hm.device)),
+                          Lr[:, :3], accumulate=True)  # fmt: skip
+    h = r.new_zeros(T, n).index_add_(0, tt, hm * w[:, None])
     nrows = torch.zeros(T, dtype=torch.long, device=r.device).index_add_(0, tt, torch.full_like(tt, rows))
-    yy = (yw * yw).sum()
+    yy = (w * (r[:, :rows] * Lr).sum(-1)).sum()
     py, pH, pm = _prior_rows(z, priors, layout)
     if py.shape[1]:
         pHm = pH * pm[..., None]

@@ -132,7 +132,7 @@ KERNELS: dict[str, Kernel] = {
     "crude": Kernel(
         "crude", ("crude.c",), (), ("-O2", "-ffp-contract=off"),
         {**{f"rollout_{s}": (None, [_I] * 8 + [_D] * 2 + [_P] * 13) for s in ("f64", "f32")},
-         **{f"linearize_{s}": (None, [_I] * 6 + [_D] * 3 + [_P] * 7) for s in ("f64", "f32")},
+         **{f"linearize_{s}": (None, [_I] * 7 + [_D] * 3 + [_P] * 9) for s in ("f64", "f32")},
          **{f"step_{s}": (None, [_I] * 5 + [_D] * 2 + [_P] * 5) for s in ("f64", "f32")}},
     ),  # fmt: skip
     "lqr": Kernel(

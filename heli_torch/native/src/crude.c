@@ -7,8 +7,8 @@
 #define GRAV 9.80665
 
 #define DEFINE_ROLLOUT(REAL, SUFFIX)                                                        \
-static void accel_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,         \
-                           REAL omega0, REAL *a) {                                          \
+static void accel_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int nb,          \
+                           const REAL *th, int rotor, REAL omega0, REAL *a) {               \
     REAL qw = x[6], ux = -x[7], uy = -x[8], uz = -x[9];     /* R(q)^T v = rot(conj q) v */  \
     REAL vx = x[3], vy = x[4], vz = x[5];                                                   \
     REAL tx = 2 * (uy * vz - uz * vy), ty = 2 * (uz * vx - ux * vz), tz = 2 * (ux * vy - uy * vx); \
@@ -27,11 +27,12 @@ static void accel_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rot
         a[6] = th[18] + th[19] * x[13] + th[20] * u[3]                                      \
              + th[21] * (REAL)sqrt(ub * ub + vb * vb + (REAL)1e-12)                         \
              + th[22] * (u[0] * u[0] + u[1] * u[1]) + th[23] * wb;                          \
+    for (int ib = 0; ib < nb; ib++) a[ib] = a[ib] + bias[ib];   /* a + beta (base.py) */    \
 }                                                                                           \
-static void deriv_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,         \
-                           REAL omega0, REAL *xd) {                                         \
+static void deriv_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int nb,          \
+                           const REAL *th, int rotor, REAL omega0, REAL *xd) {              \
     REAL a[7];                                                                              \
-    accel_##SUFFIX(x, u, th, rotor, omega0, a);                                             \
+    accel_##SUFFIX(x, u, bias, nb, th, rotor, omega0, a);                                   \
     REAL qw = x[6], qx = x[7], qy = x[8], qz = x[9], p = x[10], q = x[11], r = x[12];       \
     REAL tx = 2 * (qy * a[2] - qz * a[1]), ty = 2 * (qz * a[0] - qx * a[2]), tz = 2 * (qx * a[1] - qy * a[0]); \
     xd[0] = x[3]; xd[1] = x[4]; xd[2] = x[5];                                               \
@@ -45,21 +46,25 @@ static void deriv_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rot
     xd[10] = a[3]; xd[11] = a[4]; xd[12] = a[5];                                            \
     if (rotor) xd[13] = a[6];                                                               \
 }                                                                                           \
-static void rk4_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,           \
-                         REAL omega0, int n, REAL dt, REAL *out) {                          \
+static void rk4b_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int nb,           \
+                          const REAL *th, int rotor, REAL omega0, int n, REAL dt, REAL *out) { \
     REAL k1[14], k2[14], k3[14], k4[14], xs[14];                                            \
     REAL h2 = (REAL)0.5 * dt, h6 = dt / (REAL)6.0;                                          \
     int i;                                                                                  \
-    deriv_##SUFFIX(x, u, th, rotor, omega0, k1);                                            \
+    deriv_##SUFFIX(x, u, bias, nb, th, rotor, omega0, k1);                                            \
     for (i = 0; i < n; i++) xs[i] = x[i] + h2 * k1[i];                                      \
-    deriv_##SUFFIX(xs, u, th, rotor, omega0, k2);                                           \
+    deriv_##SUFFIX(xs, u, bias, nb, th, rotor, omega0, k2);                                           \
     for (i = 0; i < n; i++) xs[i] = x[i] + h2 * k2[i];                                      \
-    deriv_##SUFFIX(xs, u, th, rotor, omega0, k3);                                           \
+    deriv_##SUFFIX(xs, u, bias, nb, th, rotor, omega0, k3);                                           \
     for (i = 0; i < n; i++) xs[i] = x[i] + dt * k3[i];                                      \
-    deriv_##SUFFIX(xs, u, th, rotor, omega0, k4);                                           \
+    deriv_##SUFFIX(xs, u, bias, nb, th, rotor, omega0, k4);                                           \
     for (i = 0; i < n; i++) out[i] = x[i] + h6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);   \
     REAL nq = (REAL)sqrt(out[6] * out[6] + out[7] * out[7] + out[8] * out[8] + out[9] * out[9]); \
     for (i = 6; i < 10; i++) out[i] = out[i] / nq;                                          \
+}                                                                                           \
+static void rk4_##SUFFIX(const REAL *x, const REAL *u, const REAL *th, int rotor,           \
+                         REAL omega0, int n, REAL dt, REAL *out) {                          \
+    rk4b_##SUFFIX(x, u, 0, 0, th, rotor, omega0, n, dt, out);                               \
 }                                                                                           \
 static void boxminus_##SUFFIX(const REAL *x1, const REAL *x0, int n, REAL *d) {             \
     int i;                                                                                  \
@@ -133,32 +138,41 @@ static void boxplus_##SUFFIX(const REAL *x, const REAL *dx, int n, REAL *y) {   
     y[9] = w1 * c2 + a1 * b2 - b1 * a2 + c1 * w2;                                           \
     for (i = 10; i < n; i++) y[i] = x[i] + dx[i - 1];                                       \
 }                                                                                           \
-void linearize_##SUFFIX(int N, int n, int m, int T, int P, int rotor, double omega0,        \
+/* Central differences in the tangent of the state, the controls and (bias != 0) the nb    \
+   acceleration biases beta (the paper's bias terms, added to the predicted accelerations): \
+   A (N, d, d), Bm (N, d, m), G (N, d, nb) of f(x [+] dx, u + du, beta + db) [-] f(x, u, beta). */ \
+void linearize_##SUFFIX(int N, int n, int m, int nb, int T, int P, int rotor, double omega0, \
                         double dt, double h, const REAL *theta, const int64_t *tau,         \
-                        const REAL *x, const REAL *u, REAL *xn, REAL *A, REAL *Bm) {        \
-    int d = n - 1, D = d + m, r, j, i, sgn;                                                 \
-    REAL dx[16], xp[14], up[8], yp[14], e[2][16];                                           \
+                        const REAL *x, const REAL *u, const REAL *bias, REAL *xn, REAL *A,  \
+                        REAL *Bm, REAL *G) {                                                \
+    int d = n - 1, D = d + m + nb, r, j, i, sgn;                                            \
+    REAL dx[16], xp[14], up[8], bp[8], yp[14], e[2][16];                                    \
     for (r = 0; r < N; r++) {                                                               \
         const REAL *xr = x + (int64_t)r * n, *ur = u + (int64_t)r * m;                      \
+        const REAL *br = nb ? bias + (int64_t)r * nb : 0;                                   \
         int64_t t = tau[r];                                                                 \
         t = t < 0 ? 0 : (t > T - 1 ? T - 1 : t);                                            \
         const REAL *th = theta + t * P;                                                     \
         REAL *xo = xn + (int64_t)r * n;                                                     \
-        rk4_##SUFFIX(xr, ur, th, rotor, (REAL)omega0, n, (REAL)dt, xo);                     \
+        rk4b_##SUFFIX(xr, ur, br, nb, th, rotor, (REAL)omega0, n, (REAL)dt, xo);            \
         for (j = 0; j < D; j++) {                                                           \
             for (sgn = 0; sgn < 2; sgn++) {                                                 \
                 REAL hs = sgn == 0 ? (REAL)h : -(REAL)h;                                    \
                 for (i = 0; i < d; i++) dx[i] = 0;                                          \
                 for (i = 0; i < m; i++) up[i] = ur[i];                                      \
-                if (j < d) dx[j] = hs; else up[j - d] = ur[j - d] + hs;                     \
+                for (i = 0; i < nb; i++) bp[i] = br[i];                                     \
+                if (j < d) dx[j] = hs;                                                      \
+                else if (j < d + m) up[j - d] = ur[j - d] + hs;                             \
+                else bp[j - d - m] = br[j - d - m] + hs;                                    \
                 boxplus_##SUFFIX(xr, dx, n, xp);                                            \
-                rk4_##SUFFIX(xp, up, th, rotor, (REAL)omega0, n, (REAL)dt, yp);             \
+                rk4b_##SUFFIX(xp, up, bp, nb, th, rotor, (REAL)omega0, n, (REAL)dt, yp);    \
                 boxminus_##SUFFIX(yp, xo, n, e[sgn]);                                       \
             }                                                                               \
             for (i = 0; i < d; i++) {                                                       \
                 REAL v = (e[0][i] - e[1][i]) / (2 * (REAL)h);                               \
                 if (j < d) A[((int64_t)r * d + i) * d + j] = v;                             \
-                else Bm[((int64_t)r * d + i) * m + (j - d)] = v;                            \
+                else if (j < d + m) Bm[((int64_t)r * d + i) * m + (j - d)] = v;             \
+                else G[((int64_t)r * d + i) * nb + (j - d - m)] = v;                        \
             }                                                                               \
         }                                                                                   \
     }                                                                                       \
