@@ -60,6 +60,15 @@ def test_structured_process_second_moment_equals_the_dense_one():
     dense_D = _dense_second_moment(F, c, mean, cov, cross, Dfull)
     got = process_second_moment(F, c, mean, cov, cross, dyn_rows=3, D=Dc, curved=cs)
     torch.testing.assert_close(got, dense_D, rtol=1e-10, atol=1e-12)
+    # dyn_cols: the first rows zero after column k (trajectory learning: no drift in the dynamics)
+    Fk = F.clone()
+    Fk[:, :3, 4:] = 0
+    res = kalman_smoother(LinearGaussianSSM(Fk, c, Q, H, e, R, m0, P0), y)
+    mean, cov, cross = res.mean, res.cov, res.cross_cov
+    for Dm, Dd, crv in ((None, None, None), (Dc, Dfull, cs)):
+        dense = _dense_second_moment(Fk, c, mean, cov, cross, Dd)
+        got = process_second_moment(Fk, c, mean, cov, cross, dyn_rows=3, D=Dm, curved=crv, dyn_cols=4)
+        torch.testing.assert_close(got, dense, rtol=1e-10, atol=1e-12)
 
 
 def _posterior_entropy(cov, cross):

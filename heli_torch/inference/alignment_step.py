@@ -75,7 +75,8 @@ def alignment_cost(z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var:
 
 
 def alignment_cost_banded(
-    z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout, start: Tensor, width: int, rows: int = 256
+    z: HiddenTrajectory, demo_state, demo_action, gamma, obs_var: Tensor, layout: Layout, start: Tensor, width: int, rows: int = 256,
+    weight: Tensor | None = None,
 ):
     """:func:`alignment_cost` on a band: ``values[k, j, w] = C[k, j, start[k, j] + w]``,
     ``w < width``, returned as :class:`~heli_torch.inference.alignment.BandedCost`
@@ -89,6 +90,7 @@ def alignment_cost_banded(
     Args:
         start: (K, N) long first hidden step of each row's window, ``0 <= start <= T - width``.
         width: W, cells per row.
+        weight: (K,) optional factor on each demo's cost (applied in the same pass).
     """
     fy, fz = _alignment_features(z, demo_state, demo_action, gamma, obs_var, layout)
     K, N, _ = fy.shape
@@ -101,6 +103,7 @@ def alignment_cost_banded(
     out = fy.new_empty(K, N, width)
     w = torch.arange(width, device=fy.device)
     lo_all, hi_all = start.cpu(), (start + width).cpu()
+    half = [0.5] * K if weight is None else (0.5 * weight.detach().cpu().double()).tolist()
     for k in range(K):
         for j0 in range(0, N, rows):
             j1 = min(N, j0 + rows)
@@ -110,7 +113,7 @@ def alignment_cost_banded(
             blk = out[k, j0:j1]
             torch.gather(M, 1, idx, out=blk)
             blk.mul_(-2.0).add_(ny[k, j0:j1, None]).add_(nz[k, a:b][idx])
-            blk.clamp_(min=0).mul_(0.5)
+            blk.clamp_(min=0).mul_(half[k])
     return BandedCost(out, start, T)
 
 
@@ -171,9 +174,7 @@ def hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, le
             return hard_align(C, log_d, lengths, start="fixed", end="fixed")
         W = 2 * band + 1
         start = (center - band).clamp(0, T - W)
-        C = alignment_cost_banded(z, state, action, gamma, obs_var, layout, start, W)
-        if weight is not None:
-            C = C._replace(values=C.values * weight[:, None, None])
+        C = alignment_cost_banded(z, state, action, gamma, obs_var, layout, start, W, weight=weight)
         try:
             res = hard_align(C, log_d, lengths, start="fixed", end="fixed")
         except ValueError:  # no path inside the band (cannot happen around a previous alignment)

@@ -125,7 +125,8 @@ def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
 
         state rows:  position, velocity, rates  -[A B G];
                      attitude  M [A B G]_att,  M = d/de log((q_f exp(e))^-1 q_b) at 0
-        control and bias rows: -I (random walks); drift rows: 0,
+        control, bias and drift rows: -I on their own columns (random walks; only
+                     the 12 state rows are returned),
 
     with phi = log(q_f^-1 q_b), the SO(3) Jacobian ``M = -J_l^{-1}(phi)``
     (:func:`~heli_torch.geometry.so3_left_jacobian_inv`; D_c, the inverse right Jacobian,
@@ -154,12 +155,8 @@ def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
         M = -so3_left_jacobian_inv(r0[:, ATTITUDE])  # r0's attitude: log(q_f^-1 q_b)
         if not torch.isfinite(M).all():  # |phi| = pi exactly
             return None
-        n = layout.dim
-        Ea = x_a.new_zeros(x_a.shape[0], n, k)
-        Ea[:, :12] = -ABG
-        Ea[:, ATTITUDE] = M @ ABG[:, ATTITUDE]
-        Ea[:, 12:k, 12:k] = -torch.eye(k - 12, dtype=x_a.dtype)
-        return fa, r0, Ea
+        Es = torch.cat((-ABG[:, : ATTITUDE.start], M @ ABG[:, ATTITUDE], -ABG[:, ATTITUDE.stop :]), 1)
+        return fa, r0, Es  # the state rows; the rest of z are random walks
 
     return jac
 
@@ -350,7 +347,8 @@ def learn_trajectory(
         # ---------------- M-step
         t0 = time.perf_counter()
         if cfg.learn_noise:
-            Sq = process_second_moment(dyn.F, dyn.c, sm.mean, sm.cov, sm.cross_cov, dyn_rows=layout.S.stop, D=dyn.D, curved=dyn.curved)
+            Sq = process_second_moment(dyn.F, dyn.c, sm.mean, sm.cov, sm.cross_cov, dyn_rows=layout.S.stop, D=dyn.D,
+                                       curved=dyn.curved, dyn_cols=layout.base)  # fmt: skip
             Q_new = tie_process_noise(Sq, T - 1, layout, cfg.covariance == "full", floors)
             if layout.drift and not cfg.learn_drift_noise:
                 for k in range(K):

@@ -272,7 +272,9 @@ def linearize_dynamics(
         jacobian: optional ``jacobian(x_a, x_b, t) -> (f(x_a), r0, E_a)`` or None, the
             same quantities the forward-mode code computes (``x_a = nominal[..., :-1,
             :]``, ``x_b = nominal[..., 1:, :]``; ``r0 = x_b [-] f(x_a)``; ``E_a (..., n,
-            k)`` the first ``active`` columns of E) by a faster route that knows f
+            k)`` the first ``active`` columns of E, or only its first r rows ``(..., r,
+            k)`` when the rows after them are random walks, -I on their own columns)
+            by a faster route that knows f
             (trajectory learning's native central differences of the crude model,
             :func:`heli_torch.inference.em.z_jacobian`). Returning None (e.g. under
             autograd) uses the forward-mode code. Manifold states only.
@@ -319,9 +321,14 @@ def linearize_dynamics(
     # (the carried entries k.. of E: -I on their own rows, the promise of ``active``)
     Di = torch.linalg.inv(Dc)
     # (written into fresh tensors from sources that are not modified afterwards: autograd)
+    r = Ea.shape[-2]  # < n: rows r.. of E are -I on their own columns (random walks)
+    if not (r == n or cs.stop <= r <= k):
+        raise ValueError(f"jacobian: E_a must have all {n} rows, or r rows with {cs.stop} <= r <= active = {k}; got {r}")
     F = Ea.new_zeros(*Ea.shape[:-2], n, n)
-    F[..., :k] = -Ea
-    if k < n:
+    F[..., :r, :k] = -Ea
+    if r < n:
+        F[..., r:, r:].diagonal(dim1=-2, dim2=-1).fill_(1.0)
+    elif k < n:
         F[..., k:, k:] = eye_p
     F[..., cs, :k] = -_small_matmul(Di, Ea[..., cs, :])
     c = -r0.clone()

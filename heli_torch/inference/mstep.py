@@ -265,7 +265,7 @@ def expected_log_likelihood(stats: NoiseStatistics, Q: Tensor, R: Tensor, P0: Te
 
 def process_second_moment(
     F: Tensor, c: Tensor, mean: Tensor, cov: Tensor, cross: Tensor, dyn_rows: int | None = None,
-    D: Tensor | None = None, curved: slice | None = None,
+    D: Tensor | None = None, curved: slice | None = None, dyn_cols: int | None = None,
 ) -> Tensor:
     """``sum_t E[w_t w_t^T]``, ``w_t = D_t e_t``, ``e_t = dx_{t+1} - F_t dx_t - c_t``, under
     the smoothed posterior (no batch dims), ``(n, n)``:
@@ -276,37 +276,54 @@ def process_second_moment(
     differ from the identity's (trajectory learning: the state block; the rest are
     random walks), so with ``F = [Fs; 0 I]``, ``F X = [Fs X; X_{r:}]`` and ``F P F^T =
     [[Fs P Fs^T, (Fs P)_{:, r:}], [., P_{r:, r:}]]``: the products cost r/n of the dense
-    ones (same sums to rounding). ``D (T-1, k, k)`` on ``curved``: the noise map of
+    ones (same sums to rounding). ``dyn_cols = k`` (with ``dyn_rows``): those rows are
+    zero after their first k columns (the state does not depend on the drift), so
+    ``Fs X = Fs_{:, :k} X_{:k}``. ``D (T-1, kc, kc)`` on ``curved``: the noise map of
     :class:`~.extended.TangentDynamics` (identity elsewhere), applied per t on the rows
     and columns it touches: ``(D S D^T)[c, :] = D_c S[c, :]``, ``[c, c] = D_c S[c, c] D_c^T``.
 
     Args:
         F: (T-1, n, n); c: (T-1, n); mean: (T, n); cov: (T, n, n); cross: (T-1, n, n).
     """
-    res = mean[1:] - (F @ mean[:-1, :, None])[..., 0] - c
+    n = F.shape[-1]
     if dyn_rows is None:
+        res = mean[1:] - (F @ mean[:-1, :, None])[..., 0] - c
         FC = F @ cross.transpose(-1, -2)
         S = res[:, :, None] * res[:, None, :] + cov[1:] - FC - FC.transpose(-1, -2) + F @ cov[:-1] @ F.transpose(-1, -2)
         S = S.sum(0)
+
+        def FT(X):  # X F^T
+            return X @ F.transpose(-1, -2)
     else:
         r = dyn_rows
-        Fs = F[:, :r]  # (T-1, r, n)
+        k = n if dyn_cols is None else dyn_cols
+        Fs = F[:, :r, :k]  # (T-1, r, k): the rest of F's first r rows is 0
+        m0 = mean[:-1]
+        res = mean[1:] - torch.cat(((Fs @ m0[:, :k, None])[..., 0], m0[:, r:]), 1) - c
         P = cov[:-1]
-        FsP = Fs @ P  # (T-1, r, n)
+        FsP = Fs @ P[:, :k]  # (T-1, r, n)
         Psum = P.sum(0)
         top = FsP.sum(0)  # (F P F^T)[:r, :] before the [:r, :r] block
-        blk = (FsP @ Fs.transpose(-1, -2)).sum(0)
+        blk = (FsP[..., :k] @ Fs.transpose(-1, -2)).sum(0)
         FPF = torch.cat((torch.cat((blk, top[:, r:]), 1), torch.cat((top[:, r:].T, Psum[r:, r:]), 1)), 0)
         Ct = cross.transpose(-1, -2)
         Csum = Ct.sum(0)
-        FC = torch.cat(((Fs @ Ct).sum(0), Csum[r:]), 0)
+        FC = torch.cat(((Fs @ Ct[:, :k]).sum(0), Csum[r:]), 0)
         S = res.T @ res + cov[1:].sum(0) - FC - FC.T + FPF
+
+        def FT(X):  # X F^T = [X_{:, :k} Fs^T, X_{:, r:}]
+            return torch.cat((X[..., :k] @ Fs.transpose(-1, -2), X[..., r:]), -1)
     if D is None:
         return S
     cs = curved
-    Fc = F[:, cs]  # (T-1, k, n)
-    Sc = (res[:, cs, None] * res[:, None, :] + cov[1:, cs, :] - Fc @ cross.transpose(-1, -2)
-          - cross[:, cs, :] @ F.transpose(-1, -2) + (Fc @ cov[:-1]) @ F.transpose(-1, -2))  # (T-1, k, n): rows cs of E[e e^T]
+    Fc = F[:, cs]  # (T-1, kc, n)
+    if dyn_rows is not None and cs.stop <= dyn_rows:
+        Fck = Fc[..., : (n if dyn_cols is None else dyn_cols)]
+        FcX = lambda X: Fck @ X[:, : Fck.shape[-1]]  # noqa: E731
+    else:
+        FcX = lambda X: Fc @ X  # noqa: E731
+    Sc = (res[:, cs, None] * res[:, None, :] + cov[1:, cs, :] - FcX(cross.transpose(-1, -2))
+          - FT(cross[:, cs, :]) + FT(FcX(cov[:-1])))  # fmt: skip  (T-1, kc, n): rows cs of E[e e^T]
     A = D @ Sc
     rows_c = A.sum(0)  # (k, n) = sum_t D_t S_t[cs, :]
     cc = (A[:, :, cs] @ D.transpose(-1, -2)).sum(0)
@@ -404,15 +421,21 @@ def demo_second_moments(obs: Observations, mean, cov, rows: int, K: int | None =
     if K is None:
         K = (n - rows) // 3 if n > rows else (int(kk.max()) + 1 if kk.numel() else 1)
     A = demo_maps(rows, n, K, mean)  # (K, rows, n)
-    Hm = obs.slot_H[:, :rows]
-    res = obs.slot_r[:, :rows] - (Hm @ mean[tt[:, None], obs.slot_cols][:, :, None])[..., 0]  # (M, rows)
+    # H m_t = A_k m_t + E m_t: the shared entries, demo k's drift on the position rows,
+    # dJ m_t[att] on the attitude rows
+    dJ = obs.slot_att - torch.eye(3, dtype=mean.dtype, device=mean.device)
+    mt = mean[tt]
+    Hm_t = mt[:, :rows].clone()
+    Hm_t[:, ATT_ROWS] += (dJ @ mt[:, ATT_ROWS, None])[..., 0]
+    if n > rows:
+        Hm_t[:, :3] += mt.gather(1, rows + 3 * kk[:, None] + torch.arange(3, device=kk.device))
+    res = obs.slot_r[:, :rows] - Hm_t  # (M, rows)
     onehot = torch.nn.functional.one_hot(kk, K).to(mean.dtype) * w[:, None]  # (M, K)
     # sum_m w res res^T per demo
     R = torch.einsum("mk,mi,mj->kij", onehot, res, res)
     Wkt = mean.new_zeros(K, T).index_put_((kk, tt), w, accumulate=True)
     Csum = (Wkt @ cov.reshape(T, n * n)).reshape(K, n, n)
     S = R + A @ Csum @ A.mT
-    dJ = Hm[:, ATT_ROWS, ATT_ROWS] - torch.eye(3, dtype=mean.dtype, device=mean.device)
     Catt = cov[tt, ATT_ROWS, :]  # (M, 3, n): C_t's attitude rows
     Gm = Catt[:, :, :rows]  # C[att] A_k^T: the shared columns, demo k's drift added to the position ones
     if n > rows:

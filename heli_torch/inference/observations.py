@@ -66,22 +66,30 @@ class Observations:
     ``J_t = sum H_i^T H_i (T, n, n)``, ``h_t = sum H_i^T y_i (T, n)`` over the observed
     rows ``i`` at step t (demo slots and priors), ``rows (T,)`` their number and ``yy =
     sum |y_i|^2``; this is all the smoother needs (see :func:`compress_information`).
-    The slot-level residuals ``r0 (M, 22)``, Jacobians ``H (M, 22, c)`` (unwhitened, on
-    the ``c`` columns ``cols (M, c)`` of the tangent that a slot touches: the shared
-    blocks and its demo's drift; the full Jacobian is zero elsewhere), steps ``t (M,)``
-    and weights ``w (M,)`` are kept for the M-step."""
+    The slot-level residuals ``r0 (M, 22)``, the attitude blocks ``J_l^{-1}(e) (M, 3, 3)``
+    of their Jacobians (:attr:`slot_H`, unwhitened, on the ``c`` columns ``cols (M, c)``
+    of the tangent that a slot touches: the shared blocks and its demo's drift; the
+    full Jacobian is zero elsewhere), steps ``t (M,)`` and weights ``w (M,)`` are kept
+    for the M-step."""
 
     J: Tensor
     h: Tensor
     rows: Tensor
     yy: Tensor
     slot_r: Tensor
-    slot_H: Tensor
+    slot_att: Tensor
     slot_t: Tensor
     slot_w: Tensor
     slot_cols: Tensor
     slot_k: Tensor  # (M,) the demo of each slot
     logdet_R: Tensor  # scalar: sum over observed rows of log det of their noise covariance
+
+    @property
+    def slot_H(self) -> Tensor:
+        """Each slot's Jacobian ``H (M, 22, c)`` on its columns ``slot_cols``: identity
+        blocks (and its demo's drift on the position rows), ``J_l^{-1}(e)`` on the
+        attitude (see :func:`_demo_residuals`); formed on demand."""
+        return _slot_jacobian(self.slot_att, self.slot_cols.shape[1], self.slot_r)
 
 
 @dataclass
@@ -148,7 +156,8 @@ def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
     """Residuals ``r0`` (M, 22) and Jacobians ``H`` (M, 22, c) of every observed slot
     about the nominal ``z``, ``r(dz) = r0 - H dz[cols]``, on the columns ``cols (M, c)``
     it touches (the ``base`` shared ones, then its demo's 3 drift columns), with the
-    slots' (t, k) and weights. Returns ``(r0, H, t, k, w, cols)``."""
+    slots' (t, k) and weights. Returns ``(r0, att, t, k, w, cols)``, ``att (M, 3, 3)`` the
+    attitude block of H (the rest of H is fixed: :attr:`Observations.slot_H`)."""
     tt, kk = (slots.w > 0).nonzero(as_tuple=True)
     y = slots.state[tt, kk]
     s = z.state[tt]
@@ -169,19 +178,24 @@ def _demo_residuals(z: HiddenTrajectory, slots: SlotData, layout: Layout):
     cols = torch.arange(base, device=y.device).expand(M, base)
     if layout.drift:
         cols = torch.cat((cols, base + 3 * kk[:, None] + torch.arange(3, device=y.device)), 1)
-    H = y.new_zeros(M, OBS_DIM, cols.shape[1])
-    eye3 = torch.eye(3, dtype=y.dtype, device=y.device)
-    H[:, 0:3, 0:3] = eye3
-    H[:, 3:6, 3:6] = eye3
-    # log(exp(-dphi) exp(e)) = e - J_l^{-1}(e) dphi
-    H[:, 6:9, 6:9] = so3_left_jacobian_inv(e)
-    H[:, 9:12, 9:12] = eye3
-    H[:, 12:16, layout.U] = torch.eye(4, dtype=y.dtype, device=y.device)
-    if layout.bias:
-        H[:, 16:22, layout.B] = torch.eye(6, dtype=y.dtype, device=y.device)
-    if layout.drift:
-        H[:, 0:3, base : base + 3] = eye3
-    return r, H, tt, kk, slots.w[tt, kk], cols
+    # H on those columns: identity blocks, and log(exp(-dphi) exp(e)) = e - J_l^{-1}(e) dphi
+    att = so3_left_jacobian_inv(e)
+    return r, att, tt, kk, slots.w[tt, kk], cols
+
+
+def _slot_jacobian(att: Tensor, c: int, like: Tensor) -> Tensor:
+    """The slot Jacobians ``H (M, 22, c)`` from their attitude blocks (module layout:
+    position, velocity, attitude, rates, controls, bias rows on the 16 or 22 shared
+    columns, the drift's 3 columns last: c = 16, 19, 22 or 25)."""
+    M = att.shape[0]
+    base = {16: 16, 19: 16, 22: 22, 25: 22}[c]
+    H = like.new_zeros(M, OBS_DIM, c)
+    i = torch.arange(base, device=att.device)
+    H[:, i, i] = 1.0
+    H[:, ATT_ROWS, ATT_ROWS] = att
+    if c > base:
+        H[:, torch.arange(3), base + torch.arange(3)] = 1.0
+    return H
 
 
 def demo_fit(z: HiddenTrajectory, demo_state, demo_action, gamma, tau, layout: Layout) -> list[dict]:
@@ -274,7 +288,7 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     """
     T, K = slots.w.shape
     n = layout.dim
-    r, H, tt, kk, w, cols = _demo_residuals(z, slots, layout)
+    r, att, tt, kk, w, cols = _demo_residuals(z, slots, layout)
     rows = OBS_DIM if layout.bias else 16
     # With Lam = Sigma^(y)^-1, J_t = sum_slots w H^T Lam H, h_t = sum_slots w H^T Lam r0,
     # yy = sum_slots w r0^T Lam r0. A slot's H (on the tangent) is A_k + E: A_k the
@@ -288,11 +302,14 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     Wkt = r.new_zeros(K, T).index_put_((kk, tt), w, accumulate=True)
     G = A.mT @ Lam @ A  # (K, n, n)
     J = (Wkt.T @ G.reshape(K, n * n)).reshape(T, n, n)
-    dJ = H[:, ATT_ROWS, ATT_ROWS] - torch.eye(3, dtype=r.dtype, device=r.device)  # (M, 3, 3)
-    AtL = (A.mT @ Lam[:, ATT_ROWS])[kk]  # (M, n, 3): A_k^T Lam[:, att]
-    X = _mm3(AtL, dJ) * w[:, None, None]  # (M, n, 3): w A^T Lam E on the attitude columns
-    Y = _mm3(_mm3(dJ.mT, Lam[ATT_ROWS, ATT_ROWS].expand_as(dJ)), dJ) * w[:, None, None]  # w E^T Lam E
-    Jatt = r.new_zeros(T, n, 3).index_add_(0, tt, X)
+    dJ = att - torch.eye(3, dtype=r.dtype, device=r.device)  # (M, 3, 3)
+    wB = _mm3(Lam[:, ATT_ROWS].expand(dJ.shape[0], rows, 3), dJ) * w[:, None, None]  # (M, rows, 3): w Lam[:, att] E
+    # A_k^T (w Lam E): the shared rows, and demo k's drift rows from the position ones
+    Jatt = r.new_zeros(T, n, 3)
+    Jatt[:, :rows] = r.new_zeros(T, rows, 3).index_add_(0, tt, wB)
+    if n > rows:
+        Jatt[:, rows:] = r.new_zeros(T, K, 3, 3).index_put_((tt, kk), wB[:, :3], accumulate=True).reshape(T, 3 * K, 3)
+    Y = _mm3(dJ.mT, wB[:, ATT_ROWS])  # w E^T Lam E
     J[:, :, ATT_ROWS] += Jatt
     J[:, ATT_ROWS, :] += Jatt.mT
     J[:, ATT_ROWS, ATT_ROWS] += r.new_zeros(T, 3, 3).index_add_(0, tt, Y)
@@ -319,7 +336,7 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     logdet = 2 * torch.log(torch.diagonal(obs_chol)).sum() * tt.numel() - rows * torch.log(w).sum()
     for (p, v, _), m in zip(priors, _split_prior_masks(pm, priors)):
         logdet = logdet + 2 * math.log(p.sigma) * m.sum()
-    return Observations(J, h, nrows, yy, r, H, tt, w, cols, kk, logdet)
+    return Observations(J, h, nrows, yy, r, att, tt, w, cols, kk, logdet)
 
 
 def _split_prior_masks(pm: Tensor, priors) -> list[Tensor]:
