@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from heli_torch.workflows.common import CommandError
@@ -57,6 +58,21 @@ def test_train_learning_and_local_model_sections_are_the_library_defaults():
     _same(conf["learning"], lib, "learning.")
     assert set(lib) - set(conf["learning"]) == {"priors", "dtype", "learn_model"}  # every option is documented (learn_model: model.learn)
     _same(conf["local_models"], dataclasses.asdict(LocalModelConfig()), "local_models.")
+
+
+def test_controller_defaults_for_untyped_callers_are_the_schema_defaults():
+    """evaluate.make_controller fills what an untyped dict (autorotation, benchmarks)
+    leaves out from ControlOptions, the schema eval.py loads."""
+    from heli_torch.workflows.config import ControlOptions
+    from heli_torch.workflows.evaluate import _weights
+
+    d = ControlOptions()
+    w = _weights({}, torch.float64)
+    q = torch.diagonal(w["Q"]).tolist()
+    assert q == [d.weights["pos"]] * 3 + [d.weights["vel"]] * 3 + [d.weights["att"]] * 3 + [d.weights["rate"]] * 3
+    assert (w["R"], w["S"]) == (d.weights["control"], d.weights["control_rate"])
+    w2 = _weights({"control": {"weights": {"att": 9.0}}}, torch.float64)  # a partial dict keeps the other defaults
+    assert torch.diagonal(w2["Q"]).tolist()[6:9] == [9.0] * 3 and w2["R"] == d.weights["control"]
 
 
 def test_typed_refuses_unknown_keys_and_bad_types():

@@ -34,7 +34,7 @@ def _cfg(root, out, **kw):
         "priors_library": {},
         "learning": {"max_iters": 3},
         "local_models": {"sigma_s": 0.5, "ridge": 20.0},
-        "tensorboard": True,
+        "tensorboard": False,  # its figures cost more than these short runs: test_train_writes_its_outputs turns it on
         "progress": False,
     }
     cfg.update(kw)
@@ -44,7 +44,7 @@ def _cfg(root, out, **kw):
 def test_train_writes_its_outputs(dataset, tmp_path):
     root, s = dataset
     out = tmp_path / "out"
-    summary = run_train(_cfg(root, out))
+    summary = run_train(_cfg(root, out, tensorboard=True))
     for name in ("trajectory/meta/info.json", "alignment.json", "noise.json", "summary.json", "checkpoint.pt", "local_models.json", "local_models.safetensors"):
         assert (out / name).exists(), name
     assert any((out / "tb").iterdir())

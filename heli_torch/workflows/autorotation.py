@@ -255,6 +255,7 @@ def run_autorotation(cfg: dict) -> dict:
     from ..data import load_demos, read_ground_truth, truth_paths
     from ..models.local import LocalModelConfig
     from .common import CommandError, prepare_out_dir, write_json
+    from .config import ControlOptions
     from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
 
     want = list(cfg.get("rows") or ROWS)
@@ -268,7 +269,7 @@ def run_autorotation(cfg: dict) -> dict:
     dtype = torch.float64
     torch.set_num_threads(int(cfg.get("threads") or 1))
     out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
-    dt_c = float((cfg.get("control") or {}).get("dt", 0.05))
+    dt_c = float((cfg.get("control") or {}).get("dt", ControlOptions.dt))
     L = load_learned(Path(cfg["learned"]).expanduser().resolve(), dt_c, dtype)
     demos, tau = L.aligned_demos(dtype)
     root = L.demos_root()

@@ -78,14 +78,19 @@ class EnvOptions:
     kwargs: Dict[str, Any] = field(default_factory=dict)  # for gymnasium.make: only what is given (HeliTorch-v0 gets its dt default)
 
 
+CONTROL_WEIGHTS = {"pos": 1.0, "vel": 0.3, "att": 5.0, "rate": 0.3, "control": 0.5, "control_rate": 2.0}
+
+
 @dataclass
 class ControlOptions:
-    """``control.*`` of eval.py: the receding-horizon DDP controller (paper section 5.3)."""
+    """``control.*`` of eval.py: the receding-horizon DDP controller (paper section 5.3).
+    The one source of these defaults: :func:`heli_torch.workflows.evaluate.make_controller`
+    fills what a caller's (untyped) dict leaves out from here."""
 
     dt: float = 0.05  # re-solve period (s): 20 Hz
     horizon: int = 40  # steps of dt: 2 s
     iters_per_step: int = 1
-    weights: Dict[str, float] = field(default_factory=lambda: {"pos": 1.0, "vel": 0.3, "att": 5.0, "rate": 0.3, "control": 0.5, "control_rate": 2.0})
+    weights: Dict[str, float] = field(default_factory=lambda: dict(CONTROL_WEIGHTS))
 
     def __post_init__(self):
         known = {"pos", "vel", "att", "rate", "control", "control_rate"}

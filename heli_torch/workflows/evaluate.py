@@ -53,6 +53,7 @@ import torch
 from torch import Tensor
 
 from .common import CommandError, prepare_out_dir, write_json
+from .config import CONTROL_WEIGHTS, ControlOptions
 
 __all__ = ["run_eval", "make_env", "Flight", "fly", "score_flight", "ROWS", "format_table", "PROJECT_ENV_DEFAULTS"]
 
@@ -199,9 +200,11 @@ def score_flight(flight: Flight, xr: Tensor, dt_ref: float, intended: Tensor | N
 
 
 def _weights(cfg: dict, dtype) -> dict:
-    w = dict((cfg.get("control") or {}).get("weights") or {})
-    Q = torch.tensor([w.get("pos", 1.0)] * 3 + [w.get("vel", 0.3)] * 3 + [w.get("att", 5.0)] * 3 + [w.get("rate", 0.3)] * 3, dtype=dtype)
-    return dict(Q=torch.diag(Q), R=float(w.get("control", 0.5)), S=float(w.get("control_rate", 2.0)), Q_terminal=torch.diag(10 * Q))
+    """The cost weights of ``cfg["control"]["weights"]``, the rest from
+    :data:`~heli_torch.workflows.config.CONTROL_WEIGHTS` (ControlOptions' defaults)."""
+    w = {**CONTROL_WEIGHTS, **dict((cfg.get("control") or {}).get("weights") or {})}
+    Q = torch.tensor([w["pos"]] * 3 + [w["vel"]] * 3 + [w["att"]] * 3 + [w["rate"]] * 3, dtype=dtype)
+    return dict(Q=torch.diag(Q), R=float(w["control"]), S=float(w["control_rate"]), Q_terminal=torch.diag(10 * Q))
 
 
 def make_controller(model, xr: Tensor, ur: Tensor, cfg: dict, weights: dict | None = None):
@@ -210,10 +213,11 @@ def make_controller(model, xr: Tensor, ur: Tensor, cfg: dict, weights: dict | No
     rotor-speed row)."""
     from ..control import RecedingHorizonController
 
+    d = ControlOptions
     ctl = dict(cfg.get("control") or {})
     return RecedingHorizonController(
-        model, xr, ur, **(weights or _weights(cfg, xr.dtype)), dt_control=float(ctl.get("dt", 0.05)),
-        horizon=int(ctl.get("horizon", 40)), iters_per_step=int(ctl.get("iters_per_step", 1)),
+        model, xr, ur, **(weights or _weights(cfg, xr.dtype)), dt_control=float(ctl.get("dt", d.dt)),
+        horizon=int(ctl.get("horizon", d.horizon)), iters_per_step=int(ctl.get("iters_per_step", d.iters_per_step)),
     )  # fmt: skip
 
 
@@ -336,7 +340,7 @@ def run_eval(cfg: dict) -> dict:
             tcfg.update(out_dir=str(learned_dir), resume=True)
             run_train(tcfg)
     learned_dir = Path(learned_dir).expanduser().resolve()
-    dt_c = float((cfg.get("control") or {}).get("dt", 0.05))
+    dt_c = float((cfg.get("control") or {}).get("dt", ControlOptions.dt))
     L = load_learned(learned_dir, dt_c, dtype)
     env = make_env(dict(cfg.get("env") or {}))
     seed = int(cfg.get("seed", 0))
@@ -425,7 +429,7 @@ def run_eval(cfg: dict) -> dict:
         "env": dict(cfg.get("env") or {"id": "HeliTorch-v0"}),
         "env_dt_s": flights[final].dt,
         "control_dt_s": dt_c,
-        "horizon_steps": int((cfg.get("control") or {}).get("horizon", 40)),
+        "horizon_steps": int((cfg.get("control") or {}).get("horizon", ControlOptions.horizon)),
         "seed": seed,
         "rows": results,
         "final": final,
