@@ -26,8 +26,9 @@ model:
   params: auto
   ident_root: null    # identification flights (a dataset) for params=auto, instead of the demos
   rotor: false        # the rotor-speed extension (needs observation.rotor_speed)
-  learn: false        # true (experimental, biased: see README "model learning"): learn the crude model's parameters with the trajectory (gradient steps on the smoother's
-                      #       likelihood inside EM); written to out_dir/model.json (identify's format)
+  learn: false        # true: learn the crude model's parameters from the demos (maximum likelihood of each demo as a flight with its recorded
+                      #       controls, EM through the extended smoother, from least squares on the demos; README "model learning"),
+                      #       then the trajectory with it; written to out_dir/model.json (identify's format)
 
 # prior knowledge (paper 2.2.3): "auto" = conf/prior_sets/<task>.yaml if it exists, else none;
 # a name = that file (e.g. priors=none);
@@ -67,7 +68,8 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   prior_drift: 1.0
   noise_floor: 1.0e-04    # relative floor on learned variances
   smoother: auto      # E-step smoother: auto (information on CPU, parallel-in-time elsewhere) | information | parallel
-  model_iters: 5      # model.learn=true: L-BFGS iterations of the model's parameters per EM iteration
+  model_iters: 5      # model.learn=true: L-BFGS iterations of the model's parameters per M-step of the demos' EM
+  model_em_iters: 10  # model.learn=true: EM iterations of the model on the demos as flights (before the trajectory)
 
 local_models:         # paper section 4; null to skip
   sigma_s: 1.0        # time bandwidth of the weights exp(-(t - t')^2 / sigma^2), s

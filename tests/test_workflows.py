@@ -271,10 +271,11 @@ def test_a_demo_flown_wide_is_reported_and_left_out(tmp_path):
 
 
 def test_model_learn_writes_the_learned_model(dataset, tmp_path):
-    """model.learn=true: the crude model's parameters are learned with the trajectory;
-    model.json (identify's format, loadable as model.params) holds them, summary.json
-    the model objective with the initial and the learned parameters (the generalised
-    M-step cannot lower it), and every EM record the step's objective before/after."""
+    """model.learn=true: the crude model's parameters are learned from the demos (from
+    least squares on them, whatever model.params selected); model.json (identify's
+    format, loadable as model.params) holds them, summary.json the demos' likelihood
+    with the initial and the learned parameters (EM cannot lower it), and every model
+    M-step's objective before/after."""
     from heli_torch.dynamics.crude import DEFAULT_PARAMS
     from heli_torch.workflows.train import load_dynamics
 
@@ -282,13 +283,16 @@ def test_model_learn_writes_the_learned_model(dataset, tmp_path):
     start = tmp_path / "start.json"
     start.write_text(json.dumps({"params": {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}}))
     out = tmp_path / "out"
-    summary = run_train(_cfg(root, out, model={"params": str(start), "learn": True}, learning={"max_iters": 2, "model_iters": 2},
+    summary = run_train(_cfg(root, out, model={"params": str(start), "learn": True},
+                             learning={"max_iters": 2, "model_iters": 2, "model_em_iters": 2},
                              local_models=None, tensorboard=False))
     learned = summary["model"]["learned"]
     obj = learned["objective"]
     assert obj["learned"] >= obj["initial"]
-    for rec in summary["history"]:
-        assert rec["model_objective"]["after"] >= rec["model_objective"]["before"]
+    assert obj["iterations"] == 2 and len(obj["log_likelihood"]) == 2 and obj["log_likelihood"][1] >= obj["log_likelihood"][0]
+    for rec in obj["steps"]:
+        assert rec["after"] >= rec["before"]
+    assert learned["started_from"] == "least squares on the demos"
     saved = json.loads((out / "model.json").read_text())
     assert saved["params"] == learned["params"] and set(saved) >= {"params", "fit", "dataset"}
     assert saved["params"] != {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}

@@ -44,7 +44,7 @@ from ..state import boxminus, boxplus
 from .alignment import estimate_step_probs, soft_alignment_posterior
 from .alignment_step import alignment_cost, alignment_view, hard_alignment_step, monotone_round
 from .extended import InformationObservations, extended_smoother_information
-from .learning import EStepInputs, _process_term, fit_model
+from .model_learning import demo_log_likelihood, fit_model_to_demos
 from .mstep import demo_noise_scales, noise_blocks, observation_second_moment, process_second_moment, tie_process_noise
 from .observations import build_observations, demo_fit, observed_bias, slots_from_occupancy, slots_from_tau
 from .trajectory import (
@@ -183,6 +183,11 @@ def learn_trajectory(
     layout = Layout(K, cfg.bias, cfg.drift)
     n = layout.dim
 
+    model_objective = None
+    if cfg.learn_model:  # the model step: maximum likelihood of the demos as flights (model_learning)
+        t0 = time.perf_counter()
+        model_objective = _learn_model(model, state, action, lengths, dt, cfg)
+        timings["model"] = time.perf_counter() - t0
     with torch.no_grad():
         gamma = observed_bias(model, state, action, dt, mask) if cfg.bias else state.new_zeros(K, N, 6)
     tau = initial_alignment(lengths, T, N)
@@ -270,14 +275,7 @@ def learn_trajectory(
             )  # fmt: skip
         return r, r.observations.extra
 
-    model0 = copy.deepcopy(model) if cfg.learn_model else None
-    if cfg.learn_model and not any(p.requires_grad for p in model.parameters()):
-        raise ValueError(f"learn_model: the dynamics model {type(model).__name__} has no trainable parameters "
-                         "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
     for it in range(start_it, cfg.max_iters):
-        if cfg.learn_model and it > start_it and cfg.bias:  # the observed bias y_{j+1} - f(y_j) of the current model
-            with torch.no_grad():
-                gamma = observed_bias(model, state, action, dt, mask)
         # ---------------- E-step at fixed alignment (iterated linearisation)
         slots = (
             slots_from_tau(state, action, gamma, tau, T)
@@ -309,10 +307,6 @@ def learn_trajectory(
             Sigma_y = Sy + torch.diag((y_floor - torch.diagonal(Sy)).clamp(min=0))
             if per_demo:
                 scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows)
-        model_obj = None
-        if cfg.learn_model:  # generalised M-step of f's parameters (learning.fit_model)
-            inp = EStepInputs(layout, dt_h, er.nominal, x_init0, slots, priors)
-            model_obj = fit_model(model, inp, Q, (sm.mean, sm.cov, sm.cross_cov), cfg.model_iters)
         z = z_lin.boxplus(sm.mean, layout)
         timings["mstep"] += time.perf_counter() - t0
         # ---------------- alignment step and closed-form d
@@ -346,8 +340,6 @@ def learn_trajectory(
             "iteration": it, "objective": obj, "loglik": loglik, "tau_changed": changed,
             "smoother_ok": bool(er.ok), "linearizations": int(er.iterations), "elapsed": time.perf_counter() - t_start,
         }  # fmt: skip
-        if model_obj is not None:
-            rec["model_objective"] = {"before": model_obj[0], "after": model_obj[1]}
         history.append(rec)
         converged = False
         if it + 1 >= cfg.min_iters and len(objective) >= 2:
@@ -367,15 +359,6 @@ def learn_trajectory(
         _check_smoother(er, start_it)
         sm = er.linear
 
-    model_objective = None
-    if cfg.learn_model and er is not None:
-        # the model's objective (expected process log-likelihood per hidden step) under the
-        # final posterior, with the parameters learning started from and the learned ones
-        inp = EStepInputs(layout, dt_h, er.nominal, x_init0, slots, priors)
-        post = (sm.mean, sm.cov, sm.cross_cov)
-        with torch.no_grad():
-            vals = [float(_process_term(m, inp, Q, post)) / max(1, T - 1) for m in (model0, model)]
-        model_objective = {"initial": vals[0], "learned": vals[1], "unit": "nats per hidden step"}
     std = torch.diagonal(sm.cov, dim1=-2, dim2=-1).clamp(min=0).sqrt()
     noise = {name: torch.diagonal(Q)[sls[0]].sqrt() for name, sls in noise_blocks(layout)}
     noise["observation"] = torch.diagonal(Sigma_y).sqrt()
@@ -385,6 +368,30 @@ def learn_trajectory(
         tau=tau, log_d=log_d, noise=noise, objective=objective, history=history, observed_bias=gamma, timings=timings,
         demo_scale=scale, demo_fit=demo_fit(z, state, action, gamma, tau, layout), model_objective=model_objective,
     )  # fmt: skip
+
+
+def _learn_model(model: DynamicsModel, state: Tensor, action: Tensor, lengths: Tensor, dt: float, cfg) -> dict:
+    """``learn_model``: the model's trainable parameters by EM on the demos as flights, each
+    with its recorded controls (:func:`~.model_learning.fit_model_to_demos`), before the
+    trajectory's EM, which then uses the learned model. Why before and not interleaved:
+    the demos' likelihood as flights, ``sum_k log p(y^k; th, Q, R)``, does not depend on
+    the intended trajectory, so its M-steps taken inside the trajectory's EM would be the
+    same steps (the trajectory-level process term, which did depend on it, was biased:
+    README "model learning"). Returns the objective record for ``model_objective``:
+    ``L`` (nats per demo frame) with the parameters it started from and the learned ones,
+    both at the learned noise, and the fit's history."""
+    if not any(p.requires_grad for p in model.parameters()):
+        raise ValueError(f"learn_model: the dynamics model {type(model).__name__} has no trainable parameters "
+                         "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
+    model0 = copy.deepcopy(model)
+    fit = fit_model_to_demos(model, state, action, lengths, dt, iterations=cfg.model_em_iters, model_iters=cfg.model_iters)
+    with torch.no_grad():
+        vals = [demo_log_likelihood(m, state, action, lengths, dt, fit.q_std, fit.r_std) for m in (model0, model)]
+    return {
+        "initial": vals[0], "learned": vals[1], "unit": "nats per demo frame (log-likelihood of the demos as flights)",
+        "iterations": fit.iterations, "converged": fit.converged, "log_likelihood": fit.log_likelihood,
+        "steps": fit.model_objective, "process_std": fit.q_std.tolist(), "sensor_std": fit.r_std.tolist(),
+    }  # fmt: skip
 
 
 def _check_smoother(er, it: int) -> None:

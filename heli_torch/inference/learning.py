@@ -1,7 +1,6 @@
 """Gradients through trajectory learning: the E-step's marginal log-likelihood and the
 EM objective as differentiable torch functions of the dynamics model's parameters,
-the noise covariances and the bias / drift prior scales, and the gradient step on the
-model that ``learn_model`` adds to EM.
+the noise covariances and the bias / drift prior scales.
 
 With the alignment tau fixed and the model linearised about a nominal trajectory
 zbar (one pass of :func:`~.extended.extended_smoother_information`), the E-step's
@@ -15,21 +14,19 @@ whenever autograd is recording (the native kernels step aside), so reverse mode 
 through both. The EM objective of paper eq. (11) is ``log p(y; th) + sum_k sum_j log
 d^k_{tau_j - tau_{j-1}}`` (:func:`em_objective`).
 
-The model step does not differentiate through the smoother: by Fisher's identity
+By Fisher's identity
 
     d log p(y; th) / d th = d E_q[log p(dz, y; th)] / d th   at q = p(dz | y; th)
 
-(:func:`expected_log_likelihood`, q held fixed), and maximising the expected
-complete-data log-likelihood over th with q fixed is a generalised M-step: EM's
-objective cannot decrease. Only the process term depends on f,
-``-1/2 tr(Q^-1 sum_t E[w_t w_t^T]) + sum_t log |det D_t|`` with ``w_t = D_t (dz_{t+1} - F_t
-dz_t - c_t)``, and ``F_t, c_t, D_t`` are the linearisation of f(th) about zbar
-(:func:`fit_model`: L-BFGS on it, the posterior's moments fixed).
+(:func:`expected_log_likelihood`, q held fixed). ``model.learn=true`` does not ascend this
+trajectory-level objective in th: its optimum is biased (README "model learning"; the
+hidden controls trade off against the control gains, the bias states absorb model
+error, the intended trajectory is no flight). It learns th from the demos as flights
+instead, :mod:`.model_learning`.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -37,11 +34,11 @@ from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
 from .extended import InformationObservations, extended_smoother_information, linearize_dynamics, linearize_prior
-from .mstep import expected_log_likelihood_information, process_second_moment
+from .mstep import expected_log_likelihood_information
 from .observations import SlotData, build_observations
 from .trajectory import Layout
 
-__all__ = ["EStepInputs", "marginal_log_likelihood", "expected_log_likelihood", "em_objective", "log_d_term", "fit_model"]
+__all__ = ["EStepInputs", "marginal_log_likelihood", "expected_log_likelihood", "em_objective", "log_d_term"]
 
 
 @dataclass
@@ -133,60 +130,3 @@ def expected_log_likelihood(
         dyn.F, dyn.c, Q, obs.J, obs.h, obs.yy, obs.rows, obs.logdet, m0, P0t, mean, cov, cross,
         D=dyn.D, curved=dyn.curved, dyn_rows=inp.layout.S.stop,
     )  # fmt: skip
-
-
-def _process_term(model: DynamicsModel, inp: EStepInputs, Q: Tensor, posterior) -> Tensor:
-    """The part of :func:`expected_log_likelihood` that depends on f:
-    ``-1/2 tr(Q^-1 sum_t E[w w^T]) + sum_t log |det D_t|``."""
-    f, plus, minus, curved = _ops(model, inp)
-    dyn = linearize_dynamics(f, inp.nominal, Q[None], plus, minus, active=inp.layout.base, curved=curved)
-    mean, cov, cross = posterior
-    W = process_second_moment(dyn.F, dyn.c, mean, cov, cross, inp.layout.S.stop, dyn.D, dyn.curved)
-    L = torch.linalg.cholesky(Q)
-    out = -0.5 * torch.diagonal(torch.cholesky_solve(W, L)).sum()
-    if dyn.D is not None:
-        out = out + torch.linalg.slogdet(dyn.D)[1].sum()
-    return out
-
-
-def fit_model(
-    model: DynamicsModel, inp: EStepInputs, Q: Tensor, posterior: tuple[Tensor, Tensor, Tensor], max_iter: int = 20
-) -> tuple[float, float]:
-    """The generalised M-step of the model (module docstring): L-BFGS (strong Wolfe line
-    search) on the model's trainable parameters, maximising the expected process
-    log-likelihood under the fixed posterior. Returns the objective (nats per hidden
-    step) ``(before, after)``; a step that does not improve it (or is not finite) is
-    undone."""
-    params = [p for p in model.parameters() if p.requires_grad]
-    if not params:
-        raise ValueError(f"learn_model: the dynamics model {type(model).__name__} has no trainable parameters "
-                         "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
-    post = tuple(x.detach() for x in posterior)
-    Qd = Q.detach()
-    scale = 1.0 / max(1, inp.nominal.shape[0] - 1)
-
-    def value() -> Tensor:
-        return _process_term(model, inp, Qd, post) * scale
-
-    with torch.no_grad():
-        before = float(value())
-    saved = [p.detach().clone() for p in params]
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = -value()
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    with torch.no_grad():
-        after = float(value())
-    if not (math.isfinite(after) and after >= before):
-        with torch.no_grad():
-            for p, s in zip(params, saved):
-                p.copy_(s)
-        after = before
-    for p in params:
-        p.grad = None
-    return before, after

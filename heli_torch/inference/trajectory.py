@@ -124,13 +124,14 @@ class TrajectoryLearningConfig:
     # by eigendecomposition, then the associative-scan smoother; fewer launches on
     # accelerators), "auto" = information on CPU, parallel elsewhere.
     smoother: str = "auto"
-    # Learn the dynamics model's trainable parameters jointly with the trajectory
-    # (learning.fit_model: after every noise M-step, L-BFGS on the expected process
-    # log-likelihood under the smoothed posterior, ``model_iters`` L-BFGS iterations; the
-    # gradient is the marginal likelihood's, Fisher's identity). The model must have
-    # trainable parameters (CrudeModel(learnable=True), or any nn.Module dynamics).
+    # Learn the dynamics model's trainable parameters from the demos, before the
+    # trajectory (model_learning.fit_model_to_demos: EM on each demo as a flight with its
+    # recorded controls, ``model_em_iters`` EM iterations of ``model_iters`` L-BFGS
+    # iterations each; the gradient is the demos' marginal likelihood's, Fisher's
+    # identity). The model must have trainable parameters (CrudeModel(learnable=True)).
     learn_model: bool = False
     model_iters: int = 5
+    model_em_iters: int = 10
 
     _CHOICES = {
         "alignment": ("hard", "soft"),
@@ -148,6 +149,8 @@ class TrajectoryLearningConfig:
             raise ValueError(f"drift_rate must be null or > 0 (m/sqrt(s)), got {self.drift_rate}")
         if int(self.factor) < 1 or int(self.max_step) < 1:
             raise ValueError(f"factor and max_step must be integers >= 1, got {self.factor}, {self.max_step}")
+        if int(self.model_iters) < 1 or int(self.model_em_iters) < 1:
+            raise ValueError(f"model_iters and model_em_iters must be integers >= 1, got {self.model_iters}, {self.model_em_iters}")
 
 
 @dataclass
@@ -220,8 +223,8 @@ class LearnedTrajectory:
     timings: dict[str, float]
     demo_scale: Tensor | None = None  # (K,) s_k, the demos' learned noise scales (1: demo_noise="shared")
     demo_fit: list | None = None  # per demo: RMS residuals against the learned trajectory (:func:`demo_fit`)
-    # learn_model: the model objective (expected process log-likelihood per hidden step under
-    # the final posterior) with the initial and the learned parameters
+    # learn_model: the model objective (the demos' log-likelihood as flights, nats per demo
+    # frame) with the initial and the learned parameters, and the fit's history
     model_objective: dict | None = None
 
     @property

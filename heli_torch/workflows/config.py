@@ -45,7 +45,7 @@ class ModelOptions:
     params: Optional[str] = "auto"  # auto | a parameter JSON | null (XCell defaults)
     ident_root: Optional[str] = None  # identification flights for params=auto
     rotor: bool = False  # the rotor-speed extension (needs observation.rotor_speed)
-    learn: bool = False  # learn the crude model's parameters with the trajectory (experimental; README "Model learning")
+    learn: bool = False  # learn the crude model's parameters from the demos as flights, then the trajectory (README "Model learning")
 
 
 @dataclass

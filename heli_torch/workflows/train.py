@@ -292,17 +292,27 @@ def _local_model_config(d: dict | None):
 # --------------------------------------------------------------------------- model.learn=true (issue 13)
 
 
-def learnable_model(model, lcfg: TrajectoryLearningConfig):
-    """``model.learn=true``: the selected crude model's parameters become trainable and
-    trajectory learning learns them with the trajectory (``learn_model``: gradient steps
-    on the smoother's likelihood inside EM, heli_torch.inference.learning)."""
+def learnable_model(model, lcfg: TrajectoryLearningConfig, demos):
+    """``model.learn=true``: a trainable crude model started from least squares on the
+    demos (heli_torch.dynamics.identify, the fit ``python -m heli_torch.identify`` makes),
+    which trajectory learning first fits to the demos by maximum likelihood, each demo a
+    flight with its recorded controls (``learn_model``: heli_torch.inference.model_learning),
+    and then uses. The selected model is only checked to be a crude model: least squares on
+    the same demos is the better start for the likelihood's ascent, whichever model
+    ``model.params`` selected (its 1 s prediction stays in the summary's model report)."""
     from dataclasses import replace
 
     from ..dynamics import CrudeModel
+    from ..dynamics.identify import identify
 
     if type(model) is not CrudeModel:
         raise CommandError(f"model.learn=true learns the crude model's parameters; the selected model is a {type(model).__name__}")
-    learnable = CrudeModel(model.params, rotor=model.rotor, omega0=model.omega0, learnable=True, dtype=model.theta.dtype)
+    if model.rotor:
+        raise CommandError("model.learn=true learns the 13-state crude model; model.rotor=true is not supported")
+    if int(demos.lengths.min()) < 3:
+        raise CommandError(f"model.learn=true needs demos of at least 3 frames, got lengths {demos.lengths.tolist()}")
+    start = identify(demos.state, demos.action, demos.dt, demos.lengths).params
+    learnable = CrudeModel(start, omega0=model.omega0, learnable=True, dtype=model.theta.dtype)
     return learnable.to(model.theta.device), replace(lcfg, learn_model=True)
 
 
@@ -312,14 +322,14 @@ def write_learned_model(out: Path, model, model_report: dict, demos, learned, su
     learned model's 1 s prediction on the demos, in ``summary.json["model"]["learned"]``."""
     pred = _prediction(model, demos.state, demos.action, demos.dt, demos.lengths)
     params = {k: float(v) for k, v in model.params.items()}
-    summary["model"]["learned"] = {"params": params, "started_from": model_report["chosen"], "objective": learned.model_objective,
+    summary["model"]["learned"] = {"params": params, "started_from": "least squares on the demos", "objective": learned.model_objective,
                                    "prediction_1s_all_demos": pred}  # fmt: skip
     summary["model"]["used"] = "model.json"
     write_json(out / "summary.json", summary)
     write_json(out / "model.json", {"params": params, "fit": {"prediction": pred, "held_out": "none (in-sample: every demo)",
                                                               "objective": learned.model_objective},
-                                    "dataset": {"root": str(root), "source": f"learned with the trajectory (model.learn=true), "
-                                                f"from the {model_report['chosen']} model"}})  # fmt: skip
+                                    "dataset": {"root": str(root), "source": "learned from the demos as flights (model.learn=true, "
+                                                "maximum likelihood), from least squares on the demos"}})  # fmt: skip
 
 
 def run_train(cfg: dict) -> dict:
@@ -379,7 +389,7 @@ def run_train(cfg: dict) -> dict:
     lcfg = learning_config(c.learning, priors, dtype)
     resume = c.resume
     if learn_model:
-        model, lcfg = learnable_model(model, lcfg)
+        model, lcfg = learnable_model(model, lcfg, demos)
 
     ckpt_path = out / CHECKPOINT
     resume_state = None

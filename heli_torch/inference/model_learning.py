@@ -1,0 +1,290 @@
+"""``model.learn=true``: maximum-likelihood identification of the dynamics model from the
+demonstrations themselves, through the project's extended smoother (issue 13 item 2).
+
+**The model.** Each demo k is a flight that the physics actually produced, with its own
+recorded controls ``u^k_t`` as known inputs: a state-space model on the state manifold
+
+    x^k_0     = y^k_0 [+] u,                   u   ~ N(0, P0)
+    x^k_{t+1} = f_th(x^k_t, u^k_t) [+] w^k_t,  w   ~ N(0, Q),   Q = diag(q)
+    y^k_t     = x^k_t [+] v^k_t,               v   ~ N(0, R),   R = diag(r)
+
+(``f_th`` the RK4 step of the crude model over the frame period, ``y^k_t`` the demo's
+recorded state). The parameters ``(th, Q, R)`` maximise the marginal likelihood of all
+demos, ``L(th, Q, R) = sum_k log p(y^k_{0:N_k}; th, Q, R)``, by EM:
+
+* E-step: per demo, the iterated extended smoother of :mod:`.extended`
+  (:func:`~.extended.linearize_dynamics` about the nominal xbar^k, batched over the
+  demos; :func:`~.kalman.information_smoother` per demo) gives the tangent posterior
+  ``q(dx^k) = N(m, P, C)`` with x = xbar [+] dx. The observation is linearised with
+  ``H = I`` (``y [-] (xbar [+] dx) ~ (y [-] xbar) - dx``: exact off the attitude, and on
+  it to first order in the sensor-sized residual ``y [-] xbar``), so in information form
+  ``J_t = R^-1``, ``h_t = R^-1 (y_t [-] xbar_t)``.
+* M-step (generalised, ECM order th, then Q, R), with q held fixed. By Fisher's identity
+  ``dL/dth = d E_q[log p(dx, y; th)]/dth`` at the posterior, and only the process term
+  depends on th:
+
+      G(th) = sum_k [ -1/2 tr(Q^-1 W^k(th)) + sum_t log |det D^k_t(th)| ]
+      W^k(th) = sum_t E_q[w w^T],  w_t = D_t (dx_{t+1} - F_t dx_t - c_t)
+
+  with ``F_t, c_t, D_t`` the linearisation of f_th about xbar (:func:`~.mstep.process_second_moment`).
+  ``model_iters`` L-BFGS iterations (strong Wolfe) increase G; a step that does not is
+  undone, so L cannot decrease. Then in closed form
+  ``q_i = [sum_k W^k]_ii / sum_k (N_k - 1)`` and
+  ``r_i = sum_{k,t} [(y [-] xbar - m_t)_i^2 + (P_t)_ii] / sum_k N_k``, both floored.
+* the nominal moves to the smoothed states, xbar <- xbar [+] m, and the next E-step
+  relinearises there.
+
+**Why this and not the trajectory-level objective.** The earlier model step maximised the
+same process term of the *intended* trajectory (hidden controls, bias states, an average
+of time-warped demos) and was biased: the hidden controls are loosely tied to the
+recorded ones (a control gain and the hidden control trade off), the bias random walk
+absorbs model error, and the intended trajectory is not a flight the physics produced.
+Here the controls are the recorded ones, there is no bias state, and every transition
+is a real one, so the estimate is the maximum-likelihood one of the flights (consistent
+as the data grow, where least squares on differenced noisy states has noise in its
+regressors). It starts from the least-squares fit on the same demos
+(:func:`heli_torch.dynamics.identify.identify`). The trajectory learning that follows
+uses the learned model (fixed): the demos' likelihood as flights does not depend on the
+intended trajectory, so fitting it before EM is the same as taking its M-steps inside
+EM, at a fraction of the cost.
+
+Deviation, measured in the README: the simulator's sensor errors are coloured
+(Ornstein-Uhlenbeck, 0.3-1 s), the model's v_t is white.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..dynamics.base import DynamicsModel
+from ..state import boxminus, boxplus
+from .extended import linearize_dynamics, linearize_prior
+from .kalman import information_smoother
+from .mstep import process_second_moment
+
+__all__ = ["DemoModelFit", "fit_model_to_demos", "demo_log_likelihood"]
+
+ATTITUDE = slice(6, 9)
+
+
+@dataclass
+class DemoModelFit:
+    """Result of :func:`fit_model_to_demos` (the model itself is updated in place).
+
+    Attributes:
+        params: the learned parameters by name.
+        q_std, r_std: (n,) the learned process / observation noise stds (tangent order).
+        log_likelihood: L per EM iteration (before its M-step), nats per demo frame.
+        model_objective: per EM iteration, G per transition before / after the th step.
+        iterations: EM iterations run.
+        converged: the last relative change of L was below ``tol``.
+    """
+
+    params: dict
+    q_std: Tensor
+    r_std: Tensor
+    log_likelihood: list = field(default_factory=list)
+    model_objective: list = field(default_factory=list)
+    iterations: int = 0
+    converged: bool = False
+
+
+def _check(state: Tensor, action: Tensor, lengths: Tensor, model: DynamicsModel) -> None:
+    if state.ndim != 3 or state.shape[-1] != model.state_dim:
+        raise ValueError(f"model learning: state must be (K, N, {model.state_dim}), got {tuple(state.shape)}")
+    if action.shape[:2] != state.shape[:2] or action.shape[-1] != 4:
+        raise ValueError(f"model learning: action must be (K, N, 4) matching state, got {tuple(action.shape)}")
+    if lengths.shape != (state.shape[0],) or bool((lengths < 3).any()) or bool((lengths > state.shape[1]).any()):
+        raise ValueError(f"model learning: lengths must be (K,) with 3 <= N_k <= {state.shape[1]}, got {lengths.tolist()}")
+    if not bool(torch.isfinite(torch.stack([state[k, : int(n)].sum() for k, n in enumerate(lengths)])).all()):
+        raise ValueError("model learning: the demos' states hold NaN/inf")
+
+
+def _padded(state: Tensor, lengths: Tensor) -> Tensor:
+    """Frames at or past a demo's length replaced by its last frame (inert: those
+    transitions are never used)."""
+    N = state.shape[1]
+    idx = torch.minimum(torch.arange(N, device=state.device)[None], (lengths - 1)[:, None])
+    return torch.gather(state, 1, idx[..., None].expand(-1, -1, state.shape[-1]))
+
+
+class _Demos:
+    def __init__(self, model, state, action, lengths, dt):
+        self.model, self.dt = model, float(dt)
+        self.lengths = [int(n) for n in lengths]
+        self.y = _padded(state, lengths)
+        self.u = action[:, :-1]
+        self.n = model.tangent_dim
+
+    def f(self, x: Tensor, t: Tensor) -> Tensor:  # x (K, N-1, nx): frame t of demo k under u^k_t
+        return self.model.step(x, self.u, self.dt)
+
+    def linearize(self, nominal: Tensor, q: Tensor):
+        Q = torch.diag(q)[None]
+        return linearize_dynamics(self.f, nominal, Q, boxplus, boxminus, active=self.n, curved=ATTITUDE)
+
+
+def _estep(d: _Demos, nominal: Tensor, q: Tensor, r: Tensor, p0: Tensor, dyn=None):
+    """Per demo: the smoothed tangent posterior about ``nominal`` and log p(y^k) (nats);
+    ``dyn`` the linearisation about ``nominal`` when already made (used detached)."""
+    with torch.no_grad():
+        dyn = d.linearize(nominal, q) if dyn is None else dyn
+        F, c, Qt = dyn.F.detach(), dyn.c.detach(), dyn.Q.detach()
+        m0, P0 = linearize_prior(d.y[:, 0], torch.diag(p0), nominal[:, 0], boxplus, boxminus, curved=ATTITUDE)
+        J = torch.diag(1.0 / r)
+        out = []
+        for k, N in enumerate(d.lengths):
+            res = boxminus(d.y[k, :N], nominal[k, :N])  # (N, n)
+            sm = information_smoother(F[k, : N - 1], c[k, : N - 1], Qt[k, : N - 1], J.expand(N, d.n, d.n), res / r,
+                                      m0[k], P0[k], (res * res / r).sum(), N * d.n)  # fmt: skip
+            if not bool(sm.ok):
+                raise RuntimeError(f"model learning: the smoother's Cholesky factorisation failed on demo {k}")
+            ll = sm.log_likelihood - 0.5 * N * torch.log(r).sum()
+            out.append((sm.mean, sm.cov, sm.cross_cov, res, float(ll)))
+    return out
+
+
+def _process_term(d: _Demos, dyn, q: Tensor, post) -> tuple[Tensor, Tensor]:
+    """``G(th)`` (module docstring) and ``sum_k W^k``, from the linearisation ``dyn``
+    (differentiable in th when made with grad) and the posterior moments ``post``."""
+    G = dyn.F.new_zeros(())
+    Wsum = dyn.F.new_zeros(d.n, d.n)
+    for k, N in enumerate(d.lengths):
+        mean, cov, cross = (x.detach() for x in post[k][:3])
+        W = process_second_moment(dyn.F[k, : N - 1], dyn.c[k, : N - 1], mean, cov, cross, None, dyn.D[k, : N - 1], dyn.curved)
+        G = G - 0.5 * (torch.diagonal(W) / q).sum() + torch.linalg.slogdet(dyn.D[k, : N - 1])[1].sum()
+        Wsum = Wsum + W
+    return G, Wsum
+
+
+def demo_log_likelihood(model: DynamicsModel, state: Tensor, action: Tensor, lengths: Tensor, dt: float,
+                        q_std: Tensor, r_std: Tensor, passes: int = 3) -> float:
+    """``L = sum_k log p(y^k; th, Q, R)`` (module docstring) in nats per demo frame, for a
+    given model and noise: ``passes`` linearisations of the extended smoother from the
+    recorded states."""
+    lengths = torch.as_tensor(lengths).long()
+    _check(state, action, lengths, model)
+    d = _Demos(model, state, action, lengths, dt)
+    q, r = q_std**2, r_std**2
+    p0 = _prior_var(r)
+    nominal = d.y
+    for _ in range(passes):
+        post = _estep(d, nominal, q, r, p0)
+        nominal = torch.stack([_advance(nominal[k], post[k][0], d.lengths[k]) for k in range(len(d.lengths))])
+    return sum(p[4] for p in post) / sum(d.lengths)
+
+
+def _advance(nom_k: Tensor, mean: Tensor, N: int) -> Tensor:
+    x = boxplus(nom_k[:N], mean)
+    return torch.cat((x, x[-1:].expand(nom_k.shape[0] - N, -1)), 0)
+
+
+def _prior_var(r: Tensor) -> Tensor:
+    """P0: the first frame's state is known to 10x the sensor's std (weakly informative)."""
+    return 100.0 * r
+
+
+def _initial_noise(d: _Demos) -> tuple[Tensor, Tensor]:
+    """Starting (q, r): r from the one-step residuals' spread, split equally between
+    process and sensor noise (EM then separates them)."""
+    with torch.no_grad():
+        pred = d.model.step(d.y[:, :-1], d.u, d.dt)
+        e = boxminus(d.y[:, 1:], pred)
+        valid = torch.arange(e.shape[1], device=e.device)[None] < torch.tensor(d.lengths, device=e.device)[:, None] - 1
+        v = (e[valid] ** 2).mean(0)
+    return 0.5 * v, 0.25 * v
+
+
+def fit_model_to_demos(
+    model: DynamicsModel,
+    state: Tensor,
+    action: Tensor,
+    lengths: Tensor,
+    dt: float,
+    iterations: int = 20,
+    model_iters: int = 10,
+    tol: float = 1e-6,
+    noise_floor: float = 1e-10,
+    callback=None,
+) -> DemoModelFit:
+    """EM on the demos as flights (module docstring): ``model``'s trainable parameters
+    (e.g. ``CrudeModel(learnable=True)``) are updated in place, from where they are.
+
+    Args:
+        state: (K, N, nx) recorded states (padded past ``lengths``); action (K, N, 4).
+        lengths: (K,) frames per demo, >= 3 each. dt: frame period (s).
+        iterations: EM iterations at most; ``model_iters``: L-BFGS iterations per M-step.
+        tol: stop when L (per frame) changes by less than ``tol`` relative.
+        noise_floor: floor of every q_i and r_i (variance).
+        callback: ``callback(iteration, fit)`` after every iteration (progress).
+    """
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError(f"model learning: the dynamics model {type(model).__name__} has no trainable parameters "
+                         "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
+    if iterations < 1 or model_iters < 1:
+        raise ValueError(f"model learning: iterations and model_iters must be >= 1, got {iterations}, {model_iters}")
+    lengths = torch.as_tensor(lengths, device=state.device).long()
+    _check(state, action, lengths, model)
+    d = _Demos(model, state.detach(), action.detach(), lengths, dt)
+    q, r = _initial_noise(d)
+    q, r = q.clamp(min=noise_floor), r.clamp(min=noise_floor)
+    p0 = _prior_var(r)
+    nominal = d.y
+    frames = sum(d.lengths)
+    trans = frames - len(d.lengths)
+    out = DemoModelFit({}, q, r)
+    for it in range(iterations):
+        post = _estep(d, nominal, q, r, p0)
+        if it == 0:  # relinearise once at the smoothed states before the first M-step
+            nominal = torch.stack([_advance(nominal[k], post[k][0], N) for k, N in enumerate(d.lengths)])
+            post = _estep(d, nominal, q, r, p0)
+        L = sum(p[4] for p in post) / frames
+        out.log_likelihood.append(L)
+        # ---- th: L-BFGS on L_lin(th) (ECME), Fisher's identity for the gradient
+        saved = [p.detach().clone() for p in params]
+        before = L
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=model_iters, line_search_fn="strong_wolfe")
+
+        def closure():
+            dyn = d.linearize(nominal, q)  # with grad in th
+            post_c = _estep(d, nominal, q, r, p0, dyn)  # the posterior at the current th
+            opt.zero_grad()
+            G = _process_term(d, dyn, q, post_c)[0] / frames
+            (-G).backward()  # d L_lin / d th = d G / d th at q = p(dx | y; th) (Fisher)
+            return torch.tensor(-sum(p[4] for p in post_c) / frames)
+
+        opt.step(closure)
+        with torch.no_grad():
+            dyn = d.linearize(nominal, q)
+            post = _estep(d, nominal, q, r, p0, dyn)
+            after = sum(p[4] for p in post) / frames
+            if not (math.isfinite(after) and after >= before):
+                for p, s in zip(params, saved):
+                    p.copy_(s)
+                dyn = d.linearize(nominal, q)
+                post = _estep(d, nominal, q, r, p0, dyn)
+                after = before
+            for p in params:
+                p.grad = None
+            out.model_objective.append({"before": before, "after": after})
+            # ---- Q, R in closed form at the new th
+            W = _process_term(d, dyn, q, post)[1]
+            q = (torch.diagonal(W) / trans).clamp(min=noise_floor)
+            rs = sum(((p[3] - p[0]) ** 2 + torch.diagonal(p[1], dim1=-2, dim2=-1)).sum(0) for p in post)
+            r = (rs / frames).clamp(min=noise_floor)
+            p0 = _prior_var(r)
+            nominal = torch.stack([_advance(nominal[k], post[k][0], N) for k, N in enumerate(d.lengths)])
+        out.iterations = it + 1
+        if callback is not None:
+            callback(it, out)
+        if len(out.log_likelihood) >= 2 and abs(out.log_likelihood[-1] - out.log_likelihood[-2]) < tol * max(1.0, abs(out.log_likelihood[-2])):
+            out.converged = True
+            break
+    out.q_std, out.r_std = q.sqrt(), r.sqrt()
+    out.params = {k: float(v) for k, v in model.params.items()} if hasattr(model, "params") else {}
+    return out

@@ -1,0 +1,91 @@
+"""model.learn=true (issue 13 item 2): maximum likelihood of the demos as flights
+(heli_torch.inference.model_learning) against the truth of the project's simulator.
+
+Ground truth: the simulator with every extra effect off is the crude model with its
+``base`` parameters (heli_torch.sim.config, ``SimConfig.all_off``), flown here with its
+sensors on (coloured measurement errors, as the demos) in three 4 s closed-loop
+excitation flights (heli_torch.dynamics.excitation). The learned model is compared with
+the project's default model (conf/identified/sim_crude.json, identified on the full
+simulator) and with least squares on the same flights (heli_torch.dynamics.identify),
+which is where learning starts (as train.py model.learn=true does).
+"""
+
+import math
+
+import pytest
+import torch
+
+from heli_torch.dynamics import CrudeModel
+from heli_torch.dynamics.crude import PARAM_NAMES
+from heli_torch.dynamics.excitation import SimulatorPlant, excitation_flights
+from heli_torch.dynamics.identify import identify
+from heli_torch.inference.model_learning import demo_log_likelihood, fit_model_to_demos
+from heli_torch.sim import HeliSim, SimConfig
+from heli_torch.workflows.train import DEFAULT_PARAMS, load_dynamics
+
+EFFECTS = ("translational_lift", "rotor_speed", "flapping", "torque", "quadratic_drag", "wind", "ground_effect",
+           "cg_offset", "cyclic_cross_coupling", "actuator_lag")  # fmt: skip
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def quiet_flights():
+    cfg = SimConfig.from_dict({e: {"enabled": False} for e in EFFECTS})
+    assert cfg.sensors.enabled and not any(getattr(cfg, e).enabled for e in EFFECTS)
+    fl = excitation_flights(SimulatorPlant(HeliSim(cfg, batch_size=3, seed=0)), 3, 4.0, 0.02, seed=0)
+    return fl, dict(cfg.base)
+
+
+def _param_error(p: dict, truth: dict) -> float:
+    """RMS over the 18 parameters of ``(th - th*) / max(|th*|, 1)`` (the README's measure)."""
+    return math.sqrt(sum(((p[k] - truth[k]) / max(abs(truth[k]), 1.0)) ** 2 for k in PARAM_NAMES) / len(PARAM_NAMES))
+
+
+def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_squares(quiet_flights):
+    """Margin against least squares: none is needed on this seed (about 0.014 against
+    0.016), 5 % is allowed because two consistent estimators on 600 frames differ by
+    their sampling error, of that order; against the default model the gap is 40x."""
+    fl, truth = quiet_flights
+    lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
+    default = load_dynamics({"params": str(DEFAULT_PARAMS)}, torch.float64).params
+    model = CrudeModel(lsq, learnable=True)
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=2, model_iters=5)
+    learned = {k: float(v) for k, v in model.params.items()}
+    e_learn, e_lsq, e_def = (_param_error(p, truth) for p in (learned, lsq, default))
+    assert e_learn < e_def, (e_learn, e_def)
+    assert e_learn <= 1.05 * e_lsq, (e_learn, e_lsq)
+    # EM (ECME): the likelihood never decreases; every th step at least keeps it
+    L = fit.log_likelihood
+    assert fit.iterations == 2 and all(b >= a for a, b in zip(L, L[1:])), L
+    assert all(s["after"] >= s["before"] for s in fit.model_objective)
+    assert fit.params == learned
+    # the learned noise: positive, and the sensor std of the rates near the simulator's white 0.015 rad/s
+    assert (fit.q_std > 0).all() and (fit.r_std > 0).all()
+    assert fit.r_std[9:12].mean().item() == pytest.approx(0.015, rel=0.5)
+    # the likelihood at the learned noise ranks the models as the parameter errors do
+    lls = [demo_log_likelihood(CrudeModel(p), fl.states, fl.actions, fl.lengths, fl.dt, fit.q_std, fit.r_std, passes=2)
+           for p in (learned, default)]  # fmt: skip
+    assert lls[0] > lls[1]
+
+
+def test_model_learning_refuses_bad_input(quiet_flights):
+    fl, _ = quiet_flights
+    with pytest.raises(ValueError, match="no trainable parameters"):
+        fit_model_to_demos(CrudeModel(), fl.states, fl.actions, fl.lengths, fl.dt)
+    with pytest.raises(ValueError, match="lengths"):
+        fit_model_to_demos(CrudeModel(learnable=True), fl.states, fl.actions, torch.tensor([200, 2, 200]), fl.dt)
+    with pytest.raises(ValueError, match="state must be"):
+        fit_model_to_demos(CrudeModel(learnable=True), fl.states[..., :12], fl.actions, fl.lengths, fl.dt)
+    bad = fl.states.clone()
+    bad[1, 5, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        fit_model_to_demos(CrudeModel(learnable=True), bad, fl.actions, fl.lengths, fl.dt)
+    with pytest.raises(ValueError, match="iterations"):
+        fit_model_to_demos(CrudeModel(learnable=True), fl.states, fl.actions, fl.lengths, fl.dt, iterations=0)
