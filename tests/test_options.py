@@ -90,6 +90,8 @@ RUNS = {
     "dtype=float32": ({"dtype": "float32"}, lambda sm, out: sm["dtype"] == "torch.float32"),
     "model.params=auto": ({"model": {"params": "auto"}}, lambda sm, out: (out / "model.json").exists() and sm["model"]["used"]),
     "model.params=file": ({"model": {"params": "conf/identified/sim_crude.json"}}, None),
+    "model.learn=true": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3}},
+                         lambda sm, out: (out / "model.json").exists() and sm["model"]["learned"]["objective"]["iterations"] == 2),
     "priors=none": ({"priors": "none"}, lambda sm, out: sm["priors"] == []),
     "priors=flip_in_place": ({"priors": "flip_in_place"}, lambda sm, out: len(sm["priors"]) > 0),
     "priors=list": ({"priors": [{"kind": "altitude", "sigma": 0.5}]}, lambda sm, out: len(sm["priors"]) == 1),
