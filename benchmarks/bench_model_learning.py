@@ -1,6 +1,6 @@
 """model.learn=true (issue 13) against least squares and the default model, on the same demos.
 
-    .venv/bin/python benchmarks/bench_model_learning.py --sim DIR [--foreign ../shared/foreign/racetrack] --out DIR
+    .venv/bin/python benchmarks/bench_model_learning.py --sim DIR [--foreign ../shared/foreign/racetrack] --out DIR [--from-default 25]
 
 For each dataset the first K-1 demos are learned from and the last is held out. Three
 crude models, each then used by train.py on those K-1 demos:
@@ -9,10 +9,10 @@ crude models, each then used by train.py on those K-1 demos:
   ``python -m heli_torch.identify`` runs);
 * ``default``: conf/identified/sim_crude.json (identified on 20 min of excitation
   flights of the project's full simulator), used as given;
-* ``learn``: model.learn=true started from the default: the parameters learned with
-  the trajectory by gradient steps on the smoother's likelihood inside EM;
-* ``learn-ident``: model.learn=true started from the least-squares fit (what
-  model.params=auto picks when it predicts better, as on these demos).
+* ``learn``: model.learn=true: the crude model learned from the K-1 demos by maximum
+  likelihood, each demo a flight with its recorded controls (EM / ECME through the
+  extended smoother, heli_torch.inference.model_learning), started from the
+  least-squares fit on them (whatever model.params selects), then the trajectory with it.
 
 Printed per model: the parameters' error against the truth (``--sim`` demos flown with
 every extra effect off, so the simulator is the crude model with its ``base``
@@ -62,7 +62,7 @@ def _case(root: Path, foreign: bool):
     return demos, tens["intended_state"].double(), dict(SimConfig().base)
 
 
-def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=("identify", "default", "learn", "learn-ident")) -> list[dict]:
+def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=("identify", "default", "learn")) -> list[dict]:
     demos, intended, truth = _case(root, foreign)
     K = len(demos)
     train_eps = list(range(K - 1))
@@ -73,7 +73,7 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
     ident = out / "identify.json"
     ident.write_text(json.dumps({"params": res.params}))
     rows = []
-    variants = (("identify", ident, False), ("default", DEFAULT_PARAMS, False), ("learn", DEFAULT_PARAMS, True), ("learn-ident", ident, True))
+    variants = (("identify", ident, False), ("default", DEFAULT_PARAMS, False), ("learn", DEFAULT_PARAMS, True))
     for label, params, learn in variants:
         if label not in only:
             continue
@@ -96,13 +96,39 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
         row = {"case": name, "model": label, "param_err": None if truth is None else _param_error(p, truth),
                "pred_pos_m": pred["pos_m"], "pred_vel_m_s": pred["vel_m_s"], "pred_att_deg": pred["att_deg"],
                "traj_pos_m": e["rms_pos"], "traj_vel_m_s": e["rms_vel"], "traj_att_deg": e["rms_att_deg"],
-               "learn_s": summary["timings_s"]["learn"], "wall_s": wall,
+               "learn_s": summary["timings_s"]["learn"], "model_s": summary["timings_s"].get("model"), "wall_s": wall,
                "objective": summary["model"].get("learned", {}).get("objective"), "params": p}  # fmt: skip
         rows.append(row)
         pe = "-" if row["param_err"] is None else f"{row['param_err']:.3f}"
         print(f"{name:10s} {label:9s} param_err {pe:>6s}  1s pred pos {pred['pos_m']:.2f} m vel {pred['vel_m_s']:.2f} m/s att {pred['att_deg']:.1f} deg"
-              f"  traj pos {e['rms_pos']:.3f} m vel {e['rms_vel']:.3f} m/s att {e['rms_att_deg']:.2f} deg  learn {row['learn_s']:.0f} s", flush=True)
+              f"  traj pos {e['rms_pos']:.3f} m vel {e['rms_vel']:.3f} m/s att {e['rms_att_deg']:.2f} deg  learn {row['learn_s']:.0f} s"
+              + ("" if row["model_s"] is None else f" (model {row['model_s']:.0f} s, L {row['objective']['initial']:.3f} -> {row['objective']['learned']:.3f})"), flush=True)
     return rows
+
+
+def from_default(name: str, root: Path, foreign: bool, em_iters: int) -> dict:
+    """The model learning alone (no trajectory), started from the default model instead of
+    least squares, ``em_iters`` EM iterations: where the demos' likelihood leads from far
+    away (the old trajectory-level objective stopped at parameter error 0.45 from there)."""
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.inference.model_learning import fit_model_to_demos
+
+    demos, _, truth = _case(root, foreign)
+    K = len(demos)
+    tr, held = demos.select(list(range(K - 1))), demos.select([K - 1])
+    model = CrudeModel(load_dynamics({"params": str(DEFAULT_PARAMS)}, torch.float64).params, learnable=True)
+    t0 = time.perf_counter()
+    fit = fit_model_to_demos(model, tr.state, tr.action, tr.lengths, tr.dt, iterations=em_iters)
+    wall = time.perf_counter() - t0
+    p = fit.params
+    pred = _prediction(CrudeModel(p), held.state, held.action, held.dt, held.lengths)
+    row = {"case": name, "model": f"learn-from-default-{em_iters}", "param_err": None if truth is None else _param_error(p, truth),
+           "pred_pos_m": pred["pos_m"], "pred_vel_m_s": pred["vel_m_s"], "pred_att_deg": pred["att_deg"], "model_s": wall,
+           "log_likelihood": fit.log_likelihood, "params": p}  # fmt: skip
+    pe = "-" if row["param_err"] is None else f"{row['param_err']:.3f}"
+    print(f"{name:10s} from default, {em_iters} EM iterations: param_err {pe}  1s pred pos {pred['pos_m']:.3f} m vel {pred['vel_m_s']:.3f} m/s "
+          f"att {pred['att_deg']:.2f} deg  L {fit.log_likelihood[0]:.3f} -> {fit.log_likelihood[-1]:.3f}  {wall:.0f} s", flush=True)
+    return row
 
 
 def main() -> None:
@@ -112,14 +138,18 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--only", default="identify,default,learn,learn-ident")
+    ap.add_argument("--only", default="identify,default,learn")
+    ap.add_argument("--from-default", type=int, default=0, help="also learn the model alone from the default, this many EM iterations")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
     if args.sim is not None:
         rows += run_case("sim-quiet", args.sim, args.out / "sim", False, args.iters, args.only.split(","))
+        if args.from_default:
+            rows.append(from_default("sim-quiet", args.sim, False, args.from_default))
     if args.foreign is not None:
         rows += run_case("racetrack", args.foreign, args.out / "racetrack", True, args.iters, args.only.split(","))
+    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(rows, indent=1))
 
 
