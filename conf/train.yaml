@@ -68,7 +68,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   prior_drift: 1.0
   noise_floor: 1.0e-04    # relative floor on learned variances
   smoother: auto      # E-step smoother: auto (information on CPU, parallel-in-time elsewhere) | information | parallel
-  model_iters: 5      # model.learn=true: L-BFGS iterations of the model's parameters per M-step of the demos' EM
+  model_iters: 10     # model.learn=true: L-BFGS iterations of the model's parameters and noise per iteration of the demos' EM
   model_em_iters: 10  # model.learn=true: EM iterations of the model on the demos as flights (before the trajectory)
 
 local_models:         # paper section 4; null to skip

@@ -49,21 +49,23 @@ def _param_error(p: dict, truth: dict) -> float:
 
 
 def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_squares(quiet_flights):
-    """Margin against least squares: none is needed on this seed (about 0.014 against
-    0.016), 5 % is allowed because two consistent estimators on 600 frames differ by
-    their sampling error, of that order; against the default model the gap is 40x."""
+    """Margin against least squares, 10 %: two consistent estimators on 600 frames differ
+    by their sampling error, and the likelihood is flat along some directions here. With
+    these flights the learned error wanders between 0.012 and 0.018 over EM iterations
+    2-8 while L rises every iteration (least squares: 0.0163; measured once, README);
+    after the 3 iterations run here it is 0.014. Against the default model the gap is 40x."""
     fl, truth = quiet_flights
     lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
     default = load_dynamics({"params": str(DEFAULT_PARAMS)}, torch.float64).params
     model = CrudeModel(lsq, learnable=True)
-    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=2, model_iters=5)
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=3, model_iters=10)
     learned = {k: float(v) for k, v in model.params.items()}
     e_learn, e_lsq, e_def = (_param_error(p, truth) for p in (learned, lsq, default))
     assert e_learn < e_def, (e_learn, e_def)
-    assert e_learn <= 1.05 * e_lsq, (e_learn, e_lsq)
+    assert e_learn <= 1.10 * e_lsq, (e_learn, e_lsq)
     # EM (ECME): the likelihood never decreases; every th step at least keeps it
     L = fit.log_likelihood
-    assert fit.iterations == 2 and all(b >= a for a, b in zip(L, L[1:])), L
+    assert fit.iterations == 3 and all(b >= a for a, b in zip(L, L[1:])), L
     assert all(s["after"] >= s["before"] for s in fit.model_objective)
     assert fit.params == learned
     # the learned noise: positive, and the sensor std of the rates near the simulator's white 0.015 rad/s

@@ -10,7 +10,8 @@ recorded controls ``u^k_t`` as known inputs: a state-space model on the state ma
 
 (``f_th`` the RK4 step of the crude model over the frame period, ``y^k_t`` the demo's
 recorded state). The parameters ``(th, Q, R)`` maximise the marginal likelihood of all
-demos, ``L(th, Q, R) = sum_k log p(y^k_{0:N_k}; th, Q, R)``, by EM:
+demos, ``L(th, Q, R) = sum_k log p(y^k_{0:N_k}; th, Q, R)``, by ECME (Liu & Rubin 1994, an
+EM whose th step maximises the likelihood itself):
 
 * E-step: per demo, the iterated extended smoother of :mod:`.extended`
   (:func:`~.extended.linearize_dynamics` about the nominal xbar^k, batched over the
@@ -19,16 +20,23 @@ demos, ``L(th, Q, R) = sum_k log p(y^k_{0:N_k}; th, Q, R)``, by EM:
   ``H = I`` (``y [-] (xbar [+] dx) ~ (y [-] xbar) - dx``: exact off the attitude, and on
   it to first order in the sensor-sized residual ``y [-] xbar``), so in information form
   ``J_t = R^-1``, ``h_t = R^-1 (y_t [-] xbar_t)``.
-* M-step (generalised, ECM order th, then Q, R), with q held fixed. By Fisher's identity
-  ``dL/dth = d E_q[log p(dx, y; th)]/dth`` at the posterior, and only the process term
-  depends on th:
+* th step (ECME: the likelihood itself, not its EM bound, is maximised over th). With the
+  nominal xbar and (Q, R) fixed, the linearised model's ``L_lin(th)`` is the smoother's
+  log-likelihood, and by Fisher's identity its gradient is that of the expected
+  complete-data log-likelihood at the posterior ``q_th`` of the same th, where only the
+  process term depends on th:
 
-      G(th) = sum_k [ -1/2 tr(Q^-1 W^k(th)) + sum_t log |det D^k_t(th)| ]
-      W^k(th) = sum_t E_q[w w^T],  w_t = D_t (dx_{t+1} - F_t dx_t - c_t)
+      dL_lin/dth = dG(th'; q_th)/dth' at th' = th,
+      G(th'; q) = sum_k [ -1/2 tr(Q^-1 W^k(th')) + sum_t log |det D^k_t(th')| ]
+      W^k(th') = sum_t E_q[w w^T],  w_t = D_t (dx_{t+1} - F_t dx_t - c_t)
 
-  with ``F_t, c_t, D_t`` the linearisation of f_th about xbar (:func:`~.mstep.process_second_moment`).
-  ``model_iters`` L-BFGS iterations (strong Wolfe) increase G; a step that does not is
-  undone, so L cannot decrease. Then in closed form
+  with ``F_t, c_t, D_t`` the linearisation of f_th' about xbar
+  (:func:`~.mstep.process_second_moment`). ``model_iters`` L-BFGS iterations (strong
+  Wolfe) on ``L_lin``, each evaluation one E-step (value, posterior) and one backward
+  pass through G (gradient); a step that lowers L_lin is undone, so neither step lowers
+  L_lin at the iteration's nominal (across iterations L is re-evaluated about the new
+  nominal; it rose monotonically in every run measured, and the tests check it).
+* Q, R step (EM, closed form under the posterior at the new th):
   ``q_i = [sum_k W^k]_ii / sum_k (N_k - 1)`` and
   ``r_i = sum_{k,t} [(y [-] xbar - m_t)_i^2 + (P_t)_ii] / sum_k N_k``, both floored.
 * the nominal moves to the smoothed states, xbar <- xbar [+] m, and the next E-step
@@ -79,7 +87,7 @@ class DemoModelFit:
         params: the learned parameters by name.
         q_std, r_std: (n,) the learned process / observation noise stds (tangent order).
         log_likelihood: L per EM iteration (before its M-step), nats per demo frame.
-        model_objective: per EM iteration, G per transition before / after the th step.
+        model_objective: per EM iteration, L_lin (nats per demo frame) before / after the th step.
         iterations: EM iterations run.
         converged: the last relative change of L was below ``tol``.
     """
@@ -161,6 +169,13 @@ def _process_term(d: _Demos, dyn, q: Tensor, post) -> tuple[Tensor, Tensor]:
     return G, Wsum
 
 
+def _observation_term(d: _Demos, r: Tensor, post) -> Tensor:
+    """The part of ``E_q[log p(dx, y)]`` that depends on R:
+    ``sum_k -1/2 [sum_t sum_i E[(y [-] xbar - dx)_i^2] / r_i + N_k sum_i log r_i]``."""
+    S = sum(((p[3] - p[0]) ** 2 + torch.diagonal(p[1], dim1=-2, dim2=-1)).sum(0) for p in post)
+    return -0.5 * ((S / r).sum() + sum(d.lengths) * torch.log(r).sum())
+
+
 def demo_log_likelihood(model: DynamicsModel, state: Tensor, action: Tensor, lengths: Tensor, dt: float,
                         q_std: Tensor, r_std: Tensor, passes: int = 3) -> float:
     """``L = sum_k log p(y^k; th, Q, R)`` (module docstring) in nats per demo frame, for a
@@ -209,6 +224,7 @@ def fit_model_to_demos(
     model_iters: int = 10,
     tol: float = 1e-6,
     noise_floor: float = 1e-10,
+    joint_noise: bool = True,
     callback=None,
 ) -> DemoModelFit:
     """EM on the demos as flights (module docstring): ``model``'s trainable parameters
@@ -220,6 +236,8 @@ def fit_model_to_demos(
         iterations: EM iterations at most; ``model_iters``: L-BFGS iterations per M-step.
         tol: stop when L (per frame) changes by less than ``tol`` relative.
         noise_floor: floor of every q_i and r_i (variance).
+        joint_noise: the L-BFGS step also moves ``log q, log r`` on L_lin (module
+            docstring); without it only th, and (q, r) by the EM step alone.
         callback: ``callback(iteration, fit)`` after every iteration (progress).
     """
     params = [p for p in model.parameters() if p.requires_grad]
@@ -245,23 +263,30 @@ def fit_model_to_demos(
             post = _estep(d, nominal, q, r, p0)
         L = sum(p[4] for p in post) / frames
         out.log_likelihood.append(L)
-        # ---- th: L-BFGS on L_lin(th) (ECME), Fisher's identity for the gradient
+        # ---- th (and log q, log r with joint_noise): L-BFGS on L_lin (ECME), Fisher's identity for the gradient
         saved = [p.detach().clone() for p in params]
         before = L
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=model_iters, line_search_fn="strong_wolfe")
+        logq, logr = q.log().requires_grad_(joint_noise), r.log().requires_grad_(joint_noise)
+        opt = torch.optim.LBFGS(params + ([logq, logr] if joint_noise else []), lr=1.0, max_iter=model_iters,
+                                line_search_fn="strong_wolfe")  # fmt: skip
 
         def closure():
-            dyn = d.linearize(nominal, q)  # with grad in th
-            post_c = _estep(d, nominal, q, r, p0, dyn)  # the posterior at the current th
+            q_, r_ = logq.exp(), logr.exp()
+            dyn = d.linearize(nominal, q_)  # with grad in th (and q)
+            post_c = _estep(d, nominal, q_.detach(), r_.detach(), p0, dyn)  # the posterior at the current values
             opt.zero_grad()
-            G = _process_term(d, dyn, q, post_c)[0] / frames
-            (-G).backward()  # d L_lin / d th = d G / d th at q = p(dx | y; th) (Fisher)
+            G = _process_term(d, dyn, q_, post_c)[0]
+            if joint_noise:
+                G = G - 0.5 * trans * logq.sum() + _observation_term(d, r_, post_c)
+            (-G / frames).backward()  # d L_lin / d th = d G / d th at q = p(dx | y; th) (Fisher)
             return torch.tensor(-sum(p[4] for p in post_c) / frames)
 
         opt.step(closure)
         with torch.no_grad():
-            dyn = d.linearize(nominal, q)
-            post = _estep(d, nominal, q, r, p0, dyn)
+            q1 = logq.detach().exp().clamp(min=noise_floor)
+            r1 = logr.detach().exp().clamp(min=noise_floor)
+            dyn = d.linearize(nominal, q1)
+            post = _estep(d, nominal, q1, r1, p0, dyn)
             after = sum(p[4] for p in post) / frames
             if not (math.isfinite(after) and after >= before):
                 for p, s in zip(params, saved):
@@ -269,6 +294,8 @@ def fit_model_to_demos(
                 dyn = d.linearize(nominal, q)
                 post = _estep(d, nominal, q, r, p0, dyn)
                 after = before
+            else:
+                q, r = q1, r1
             for p in params:
                 p.grad = None
             out.model_objective.append({"before": before, "after": after})

@@ -130,7 +130,7 @@ class TrajectoryLearningConfig:
     # iterations each; the gradient is the demos' marginal likelihood's, Fisher's
     # identity). The model must have trainable parameters (CrudeModel(learnable=True)).
     learn_model: bool = False
-    model_iters: int = 5
+    model_iters: int = 10
     model_em_iters: int = 10
 
     _CHOICES = {
