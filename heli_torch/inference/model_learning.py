@@ -69,7 +69,8 @@ import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..state import boxminus, boxplus
+from ..geometry import so3_left_jacobian_inv
+from ..state import boxminus, boxplus, retraction_jacobian
 from .extended import linearize_dynamics, linearize_prior
 from .kalman import information_smoother
 from .mstep import process_second_moment
@@ -133,7 +134,32 @@ class _Demos:
 
     def linearize(self, nominal: Tensor, q: Tensor):
         Q = torch.diag(q)[None]
-        return linearize_dynamics(self.f, nominal, Q, boxplus, boxminus, active=self.n, curved=ATTITUDE)
+        return linearize_dynamics(self.f, nominal, Q, boxplus, boxminus, active=self.n, curved=ATTITUDE,
+                                  jacobian=self._native_jacobian, retraction_jacobian=retraction_jacobian)  # fmt: skip
+
+    def _native_jacobian(self, x_a: Tensor, x_b: Tensor, t: Tensor):
+        """``(f(x_a), x_b [-] f(x_a), E)`` by the crude model's native central differences
+        (as :func:`~.em.z_jacobian`, without bias or control rows): ``E = -A`` off the
+        attitude, ``-J_l^{-1}(phi) A`` on it (phi the attitude of x_b [-] f(x_a)); None
+        under autograd on th (the th step), off the CPU or without native code."""
+        from ..dynamics.fast import fast_kernel
+
+        kern = fast_kernel(self.model, x_a.dtype, x_a.device)
+        if kern is None or kern.time_varying or x_a.device.type != "cpu" or self.model.state_dim != 13:
+            return None
+        lead = x_a.shape[:-1]
+        u = self.u.expand(*lead, self.u.shape[-1])
+        lin = kern.linearize_fd(x_a.reshape(-1, 13).contiguous(), u.reshape(-1, 4).contiguous(), self.dt)
+        if lin is None:
+            return None
+        fa = lin[0].reshape(*lead, 13)
+        A = lin[1].reshape(*lead, 12, 12)
+        r0 = boxminus(x_b, fa)
+        Ml = -so3_left_jacobian_inv(r0[..., ATTITUDE])
+        if not bool(torch.isfinite(Ml).all()):
+            return None
+        E = torch.cat((-A[..., : ATTITUDE.start, :], Ml @ A[..., ATTITUDE, :], -A[..., ATTITUDE.stop :, :]), -2)
+        return fa, r0, E
 
 
 def _estep(d: _Demos, nominal: Tensor, q: Tensor, r: Tensor, p0: Tensor, dyn=None):
@@ -142,7 +168,8 @@ def _estep(d: _Demos, nominal: Tensor, q: Tensor, r: Tensor, p0: Tensor, dyn=Non
     with torch.no_grad():
         dyn = d.linearize(nominal, q) if dyn is None else dyn
         F, c, Qt = dyn.F.detach(), dyn.c.detach(), dyn.Q.detach()
-        m0, P0 = linearize_prior(d.y[:, 0], torch.diag(p0), nominal[:, 0], boxplus, boxminus, curved=ATTITUDE)
+        m0, P0 = linearize_prior(d.y[:, 0], torch.diag(p0), nominal[:, 0], boxplus, boxminus, curved=ATTITUDE,
+                                 retraction_jacobian=retraction_jacobian)  # fmt: skip
         J = torch.diag(1.0 / r)
         out = []
         for k, N in enumerate(d.lengths):
