@@ -76,7 +76,7 @@ def demos_vs_learned(
             if r == 0:
                 ax.set_title(f"{what}: {title}")
         axes[-1, col].set_xlabel("hidden time (s)")
-    axes[0, 1].legend(fontsize=7, loc="best")
+    axes[0, 1].legend(fontsize=7, loc="upper right")  # not "best": it scans every vertex (seconds per figure)
     fig.tight_layout()
     return fig
 
@@ -98,24 +98,32 @@ def path_plots(demo_state: Tensor, lengths: Tensor, learned_state: Tensor):
     b.set_title("top view")
     for ax in (a, b):
         ax.set_aspect("equal", adjustable="datalim")
-    a.legend(fontsize=7)
+    a.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
 
 
-def bias_plots(gamma: Tensor, lengths: Tensor, tau_before: Tensor, tau_after: Tensor, learned_bias: Tensor, dt_h: float, axis: int = 2):
-    """Paper Fig. 4(c, d): the observed bias (model prediction error) of one
-    acceleration axis, before alignment and after, with the learned bias ``beta_t``."""
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.5), sharey=True)
-    for ax, tau, title in ((axes[0], tau_before, "before alignment"), (axes[1], tau_after, "after alignment")):
-        for k, t in enumerate(_frames_on_hidden_axis(tau, lengths, dt_h)):
-            ax.plot(t, gamma[k, : len(t), axis], linewidth=0.8, alpha=0.7)
-        ax.set_title(f"{ACCEL_NAMES[axis]} model error: {title}")
-        ax.set_xlabel("hidden time (s)")
+def bias_plots(gamma: Tensor, lengths: Tensor, tau_before: Tensor, tau_after: Tensor, learned_bias: Tensor, dt_h: float,
+               axes_idx: tuple[int, ...] | int = (0, 1, 2, 3, 4, 5)):
+    """Paper Fig. 4(c, d): the observed bias (model prediction error) of the acceleration
+    axes ``axes_idx`` (one row each, all six by default, in one figure: a figure per axis
+    cost as much as the flip's learning), before alignment and after, with the learned
+    bias ``beta_t``."""
+    idx = (axes_idx,) if isinstance(axes_idx, int) else tuple(axes_idx)
+    fig, axes = plt.subplots(len(idx), 2, figsize=(12, 2.4 * len(idx)), sharex=True, squeeze=False)
     th = torch.arange(learned_bias.shape[0], dtype=torch.float64) * dt_h
-    axes[1].plot(th, learned_bias[:, axis], **_LEARNED)
-    axes[0].set_ylabel("m/s^2" if axis < 3 else "rad/s^2")
-    axes[1].legend()
+    for r, axis in enumerate(idx):
+        for c, (tau, title) in enumerate(((tau_before, "before alignment"), (tau_after, "after alignment"))):
+            ax = axes[r, c]
+            for k, t in enumerate(_frames_on_hidden_axis(tau, lengths, dt_h)):
+                ax.plot(t, gamma[k, : len(t), axis], linewidth=0.8, alpha=0.7)
+            ax.set_title(f"{ACCEL_NAMES[axis]} model error: {title}", fontsize=9)
+        axes[r, 1].sharey(axes[r, 0])
+        axes[r, 1].plot(th, learned_bias[:, axis], **_LEARNED)
+        axes[r, 0].set_ylabel("m/s^2" if axis < 3 else "rad/s^2")
+    for c in range(2):
+        axes[-1, c].set_xlabel("hidden time (s)")
+    axes[0, 1].legend(loc="upper right")
     fig.tight_layout()
     return fig
 
@@ -129,7 +137,7 @@ def alignment_paths(tau: Tensor, lengths: Tensor, T: int):
     ax.plot([0, int(lengths.max()) - 1], [0, T - 1], color="0.6", linestyle="--", linewidth=0.8, label="linear")
     ax.set_xlabel("demo frame j")
     ax.set_ylabel("hidden step tau_j")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     return fig
 

@@ -15,7 +15,7 @@ class TrainingLogger:
     Scalars: ``em/objective``, ``em/loglik``, ``em/tau_changed``, ``noise/obs_*``.
     Figures (``log_final``): ``alignment/{position,attitude,controls}`` (each demo before
     and after alignment against the learned trajectory), ``paths`` (Fig. 4a, b),
-    ``bias/{acc_*}`` (Fig. 4c, d), ``alignment/tau`` (the alignment paths),
+    ``bias`` (Fig. 4c, d: the six acceleration axes), ``alignment/tau`` (the alignment paths),
     ``em/objective_curve``.
     """
 
@@ -45,8 +45,7 @@ class TrainingLogger:
         for what in ("position", "attitude", "controls"):
             w.add_figure(f"alignment/{what}", F.demos_vs_learned(st, ac, L, tb, ta, ls, la, learned.dt, what), step)
         w.add_figure("paths", F.path_plots(st, L, ls), step)
-        for axis, name in enumerate(("acc_u", "acc_v", "acc_w", "acc_p", "acc_q", "acc_r")):
-            w.add_figure(f"bias/{name}", F.bias_plots(learned.observed_bias.cpu(), L, tb, ta, learned.bias.detach().cpu(), learned.dt, axis), step)
+        w.add_figure("bias", F.bias_plots(learned.observed_bias.cpu(), L, tb, ta, learned.bias.detach().cpu(), learned.dt), step)
         w.add_figure("alignment/tau", F.alignment_paths(ta, L, ls.shape[0]), step)
         w.add_figure("em/objective_curve", F.objective_plot(learned.objective), step)
         w.flush()
