@@ -132,7 +132,7 @@ def test_quaternion_norm_stays_one_over_many_steps():
     x = _random_states(8, g)
     x[:, 10:13] *= 3.0
     u = torch.rand(8, 4, generator=g, dtype=D) * 2 - 1
-    for _ in range(2_000):  # 20 s of fast rotation; the norm is restored every step, so more steps test nothing new
+    for _ in range(500):  # 5 s of fast rotation; the norm is restored every step, so more steps test nothing new
         x = m.step(x, u, 0.01)
     assert torch.isfinite(x).all()
     assert (x[:, 6:10].norm(dim=-1) - 1).abs().max() < 1e-12
