@@ -10,9 +10,9 @@ import importlib
 
 __version__ = "0.1.0"
 
-from .state import boxminus as boxminus, boxplus as boxplus  # noqa: E402
-
 _LAZY = {
+    "boxplus": ("heli_torch.state", "boxplus"),
+    "boxminus": ("heli_torch.state", "boxminus"),
     "CrudeModel": ("heli_torch.dynamics", "CrudeModel"),
     "TimeVaryingCrudeModel": ("heli_torch.dynamics", "TimeVaryingCrudeModel"),
     "DynamicsModel": ("heli_torch.dynamics", "DynamicsModel"),

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-import torch
+# no top-level torch import: a command that refuses its options exits before torch loads
 
 __all__ = ["CommandError", "prepare_out_dir", "write_json", "run_cli", "preflight", "to_jsonable", "set_threads"]
 
@@ -40,7 +40,7 @@ def prepare_out_dir(path: str | Path, overwrite: bool = False, resume: bool = Fa
 
 
 def to_jsonable(x):
-    if isinstance(x, torch.Tensor):
+    if type(x).__module__.startswith("torch") and hasattr(x, "tolist"):  # a Tensor (torch need not be imported here)
         return to_jsonable(x.detach().cpu().tolist())
     if isinstance(x, dict):
         return {str(k): to_jsonable(v) for k, v in x.items()}
@@ -64,6 +64,8 @@ def write_json(path: str | Path, obj) -> Path:
 
 def set_threads(n: int | None) -> None:
     if n:
+        import torch
+
         torch.set_num_threads(int(n))
 
 
