@@ -31,15 +31,15 @@ register()
 
 def run_diagnose(cfg: dict) -> dict:
     """The command body on a plain config dict (keys of conf/diagnose.yaml)."""
+    from heli_torch.workflows.common import CommandError, prepare_out_dir
+    from heli_torch.workflows.config import DiagnoseConfig, typed
+
+    cfg = asdict(typed(DiagnoseConfig, cfg, "diagnose"))  # unknown keys and wrong types: one line, before torch loads
     import torch
 
     from heli_torch.discrepancy import SelectionOptions, discover, write_report
     from heli_torch.discrepancy.replay import EnvError
     from heli_torch.discrepancy.report import summary_lines
-    from heli_torch.workflows.common import CommandError, prepare_out_dir
-    from heli_torch.workflows.config import DiagnoseConfig, typed
-
-    cfg = asdict(typed(DiagnoseConfig, cfg, "diagnose"))  # unknown keys and wrong types: one line
     model = cfg.get("model") or {}
     src = model["source"]  # one of identify, file, sim, env (DiagnoseModel checks it)
     sel = cfg.get("selection") or {}

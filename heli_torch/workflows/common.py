@@ -122,11 +122,16 @@ def preflight(config_dir: str | Path, config_name: str, argv: list[str]) -> int:
 
 def run_cli(fn: Callable[[], object]) -> int:
     """Run a command body; known errors print one line to stderr and exit 2."""
-    from ..data.validate import DatasetError
-
     try:
         fn()
-    except (CommandError, DatasetError, FileExistsError, FileNotFoundError, ValueError) as e:
+    except (CommandError, FileExistsError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 - a bad dataset (imported here, not before: torch loads with it)
+        from ..data.validate import DatasetError
+
+        if not isinstance(e, DatasetError):
+            raise
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
