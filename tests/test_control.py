@@ -29,15 +29,6 @@ INF = float("inf")
 DT = 0.05
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: intra-op threads only add wake-up latency (and stall on a busy
-    machine), so these tests run single-threaded."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 class LinearModel:
     """Euclidean time-varying affine system ``x' = A_t x + B_t u + c_t`` (DynamicsModel-like)."""

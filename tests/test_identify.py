@@ -43,15 +43,6 @@ ROTOR_TRUTH = {**TRUTH, **DEFAULT_ROTOR_PARAMS, "F_5": -0.3, "H_5": 0.5}
 SIGNIFICANT = [k for k, v in TRUTH.items() if abs(v) >= 0.1]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Elementwise work on ~1e4-element tensors: one thread is faster on the shared
-    2-core machine (two threads contend with concurrent runs); restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def flights():

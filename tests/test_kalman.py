@@ -23,15 +23,6 @@ D = torch.float64
 METHODS = ["sequential", "parallel"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These are many tiny batched ops: intra-op threads only add wake-up latency
-    (milliseconds per op on a loaded 2-core machine), so run them on one."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _spd(shape, k, g, scale=1.0, jitter=0.2):
     A = torch.randn(*shape, k, k, generator=g, dtype=D)

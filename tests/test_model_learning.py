@@ -27,13 +27,6 @@ EFFECTS = ("translational_lift", "rotor_speed", "flapping", "torque", "quadratic
            "cg_offset", "cyclic_cross_coupling", "actuator_lag")  # fmt: skip
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def quiet_flights():
