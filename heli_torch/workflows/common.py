@@ -40,7 +40,8 @@ def prepare_out_dir(path: str | Path, overwrite: bool = False, resume: bool = Fa
 
 
 def to_jsonable(x):
-    if type(x).__module__.startswith("torch") and hasattr(x, "tolist"):  # a Tensor (torch need not be imported here)
+    torch = sys.modules.get("torch")  # a Tensor exists only once torch is loaded; not imported here
+    if torch is not None and isinstance(x, torch.Tensor):
         return to_jsonable(x.detach().cpu().tolist())
     if isinstance(x, dict):
         return {str(k): to_jsonable(v) for k, v in x.items()}
