@@ -69,7 +69,7 @@ __all__ = [
     "GRAVITY", "STATE_DIM", "TANGENT_DIM", "CONTROL_DIM", "ROTOR_STATE_DIM",
     "POS", "VEL", "QUAT", "RATE", "OMEGA", "T_POS", "T_VEL", "T_ROT", "T_RATE",
     "STATE_NAMES", "TANGENT_NAMES", "CONTROL_NAMES", "ACCEL_NAMES",
-    "boxplus", "boxminus", "retraction_jacobian", "make_state", "hover_state", "split_state", "tangent_dim",
+    "boxplus", "boxminus", "retraction_jacobian", "step_residual_rows", "make_state", "hover_state", "split_state", "tangent_dim",
 ]  # fmt: skip
 
 
@@ -126,6 +126,16 @@ def retraction_jacobian(a: Tensor, b: Tensor) -> Tensor:
     Jacobian is the identity (vector parts add), so this block is all of it."""
     phi = quat_log(quat_mul(quat_conj(b[..., QUAT]), a[..., QUAT]))
     return so3_left_jacobian_inv(-phi)
+
+
+def step_residual_rows(J: Tensor, phi: Tensor) -> Tensor:
+    """Rows ``(..., 12, m)`` of ``d[x_b [-] (f [+] e)]`` when the step moves by ``e = J d``
+    (``J (..., 12, m)``, e.g. central differences of ``f(x [+] dx, u + du) [-] f(x, u)``):
+    ``-J`` off the attitude, ``-J_l^{-1}(phi) J`` on it, with ``phi`` the attitude of
+    ``x_b [-] f`` (``log(exp(-e) exp(phi)) = phi - J_l^{-1}(phi) e + O(e^2)``). Non-finite
+    where ``|phi| = pi`` exactly (callers fall back to forward mode there)."""
+    M = -so3_left_jacobian_inv(phi)
+    return torch.cat((-J[..., : T_ROT.start, :], M @ J[..., T_ROT, :], -J[..., T_ROT.stop :, :]), -2)
 
 
 def normalize_state(x: Tensor) -> Tensor:

@@ -40,12 +40,12 @@ import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..state import boxminus, boxplus, retraction_jacobian
+from ..state import boxminus, boxplus, retraction_jacobian, step_residual_rows
 from .alignment import estimate_step_probs, soft_alignment_posterior
 from .alignment_step import alignment_cost, alignment_view, hard_alignment_step, monotone_round
 from .extended import InformationObservations, extended_smoother_information
 from .model_learning import demo_log_likelihood, fit_model_to_demos
-from .mstep import demo_noise_scales, noise_blocks, observation_second_moment, process_second_moment, tie_process_noise
+from .mstep import demo_noise_scales, demo_second_moments, noise_blocks, observation_second_moment, process_second_moment, tie_process_noise
 from .observations import build_observations, demo_fit, observed_bias, slots_from_occupancy, slots_from_tau
 from .trajectory import (
     OBS_DIM,
@@ -129,13 +129,10 @@ def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
                      the 12 state rows are returned),
 
     with phi = log(q_f^-1 q_b), the SO(3) Jacobian ``M = -J_l^{-1}(phi)``
-    (:func:`~heli_torch.geometry.so3_left_jacobian_inv`; D_c, the inverse right Jacobian,
+    (:func:`heli_torch.state.step_residual_rows`; D_c, the inverse right Jacobian,
     comes from :func:`heli_torch.state.retraction_jacobian`). The generic path differentiates the whole
     augmented step in 22 directions by forward mode: ~10x slower on the airshow."""
     from ..dynamics.fast import fast_kernel
-    from ..geometry import so3_left_jacobian_inv
-
-    k = layout.base
 
     def jac(x_a: Tensor, x_b: Tensor, t: Tensor):
         if x_a.ndim != 2 or x_a.device.type != "cpu" or model.state_dim != 13:
@@ -152,10 +149,9 @@ def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
         ABG = torch.cat((A, Bm) if bias is None else (A, Bm, lin[3]), -1)  # (T-1, 12, k)
         fa = torch.cat((fs, x_a[:, 13:]), -1)
         r0 = z_boxminus(x_b, fa)
-        M = -so3_left_jacobian_inv(r0[:, ATTITUDE])  # r0's attitude: log(q_f^-1 q_b)
-        if not torch.isfinite(M).all():  # |phi| = pi exactly
+        Es = step_residual_rows(ABG, r0[:, ATTITUDE])  # r0's attitude: log(q_f^-1 q_b)
+        if not torch.isfinite(Es).all():  # |phi| = pi exactly
             return None
-        Es = torch.cat((-ABG[:, : ATTITUDE.start], M @ ABG[:, ATTITUDE], -ABG[:, ATTITUDE.stop :]), 1)
         return fa, r0, Es  # the state rows; the rest of z are random walks
 
     return jac
@@ -352,14 +348,15 @@ def learn_trajectory(
                 for k in range(K):
                     Q_new[layout.D(k), layout.D(k)] = Q[layout.D(k), layout.D(k)]
             Q = Q_new
-            Sy, cnt = observation_second_moment(obs, sm.mean, sm.cov, rows, scale if per_demo else None)
+            Sk = demo_second_moments(obs, sm.mean, sm.cov, rows, K)  # per demo, shared by both M-steps below
+            Sy, cnt = observation_second_moment(obs, sm.mean, sm.cov, rows, scale if per_demo else None, moments=Sk)
             Sy = Sy / cnt.clamp(min=1)
             Sy = 0.5 * (Sy + Sy.T)
             if cfg.covariance != "full":
                 Sy = torch.diag(torch.diagonal(Sy))
             Sigma_y = Sy + torch.diag((y_floor - torch.diagonal(Sy)).clamp(min=0))
             if per_demo:
-                scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows)
+                scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows, moments=Sk)
         z = z_lin.boxplus(sm.mean, layout)
         timings["mstep"] += time.perf_counter() - t0
         # ---------------- alignment step and closed-form d

@@ -77,6 +77,7 @@ from .linear_gaussian import (
     _cholesky,
     _gaussian_loglik,
     _sym,
+    small_matmul,
 )
 
 __all__ = [
@@ -210,18 +211,6 @@ def _jacobian(fn: Callable[..., Tensor], *points: Tensor) -> Tensor:
     return cols.movedim(0, -1).contiguous()
 
 
-def _small_matmul(A: Tensor, B: Tensor) -> Tensor:
-    """``A @ B`` for a tiny inner size (the 3x3 attitude blocks): a sum of broadcast
-    products, several times faster than batched matmul over many tiny matrices (a
-    larger inner size, e.g. ``curved`` = the whole tangent, uses matmul)."""
-    if A.shape[-1] > 4:
-        return A @ B
-    out = A[..., :, 0, None] * B[..., 0, None, :]
-    for j in range(1, A.shape[-1]):
-        out = out + A[..., :, j, None] * B[..., j, None, :]
-    return out
-
-
 def _embed(d: Tensor, where: slice, n: int) -> Tensor:
     """``d (..., k)`` placed at ``where`` of a zero ``(..., n)`` vector (differentiable,
     vmap-safe: no in-place writes)."""
@@ -333,12 +322,12 @@ def linearize_dynamics(
         F[..., r:, r:].diagonal(dim1=-2, dim2=-1).fill_(1.0)
     elif k < n:
         F[..., k:, k:] = eye_p
-    F[..., cs, :k] = -_small_matmul(Di, Ea[..., cs, :])
+    F[..., cs, :k] = -small_matmul(Di, Ea[..., cs, :])
     c = -r0.clone()
-    c[..., cs] = -_small_matmul(Di, r0[..., cs, None])[..., 0]
+    c[..., cs] = -small_matmul(Di, r0[..., cs, None])[..., 0]
     Qf = Q.expand(*torch.broadcast_shapes(Q.shape[:-3], Dc.shape[:-3]), T - 1, n, n)
-    X = _small_matmul(Di, Qf[..., cs, :])  # (..., kc, n)
-    X = torch.cat((X[..., : cs.start], _sym(_small_matmul(X[..., cs], Di.mT)), X[..., cs.stop :]), -1)
+    X = small_matmul(Di, Qf[..., cs, :])  # (..., kc, n)
+    X = torch.cat((X[..., : cs.start], _sym(small_matmul(X[..., cs], Di.mT)), X[..., cs.stop :]), -1)
     Qt = Qf.clone()
     Qt[..., cs, :] = X
     Qt[..., :, cs] = X.mT

@@ -93,6 +93,18 @@ class _Prepared(NamedTuple):
     batch: torch.Size
 
 
+def small_matmul(A: Tensor, B: Tensor) -> Tensor:
+    """``A @ B`` for a tiny inner size (the 3x3 attitude blocks): a sum of broadcast
+    products, several times faster than batched matmul over many tiny matrices (a
+    larger inner size uses matmul)."""
+    if A.shape[-1] > 4:
+        return A @ B
+    out = A[..., :, 0, None] * B[..., 0, None, :]
+    for j in range(1, A.shape[-1]):
+        out = out + A[..., :, j, None] * B[..., j, None, :]
+    return out
+
+
 def _sym(X: Tensor) -> Tensor:
     return (X + X.mT).mul_(0.5)
 

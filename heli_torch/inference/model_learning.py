@@ -69,8 +69,7 @@ import torch
 from torch import Tensor
 
 from ..dynamics.base import DynamicsModel
-from ..geometry import so3_left_jacobian_inv
-from ..state import boxminus, boxplus, retraction_jacobian
+from ..state import boxminus, boxplus, retraction_jacobian, step_residual_rows
 from .extended import linearize_dynamics, linearize_prior
 from .kalman import information_smoother
 from .mstep import process_second_moment
@@ -155,10 +154,9 @@ class _Demos:
         fa = lin[0].reshape(*lead, 13)
         A = lin[1].reshape(*lead, 12, 12)
         r0 = boxminus(x_b, fa)
-        Ml = -so3_left_jacobian_inv(r0[..., ATTITUDE])
-        if not bool(torch.isfinite(Ml).all()):
+        E = step_residual_rows(A, r0[..., ATTITUDE])
+        if not bool(torch.isfinite(E).all()):
             return None
-        E = torch.cat((-A[..., : ATTITUDE.start, :], Ml @ A[..., ATTITUDE, :], -A[..., ATTITUDE.stop :, :]), -2)
         return fa, r0, E
 
 

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import torch
 from torch import Tensor
 
-from .linear_gaussian import LinearGaussianSSM, SmootherResult, _cholesky, _prepare
+from .linear_gaussian import LinearGaussianSSM, SmootherResult, _cholesky, _prepare, small_matmul
 
 if TYPE_CHECKING:
     from .observations import Observations
@@ -414,7 +414,7 @@ def demo_second_moments(obs: Observations, mean, cov, rows: int, K: int | None =
     ``res = r0 - H m_t``. The sum of the second term is ``A_k (sum_t W_kt C_t) A_k^T``
     (one product over t); the others touch the attitude rows / columns only. ``K``: the
     number of demos (default: from the drift columns, else the largest slot demo + 1)."""
-    from .observations import ATT_ROWS, _mm3, demo_maps
+    from .observations import ATT_ROWS, demo_maps
 
     tt, kk, w = obs.slot_t, obs.slot_k, obs.slot_w
     T, n = mean.shape
@@ -441,36 +441,40 @@ def demo_second_moments(obs: Observations, mean, cov, rows: int, K: int | None =
     if n > rows:
         dcols = rows + 3 * kk[:, None, None] + torch.arange(3, device=kk.device)
         Gm = torch.cat((Gm[:, :, :3] + Catt.gather(2, dcols.expand(-1, 3, 3)), Gm[:, :, 3:]), 2)
-    X = _mm3(dJ, Gm)  # (M, 3, rows): rows att of E C A^T
-    Y = _mm3(_mm3(dJ, Gm[:, :, ATT_ROWS]), dJ.mT)  # E C E^T on the attitude block
+    X = small_matmul(dJ, Gm)  # (M, 3, rows): rows att of E C A^T
+    Y = small_matmul(small_matmul(dJ, Gm[:, :, ATT_ROWS]), dJ.mT)  # E C E^T on the attitude block
     Xk = torch.einsum("mk,mir->kir", onehot, X)
     Yk = torch.einsum("mk,mij->kij", onehot, Y)
-    S = S.clone()
     S[:, ATT_ROWS, :] += Xk
     S[:, :, ATT_ROWS] += Xk.mT
     S[:, ATT_ROWS, ATT_ROWS] += Yk
     return S
 
 
-def observation_second_moment(obs: Observations, mean, cov, rows: int, demo_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def observation_second_moment(obs: Observations, mean, cov, rows: int, demo_scale: Tensor | None = None,
+                              moments: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``sum_slots (w / s_k) E[(r0 - H dz)(.)^T]`` over observed slots, ``(rows, rows)``, and
     the slot count ``sum w`` (``obs.slot_w`` already carries ``1 / s_k``, the per-demo
     noise scale of :func:`demo_noise_scales`, when ``demo_scale`` is given): the M-step
-    ``Sigma^(y) = (1 / n) sum_slots E[r r^T] / s_k`` of ``Sigma^(y)_k = s_k Sigma^(y)``."""
-    S = demo_second_moments(obs, mean, cov, rows).sum(0)
+    ``Sigma^(y) = (1 / n) sum_slots E[r r^T] / s_k`` of ``Sigma^(y)_k = s_k Sigma^(y)``.
+    ``moments``: :func:`demo_second_moments` of the same posterior, when already made."""
+    S = (demo_second_moments(obs, mean, cov, rows) if moments is None else moments).sum(0)
     w = obs.slot_w
     n = w.sum() if demo_scale is None else (w * demo_scale[obs.slot_k]).sum()
     return S, n
 
 
-def demo_noise_scales(obs: Observations, mean, cov, Sigma_y: Tensor, demo_scale: Tensor, rows: int) -> Tensor:
+def demo_noise_scales(obs: Observations, mean, cov, Sigma_y: Tensor, demo_scale: Tensor, rows: int,
+                      moments: Tensor | None = None) -> Tensor:
     """M-step of the per-demo observation noise scale ``s_k`` in ``Sigma^(y)_k = s_k
     Sigma^(y)`` (a demo flown worse than the others is trusted less):
     ``s_k = sum_{slots of k} w tr(Sigma^(y)^-1 E[r r^T]) / (rows sum w)``, then divided by
     their geometric mean (``Sigma^(y)`` holds the common scale). ``(K,)``. (``obs.slot_w``
-    carries ``1 / s_k``: the alignment's weights are ``slot_w s_k``.)"""
+    carries ``1 / s_k``: the alignment's weights are ``slot_w s_k``.) ``moments``: as
+    :func:`observation_second_moment` (K demos)."""
     K = demo_scale.shape[0]
-    Sk = demo_second_moments(obs, mean, cov, rows, K) * demo_scale[:, None, None]  # weights slot_w s_k
+    Sk = demo_second_moments(obs, mean, cov, rows, K) if moments is None else moments
+    Sk = Sk * demo_scale[:, None, None]  # weights slot_w s_k
     Li = torch.linalg.inv(torch.linalg.cholesky(Sigma_y[:rows, :rows]))
     num = (Li @ Sk @ Li.T).diagonal(dim1=-2, dim2=-1).sum(-1)  # sum_slots w tr(Sigma^-1 E[r r^T]) per demo
     w = obs.slot_w * demo_scale[obs.slot_k]

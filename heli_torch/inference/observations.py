@@ -27,6 +27,7 @@ from torch import Tensor
 from ..dynamics.base import DynamicsModel
 from ..geometry import quat_conj, quat_log, quat_mul, quat_normalize, quat_rotate_inv, so3_left_jacobian_inv
 from ..state import QUAT, RATE, VEL, boxplus
+from .linear_gaussian import small_matmul
 from .priors import Prior
 from .trajectory import OBS_DIM, HiddenTrajectory, Layout
 
@@ -271,12 +272,6 @@ def demo_maps(rows: int, n: int, K: int, like: Tensor) -> Tensor:
     return A
 
 
-def _mm3(A: Tensor, B: Tensor) -> Tensor:
-    """``A @ B`` with an inner size of 3, as broadcast products (batched matmul of
-    many tiny matrices is slow)."""
-    return A[..., :, 0, None] * B[..., 0, None, :] + A[..., :, 1, None] * B[..., 1, None, :] + A[..., :, 2, None] * B[..., 2, None, :]
-
-
 def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs_chol: Tensor, priors) -> Observations:
     """Assemble the whitened observation model in information form.
 
@@ -303,13 +298,13 @@ def build_observations(z: HiddenTrajectory, slots: SlotData, layout: Layout, obs
     G = A.mT @ Lam @ A  # (K, n, n)
     J = (Wkt.T @ G.reshape(K, n * n)).reshape(T, n, n)
     dJ = att - torch.eye(3, dtype=r.dtype, device=r.device)  # (M, 3, 3)
-    wB = _mm3(Lam[:, ATT_ROWS].expand(dJ.shape[0], rows, 3), dJ) * w[:, None, None]  # (M, rows, 3): w Lam[:, att] E
+    wB = small_matmul(Lam[:, ATT_ROWS].expand(dJ.shape[0], rows, 3), dJ) * w[:, None, None]  # (M, rows, 3): w Lam[:, att] E
     # A_k^T (w Lam E): the shared rows, and demo k's drift rows from the position ones
     Jatt = r.new_zeros(T, n, 3)
     Jatt[:, :rows] = r.new_zeros(T, rows, 3).index_add_(0, tt, wB)
     if n > rows:
         Jatt[:, rows:] = r.new_zeros(T, K, 3, 3).index_put_((tt, kk), wB[:, :3], accumulate=True).reshape(T, 3 * K, 3)
-    Y = _mm3(dJ.mT, wB[:, ATT_ROWS])  # w E^T Lam E
+    Y = small_matmul(dJ.mT, wB[:, ATT_ROWS])  # w E^T Lam E
     J[:, :, ATT_ROWS] += Jatt
     J[:, ATT_ROWS, :] += Jatt.mT
     J[:, ATT_ROWS, ATT_ROWS] += r.new_zeros(T, 3, 3).index_add_(0, tt, Y)
