@@ -143,6 +143,52 @@ def test_changing_wind_is_recovered_per_flight():
     assert torch.allclose(v, torch.tensor(winds, dtype=th.dtype)[:, None].expand_as(v), atol=0.1)  # knot 2 at 30 s: extrapolated
 
 
+def test_adaptive_wind_is_estimated_from_each_flights_past():
+    """A windy and a calm flight, velocities measured with noise: the adaptive model
+    (the per-flight wind as hidden states, Kalman-filtered from the recording) starts at
+    the training mean, reaches each flight's own wind within seconds, uses only frames
+    before the one it estimates at, and rolls out exactly as the model with that wind."""
+    winds = [[2.0, -1.5], [0.0, 0.0]]
+    states, actions = [], []
+    for k, w in enumerate(winds):
+        m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w}], CONSTS)
+        fl = _fly(m, K=1, T=8.0, seed=k)
+        states.append(fl.states), actions.append(fl.actions)
+    x, u = torch.cat(states), torch.cat(actions)
+    g = torch.Generator().manual_seed(0)
+    x = x.clone()
+    x[..., 3:6] += 0.02 * torch.randn(x[..., 3:6].shape, generator=g, dtype=x.dtype)
+    rows = [{"episode": k, "t_s": 0.0, "wind_n_m_s": w[0], "wind_e_m_s": w[1]} for k, w in enumerate(winds)]
+    term = {"effect": "changing_wind", "eta": None, "coefs": [1.0, -0.75], "stderr": [0.05, 0.05], "per_episode": rows}
+    ad = AugmentedModel(DEFAULT_PARAMS, [term], CONSTS, adaptive=True)
+    term["noise_std"] = ad.residual_noise(x, u, DT)[0]  # as discovery sets it, from the training flights
+    assert all(v > 0 for v in term["noise_std"][:3]) and term["noise_std"][3:] == [0.0] * 3
+    ad = AugmentedModel(DEFAULT_PARAMS, [term], CONSTS, adaptive=True)
+    assert ad.state_dim == STATE_DIM + 2 and AugmentedModel(DEFAULT_PARAMS, [term], CONSTS).state_dim == STATE_DIM
+    h = ad.hidden_from_recording(x, u, DT)
+    assert torch.allclose(h[:, 0], torch.tensor([1.0, -0.75], dtype=h.dtype).expand(2, 2))  # nothing seen yet: the prior
+    late = h[:, int(3.0 / DT) :]
+    assert (late - torch.tensor(winds, dtype=h.dtype)[:, None]).abs().max() < 0.3, late[:, ::50].tolist()
+    # causal: the frames after t do not change the estimate at t
+    t = int(4.0 / DT)
+    x2, u2 = x.clone(), u.clone()
+    x2[:, t + 1 :, 3:6] += 5.0
+    u2[:, t:] *= 0.5  # u_t acts after frame t
+    h2 = ad.hidden_from_recording(x2, u2, DT)
+    assert torch.equal(h2[:, : t + 1], h[:, : t + 1]) and not torch.allclose(h2[:, t + 2 :], h[:, t + 2 :])
+    # the adaptive state rolls out as the wind model with that value
+    k, s = 0, int(5.0 / DT)
+    w_est = h[k, s]
+    x0 = torch.cat((x[k, s, :STATE_DIM], w_est))[None]
+    r_ad = ad.rollout(x0, u[k : k + 1, s : s + 50], DT)
+    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w_est.tolist()}], CONSTS)
+    r_w = m.rollout(x[k : k + 1, s, :STATE_DIM], u[k : k + 1, s : s + 50], DT)
+    assert torch.allclose(r_ad[..., :STATE_DIM], r_w, atol=1e-9) and torch.equal(r_ad[..., STATE_DIM:], w_est.expand(1, 51, 2))
+    # and a file round trip keeps what the filter needs
+    back = AugmentedModel.from_dict(ad.to_dict(), adaptive=True)
+    assert torch.allclose(back.hidden_from_recording(x, u, DT), h)
+
+
 @pytest.mark.parametrize("frames", [2, -2])
 def test_recording_latency_is_recovered_from_a_shifted_log(frames):
     """Flights of the crude model whose log is shifted by ``frames`` (actions logged ahead

@@ -20,6 +20,22 @@ recordings); a controller's own actions are never shifted. Per-episode terms (th
 changing wind) keep their per-flight values for the report and predict with their
 mean (a new flight's wind is not known in advance).
 
+``adaptive=True`` makes a per-episode term's coefficients ``c`` hidden states instead
+(``cdot = 0`` over a prediction), estimated along a recording from its own past only: a
+Kalman filter on the random walk ``c_{s+1} = c_s + w_s``, ``w_s ~ N(0, Q dt)``, observing
+the one-step residual of the body accelerations on the term's axes::
+
+    e_s = [R(q_s)^T (v_{s+1} - v^_{s+1}), w_{s+1} - w^_{s+1}] / dt ~= Phi(x_s, u_s)[:6] c_s + n_s,
+    n_s ~ N(0, diag(sigma^2))
+
+(``v^, w^`` the model's one-step prediction without the term), from the prior
+``N(c_mean, diag(s^2))``: ``s`` the spread of the fitted per-flight (and per-knot)
+values, ``Q`` from their change between knots (0 with one value per flight), ``sigma``
+the residual's white-noise level (``"noise_std"``, set by discovery from the training
+flights; else from the recording's first differences). The state at frame ``t`` uses
+the intervals before ``t`` only, so a held-out flight's wind is estimated as a
+controller could, from what has been flown so far.
+
 Hidden states from recordings: :meth:`AugmentedModel.hidden_from_recording` filters the
 recorded controls (no rotor speed or servo position needs recording);
 :meth:`AugmentedModel.extend_state` appends them (or their equilibrium values) to 13-D states.
@@ -57,6 +73,8 @@ class AugmentedModel(DynamicsModel):
         crude_params: crude parameters by name (missing: XCell defaults).
         terms: ``[{"effect": name, "eta": hyper value or None, "coefs": [J floats]}]``.
         consts: the baseline constants the terms were built with.
+        adaptive: per-episode terms carry their coefficients as hidden states estimated
+            from each recording's past (module docstring); default: their mean.
     """
 
     def __init__(
@@ -65,8 +83,10 @@ class AugmentedModel(DynamicsModel):
         terms: list[dict],
         consts: TermConsts | Mapping[str, float],
         dtype: torch.dtype = torch.float64,
+        adaptive: bool = False,
     ):
         super().__init__()
+        self.adaptive = bool(adaptive)
         self.register_buffer("theta", params_to_tensor(crude_params, PARAM_NAMES, DEFAULT_PARAMS, dtype))
         self.consts = consts if isinstance(consts, TermConsts) else TermConsts(**dict(consts))
         self.terms = []
@@ -80,9 +100,11 @@ class AugmentedModel(DynamicsModel):
             if c.numel() != len(term.coef_names):
                 raise ValueError(f"terms[{i}].coefs must have {len(term.coef_names)} values for {term.name}, got {c.numel()}")
             self.register_buffer(f"coef_{i}", c)
-            nh = 0 if term.kind == "recording" else term.hidden
+            adapt = self.adaptive and term.per_episode
+            nh = c.numel() if adapt else 0 if term.kind == "recording" else term.hidden
             self.terms.append({"term": term, "eta": eta, "slice": slice(start, start + nh), "stderr": list(t.get("stderr", [])),
-                               "buffer": f"coef_{i}", "per_episode": t.get("per_episode")})  # fmt: skip
+                               "buffer": f"coef_{i}", "per_episode": t.get("per_episode"), "adaptive": adapt,
+                               "noise_std": t.get("noise_std")})  # fmt: skip
             start += nh
         self.state_dim = start
 
@@ -97,18 +119,27 @@ class AugmentedModel(DynamicsModel):
     def _dynamic_terms(self):
         return [e for e in self.terms if e["term"].kind != "recording"]
 
+    def term_accel(self, e: dict, x13: Tensor, u: Tensor, z: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """One dynamic term's body accelerations ``(..., 6)`` and its hidden-state rates
+        (``None`` without hidden states); ``z`` its slice of the hidden states."""
+        term, eta = e["term"], e["eta"]
+        if e["adaptive"]:  # the coefficients are the hidden state, constant over a prediction
+            a = (term.phi(x13, u, None, None, self.consts, eta)[..., :6, :] @ z.unsqueeze(-1)).squeeze(-1)
+            return a, torch.zeros_like(z)
+        c = getattr(self, e["buffer"]).to(x13.dtype)
+        a = term.phi(x13, u, z if term.hidden else None, None, self.consts, eta)[..., :6, :] @ c
+        return a, (term.hidden_rate(z, x13, u, self.consts, eta) if term.hidden else None)
+
     def accel(self, x: Tensor, u: Tensor, t: Tensor | int | None = None) -> Tensor:
         """Body accelerations ``(..., 6)`` then hidden-state rates ``(..., hidden_dim)``."""
         x13 = x[..., :STATE_DIM]
         a = crude_accel(x13, u, self.theta.to(x.dtype))
         rates = []
         for e in self._dynamic_terms():
-            term, eta = e["term"], e["eta"]
-            z = x[..., e["slice"]] if term.hidden else None
-            c = getattr(self, e["buffer"]).to(x.dtype)
-            a = a + term.phi(x13, u, z, None, self.consts, eta)[..., :6, :] @ c
-            if term.hidden:
-                rates.append(term.hidden_rate(z, x13, u, self.consts, eta))
+            ae, rate = self.term_accel(e, x13, u, x[..., e["slice"]])
+            a = a + ae
+            if rate is not None:
+                rates.append(rate)
         return torch.cat((a, *rates), -1)
 
     def derivative(self, x: Tensor, u: Tensor, t: Tensor | int | None = None, bias: Tensor | None = None) -> Tensor:
@@ -135,15 +166,122 @@ class AugmentedModel(DynamicsModel):
                 out = (1.0 - c) * out + c * shifted_controls(out, dt, e["eta"], lengths)
         return out
 
-    def hidden_from_recording(self, states: Tensor, actions: Tensor, dt: float) -> Tensor:
-        """Hidden states along recorded episodes ``(K, N, hidden_dim)`` by filtering the
-        controls ``actions (K, N, 4)`` (from equilibrium at frame 0)."""
+    def hidden_from_recording(self, states: Tensor, actions: Tensor, dt: float, lengths: Tensor | None = None) -> Tensor:
+        """Hidden states along recorded episodes ``(K, N, hidden_dim)``: the filtered
+        controls ``actions (K, N, 4)`` (from equilibrium at frame 0), and the adaptive
+        coefficients estimated from each episode's past frames (module docstring)."""
         dt_ = self.theta.dtype
-        parts = [hidden_path(e["term"], actions.to(dt_), dt, self.consts, e["eta"], states[..., :STATE_DIM].to(dt_))[0]
-                 for e in self._dynamic_terms() if e["term"].hidden]  # fmt: skip
+        x13, u = states[..., :STATE_DIM].to(dt_), actions.to(dt_)
+        parts = {}
+        for j, e in enumerate(self._dynamic_terms()):
+            if e["term"].hidden and not e["adaptive"]:
+                parts[j] = hidden_path(e["term"], u, dt, self.consts, e["eta"], x13)[0]
+            elif e["adaptive"]:  # placeholder (the prior mean) while the other hidden states are filled in
+                parts[j] = getattr(self, e["buffer"]).to(dt_).expand(*u.shape[:-1], -1).clone()
         if not parts:
             return actions.new_zeros(*actions.shape[:-1], 0)
-        return torch.cat(parts, -1).to(states.dtype)
+        for j, e in enumerate(self._dynamic_terms()):
+            if e["adaptive"]:
+                parts[j] = self._adapt_filter(j, e, x13, u, dt, parts, lengths)
+        return torch.cat([parts[j] for j in sorted(parts)], -1).to(states.dtype)
+
+    def adaptive_residual(self, j: int, x13: Tensor, u: Tensor, dt: float, parts: dict) -> tuple[Tensor, Tensor, list]:
+        """One-step residual ``e (K, N-1, r)`` of the body accelerations on the rows of the
+        ``j``-th dynamic term (adaptive), its columns ``Phi (K, N-1, r, J)`` and the rows:
+        the model's prediction from each recorded state with that term's coefficients at
+        zero and the other hidden states ``parts`` (module docstring)."""
+        from ..geometry import quat_rotate_inv
+
+        e = self._dynamic_terms()[j]
+        z = torch.cat([parts[i] if i != j else torch.zeros_like(parts[i]) for i in sorted(parts)], -1)
+        xf = torch.cat((x13, z), -1)[:, :-1]
+        nxt = self.step(xf, u[:, :-1], dt)
+        dv = quat_rotate_inv(x13[:, :-1, 6:10], x13[:, 1:, 3:6] - nxt[..., 3:6]) / dt
+        dw = (x13[:, 1:, 10:13] - nxt[..., 10:13]) / dt
+        rows = [a for a in e["term"].axes if a < 6]
+        res = torch.cat((dv, dw), -1)[..., rows]
+        Phi = e["term"].phi(x13[:, :-1], u[:, :-1], None, None, self.consts, e["eta"])[..., rows, :]
+        return res, Phi, rows
+
+    def _masked_residual(self, j, x13, u, dt, parts, lengths):
+        """:meth:`adaptive_residual` with the usable intervals ``ok (K, N-1)`` (inside the
+        episode, finite, in the air: no ground contact) and zeros elsewhere."""
+        K, N = u.shape[:2]
+        res, Phi, rows = self.adaptive_residual(j, x13, u, dt, parts)
+        L = torch.full((K,), N) if lengths is None else torch.as_tensor(lengths).reshape(K)
+        ok = (torch.arange(N - 1)[None] < (L[:, None] - 1)) & torch.isfinite(res).all(-1) & torch.isfinite(Phi).flatten(-2).all(-1)
+        ok = ok & (-x13[:, :-1, 2] > 0.3) & (-x13[:, 1:, 2] > 0.3)
+        return torch.where(ok[..., None], res, 0.0), torch.where(ok[..., None, None], Phi, 0.0), rows, ok
+
+    def residual_noise(self, states: Tensor, actions: Tensor, dt: float, lengths: Tensor | None = None) -> dict[int, list]:
+        """White-noise level ``(6,)`` of the one-step residual on each adaptive term's rows
+        (0 on the others), by term index, from recordings (discovery: the training
+        flights), for the terms' ``"noise_std"``."""
+        dt_ = self.theta.dtype
+        x13, u = states[..., :STATE_DIM].to(dt_), actions.to(dt_)
+        parts = {j: (getattr(self, e["buffer"]).to(dt_).expand(*u.shape[:-1], -1) if e["adaptive"]
+                     else hidden_path(e["term"], u, dt, self.consts, e["eta"], x13)[0])
+                 for j, e in enumerate(self._dynamic_terms()) if e["term"].hidden or e["adaptive"]}  # fmt: skip
+        out = {}
+        for j, e in enumerate(self._dynamic_terms()):
+            if e["adaptive"]:
+                res, _, rows, ok = self._masked_residual(j, x13, u, dt, parts, lengths)
+                full = [0.0] * 6
+                for r, v in zip(rows, _white_level(res, ok).tolist()):
+                    full[r] = v
+                out[self.terms.index(e)] = full
+        return out
+
+    def _adapt_filter(self, j, e, x13, u, dt, parts, lengths) -> Tensor:
+        """Kalman filter of an adaptive term's coefficients along each episode ``(K, N, J)``:
+        the value at frame ``t`` from the intervals before ``t`` (module docstring)."""
+        K, N = u.shape[:2]
+        c0 = getattr(self, e["buffer"]).to(x13.dtype)
+        J = c0.numel()
+        res, Phi, rows, ok = self._masked_residual(j, x13, u, dt, parts, lengths)
+        prior_var, walk_var = self._adapt_prior(e, c0)
+        if e.get("noise_std") is not None:
+            sig = x13.new_tensor(e["noise_std"])[rows]
+        else:
+            sig = _white_level(res, ok)
+        Rinv = 1.0 / sig.clamp(min=1e-6) ** 2
+        HtRH = torch.einsum("knri,r,knrj->knij", Phi, Rinv, Phi)  # (K, N-1, J, J)
+        HtRy = torch.einsum("knri,r,knr->kni", Phi, Rinv, res)
+        m = c0.expand(K, J).clone()
+        P = torch.diag_embed(prior_var.expand(K, J)).clone()
+        Q = torch.diag_embed(walk_var * dt).expand(K, J, J)
+        out = torch.empty(K, N, J, dtype=x13.dtype)
+        out[:, 0] = m
+        eye = torch.eye(J, dtype=x13.dtype)
+        for s in range(N - 1):  # information-form update, then the random-walk prediction
+            Pinv = torch.linalg.inv(P) + HtRH[:, s]
+            P = torch.linalg.inv(Pinv)
+            m = m + (P @ (HtRy[:, s] - (HtRH[:, s] @ m.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1)
+            P = P + Q + 1e-12 * eye
+            out[:, s + 1] = m
+        return out
+
+    @staticmethod
+    def _adapt_prior(e: dict, c0: Tensor) -> tuple[Tensor, Tensor]:
+        """Prior variance ``(J,)`` of an adaptive term's coefficients (the spread of its
+        fitted per-flight and per-knot values, at least their standard error squared)
+        and its random-walk variance rate ``(J,)`` per second (the knots' changes over
+        the spacing; 0 with one value per flight)."""
+        names = e["term"].coef_names
+        se = c0.new_tensor(e["stderr"]) if len(e["stderr"]) == len(names) else torch.zeros_like(c0)
+        rows = e.get("per_episode") or []
+        vals = c0.new_tensor([[r[n] for n in names] for r in rows]) if rows else c0[None]
+        var = vals.var(0, unbiased=True) if vals.shape[0] > 1 else c0.abs().clamp(min=1.0) ** 2
+        var = torch.maximum(var, se**2).clamp(min=1e-6)
+        walk = torch.zeros_like(c0)
+        if e["eta"] is not None and rows:
+            by_ep: dict = {}
+            for r, v in zip(rows, vals):
+                by_ep.setdefault(r["episode"], []).append(v)
+            diffs = [b - a for vs in by_ep.values() for a, b in zip(vs, vs[1:])]
+            if diffs:
+                walk = torch.stack(diffs).pow(2).mean(0) / float(e["eta"])
+        return var, walk
 
     def extend_state(self, x: Tensor, u: Tensor | None = None, hidden: Tensor | None = None) -> Tensor:
         """``x (..., 13)`` -> ``(..., state_dim)``: append ``hidden`` or the equilibrium
@@ -153,8 +291,9 @@ class AugmentedModel(DynamicsModel):
                 return x[..., :STATE_DIM]
             if u is None:
                 raise ValueError("extend_state needs u (the held control) or hidden")
-            hidden = torch.cat([e["term"].hidden_init(x[..., :STATE_DIM], u.to(x), self.consts, e["eta"])
-                                for e in self._dynamic_terms() if e["term"].hidden], -1)
+            hidden = torch.cat([getattr(self, e["buffer"]).to(x).expand(*x.shape[:-1], -1) if e["adaptive"]
+                                else e["term"].hidden_init(x[..., :STATE_DIM], u.to(x), self.consts, e["eta"])
+                                for e in self._dynamic_terms() if e["term"].hidden or e["adaptive"]], -1)
         return torch.cat((x[..., :STATE_DIM], hidden.to(x)), -1)
 
     # ---- files -----------------------------------------------------------------
@@ -167,6 +306,8 @@ class AugmentedModel(DynamicsModel):
                  "coefs": getattr(self, e["buffer"]).tolist(), "stderr": e["stderr"]}  # fmt: skip
             if e.get("per_episode") is not None:
                 d["per_episode"] = e["per_episode"]
+            if e.get("noise_std") is not None:
+                d["noise_std"] = e["noise_std"]
             terms.append(d)
         return {"kind": MODEL_KIND, "version": 1, "crude_params": self.params, "consts": self.consts.as_dict(),
                 "terms": terms, "state_dim": self.state_dim}  # fmt: skip
@@ -177,13 +318,23 @@ class AugmentedModel(DynamicsModel):
         return p
 
     @classmethod
-    def from_dict(cls, d: Mapping, dtype: torch.dtype = torch.float64) -> "AugmentedModel":
+    def from_dict(cls, d: Mapping, dtype: torch.dtype = torch.float64, adaptive: bool = False) -> "AugmentedModel":
         if not isinstance(d, Mapping) or d.get("kind") != MODEL_KIND:
             raise ValueError(f"expected a mapping with kind={MODEL_KIND!r}")
-        return cls(d["crude_params"], list(d["terms"]), d["consts"], dtype=dtype)
+        return cls(d["crude_params"], list(d["terms"]), d["consts"], dtype=dtype, adaptive=adaptive)
 
     def extra_repr(self) -> str:
         return f"terms={[e['term'].name for e in self.terms]}, state_dim={self.state_dim}"
+
+
+def _white_level(res: Tensor, ok: Tensor) -> Tensor:
+    """White-noise standard deviation ``(r,)`` of residual rows ``res (K, M, r)`` on the
+    usable intervals ``ok``: from first differences (a slowly varying part cancels),
+    robustly (median absolute deviation, / sqrt 2 for the difference)."""
+    d = (res[:, 1:] - res[:, :-1])[ok[:, 1:] & ok[:, :-1]]
+    if d.shape[0] <= 10:
+        return res.new_ones(res.shape[-1])
+    return (1.4826 * (d - d.median(0).values).abs().median(0).values / 2**0.5).clamp(min=1e-6)
 
 
 def load_augmented(path: str | Path, dtype: torch.dtype = torch.float64) -> AugmentedModel:

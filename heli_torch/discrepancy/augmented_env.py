@@ -70,11 +70,10 @@ class TermCorrection:
         a = x.new_zeros(x.shape[0], 6)
         rates = []
         for e in m._dynamic_terms():
-            term, eta = e["term"], e["eta"]
-            zz = z[:, e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM] if term.hidden else None
-            a = a + term.phi(x, u, zz, None, m.consts, eta)[..., :6, :] @ getattr(m, e["buffer"]).to(x)
-            if term.hidden:
-                rates.append(term.hidden_rate(zz, x, u, m.consts, eta))
+            ae, rate = m.term_accel(e, x, u, z[:, e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM])
+            a = a + ae
+            if rate is not None:
+                rates.append(rate)
         return a, (torch.cat(rates, -1) if rates else x.new_zeros(x.shape[0], 0))
 
     def _kin(self, x: Tensor) -> Tensor:
@@ -126,9 +125,12 @@ class TermCorrection:
         parts = []
         for e in m._dynamic_terms():
             term, eta = e["term"], e["eta"]
-            if not term.hidden:
+            if not term.hidden and not e["adaptive"]:
                 continue
             z = self.z[:, e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM]
+            if e["adaptive"]:  # estimated coefficients: constant over a prediction
+                parts.append(z)
+                continue
             if term.clock:
                 parts.append(z + h)
                 continue

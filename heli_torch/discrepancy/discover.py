@@ -29,6 +29,7 @@ from torch import Tensor
 
 from ..dynamics.crude import PARAM_NAMES, CrudeModel
 from ..dynamics.prediction import check_episodes
+from ..state import STATE_DIM
 from .augmented import AugmentedModel
 from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
@@ -128,9 +129,10 @@ def _where(design: Design, contrib: Tensor, top: float = 0.2) -> dict:
     return {"episodes": eps, "time_windows": windows[:20], "regime": regime}
 
 
-def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt: float) -> Tensor:
+def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt: float, lengths: Tensor | None = None) -> Tensor:
     """``(K, N, 9)`` body acceleration (and kinematic rows) the ``i``-th term of ``model``
-    adds along recordings."""
+    adds along recordings (an adaptive term: with its coefficients estimated from each
+    recording's past, :meth:`~.augmented.AugmentedModel.hidden_from_recording`)."""
     e = model.terms[i]
     term = e["term"]
     z = None
@@ -138,8 +140,11 @@ def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt
         z = shifted_controls(u, dt, e["eta"])
     elif term.hidden:
         z = hidden_path(term, u, dt, model.consts, e["eta"], x[..., :13])[0]
-    c = getattr(model, e["buffer"]).to(x.dtype)
-    return term.phi(x[..., :13], u, z, None, model.consts, e["eta"]) @ c
+    Phi = term.phi(x[..., :13], u, z, None, model.consts, e["eta"])
+    if e["adaptive"]:
+        c = model.hidden_from_recording(x, u, dt, lengths)[..., e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM]
+        return (Phi @ c.to(Phi).unsqueeze(-1)).squeeze(-1)
+    return Phi @ getattr(model, e["buffer"]).to(x.dtype)
 
 
 def _crude_fit(design: Design) -> dict[str, float]:
@@ -255,6 +260,12 @@ def discover(
                       "stderr": se.tolist(), **({"per_episode": per_ep[n]} if n in per_ep else {})})  # fmt: skip
     aug_params = crude_params(sel.theta) if refit else dict(crude.params)
     augmented = AugmentedModel(aug_params, terms, consts)
+    adaptive = None  # per-flight terms (a changing wind) on held-out flights: estimated from each flight's past
+    if any(TERMS[n].per_episode for n, _ in sel.terms):
+        for i, sd in AugmentedModel(aug_params, terms, consts, adaptive=True).residual_noise(xt, ut, dt, lt).items():
+            terms[i]["noise_std"] = sd
+        augmented = AugmentedModel(aug_params, terms, consts)
+        adaptive = AugmentedModel(aug_params, terms, consts, adaptive=True)
     findings = []
     w = 1.0 / design.sigma
     for i, (name, eta) in enumerate(sel.terms):
@@ -299,11 +310,11 @@ def discover(
     for win in located["windows"]:
         win["episode"] = train[win["episode"]]
     baseline = crude
-    aug_pred = augmented
+    aug_pred = augmented if adaptive is None else adaptive
     if replay is not None:
         from .replay import EnvPredictor
 
-        baseline, aug_pred = EnvPredictor(replay), EnvPredictor(replay, augmented)
+        baseline, aug_pred = EnvPredictor(replay), EnvPredictor(replay, aug_pred)
     fit = {}
     if evaluate:
         xs, us, ls = x[te], u[te], lengths[te]
@@ -314,7 +325,7 @@ def discover(
             if f["effect"] == "unexplained":
                 continue
             i = [n for n, _ in sel.terms].index(f["effect"])
-            cf = (_contribution_frames(augmented, i, xs, us, dt) / design.sigma).norm(dim=-1)  # (K', N)
+            cf = (_contribution_frames(augmented if adaptive is None else adaptive, i, xs, us, dt, ls) / design.sigma).norm(dim=-1)
             ahead = torch.nn.functional.avg_pool1d(
                 torch.nn.functional.pad(cf[:, None], (0, H), mode="replicate"), H + 1, 1)[:, 0, : cf.shape[1]]
             valid = torch.arange(cf.shape[1])[None] < ls[:, None]
@@ -322,6 +333,8 @@ def discover(
             masks[f["effect"]] = (ahead >= thr) & valid
         fit = {"baseline": prediction_rmse(baseline, xs, us, dt, ls, horizon_s, stride=stride, masks=masks),
                "augmented": prediction_rmse(aug_pred, xs, us, dt, ls, horizon_s, stride=stride, masks=masks)}  # fmt: skip
+        if adaptive is not None:
+            fit["adaptive_terms"] = [e["term"].name for e in adaptive.terms if e["adaptive"]]
         for f in findings:
             if f["effect"] in masks:
                 f["fit_in_regime"] = {k: fit[k]["in_mask"][f["effect"]] for k in ("baseline", "augmented")}

@@ -5,7 +5,9 @@ From start frames ``t0`` (every ``stride``-th frame from ``burn_in_s`` on, with
 frames from the recorded state under the recorded controls (corrected by the model's
 ``"recording"`` terms, :meth:`~.augmented.AugmentedModel.correct_actions`); hidden
 states of an :class:`~.augmented.AugmentedModel` start from their values filtered from
-the recorded controls up to ``t0`` (never from anything unrecorded). The model is a
+the recorded controls up to ``t0``, and an adaptive model's per-flight coefficients
+(a changing wind) from the recording's frames before ``t0`` (never from anything
+unrecorded, nor from the frames being predicted). The model is a
 :class:`~heli_torch.dynamics.base.DynamicsModel` or a simulator
 (:class:`~.replay.EnvPredictor`, anything with ``predict(x0, u, dt, hidden0)``). The
 error at the horizon is taken per body axis::
@@ -54,7 +56,7 @@ def rollout_errors(
     stride = max(1, H // 4) if stride is None else int(stride)
     if hasattr(model, "correct_actions"):
         u = model.correct_actions(u, dt, lengths)
-    hid = model.hidden_from_recording(x, u, dt) if hasattr(model, "hidden_from_recording") else None
+    hid = model.hidden_from_recording(x, u, dt, lengths) if hasattr(model, "hidden_from_recording") else None
     simulator = hasattr(model, "predict")
     ok = -x[..., 2] > min_height  # (K, N)
     ep, t0 = [], []

@@ -241,10 +241,10 @@ class EnvPredictor:
     def hidden_dim(self) -> int:
         return 0 if self.model is None else self.model.hidden_dim
 
-    def hidden_from_recording(self, states, actions, dt):
+    def hidden_from_recording(self, states, actions, dt, lengths=None):
         if self.model is None:
             return actions.new_zeros(*actions.shape[:-1], 0)
-        return self.model.hidden_from_recording(states, actions, dt)
+        return self.model.hidden_from_recording(states, actions, dt, lengths)
 
     def correct_actions(self, actions, dt, lengths=None):
         return actions if self.model is None else self.model.correct_actions(actions, dt, lengths)

@@ -107,6 +107,9 @@ def summary_lines(report: dict) -> list[str]:
         b, g = report["fit"]["baseline"]["multi_step_rmse"], report["fit"]["augmented"]["multi_step_rmse"]
         lines.append("held-out 1 s prediction RMS per axis, baseline -> augmented: "
                      + ", ".join(f"{a} {b[a]:.3g} -> {g[a]:.3g}" for a in AXIS_KEYS))  # fmt: skip
+        if report["fit"].get("adaptive_terms"):
+            lines.append("  (" + ", ".join(report["fit"]["adaptive_terms"]) + ": per-flight, estimated on each held-out "
+                         "flight from its own past frames)")  # fmt: skip
     return lines
 
 
