@@ -56,7 +56,7 @@ def sindy_peer(design, threshold: float, min_gain: float) -> list[dict]:
 
     w = 1.0 / design.sigma
     v = design.valid
-    cols = design.columns(list(design.blocks))
+    cols = design.columns(list(design.blocks), full=True)  # every candidate column (ours holds some at 0 by sign)
     X = (design.X[..., cols] * w[:, None])[v].reshape(-1, len(cols)).numpy()
     y = (design.Y * w)[v].reshape(-1).numpy()
     live = np.linalg.norm(X, axis=0) > 0  # columns with data (a ramp that starts after the flight ends has none)

@@ -403,6 +403,29 @@ def test_backward_retest_re_chooses_only_values_that_pass_the_acceptance_tests()
         assert st.chosen == [want] and not removed, (c_a, st.chosen, removed)
 
 
+def test_a_coefficient_with_the_wrong_sign_is_held_at_zero_not_the_term_rejected():
+    """A droop whose cyclic-load part acts with the unphysical sign (thrust rises with the
+    cyclic load): the free fit of the droop has that sign, so the old pass/fail sign test
+    rejected the whole term; the sign-constrained fit holds exactly that coefficient at 0,
+    estimates the power part, and the droop is named (with what was held reported)."""
+    eta = _eta("rotor_speed_droop")
+    key = ("rotor_speed_droop", eta)
+    m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "rotor_speed_droop", "eta": _jeta("rotor_speed_droop"),
+                                         "coefs": [0.004, 0.0, -0.03]}], CONSTS)  # fmt: skip
+    fl = _fly(m, K=3, T=8.0, seed=1)
+    d = build_design(fl.states, fl.actions, DT, None, CONSTS, terms=[key])
+    ok, c, _ = _Stepwise(d, SelectionOptions()).test([key], key)
+    assert not ok and float(c[2]) < 0  # the construction holds: the free fit breaks the sign
+    sel = select_terms(d, None, SelectionOptions())
+    assert 2 in d.dropped[key] and 0 not in d.dropped[key], d.dropped
+    assert sel.terms == [key], sel.history
+    c = sel.coefs["rotor_speed_droop"]
+    assert float(c[2]) == 0.0 and float(c[0]) > 0
+    r = discover(fl.states, fl.actions, DT, holdout=0.0, evaluate=False, candidates=["rotor_speed_droop"])
+    assert r.findings[0]["effect"] == "rotor_speed_droop"
+    assert "thrust_loss_per_cyclic_load" in r.findings[0]["held_at_zero"]
+
+
 def _noisy(fl, std=(0.01, 0.02, 0.005), seed=0):
     g = torch.Generator().manual_seed(seed)
     s = fl.states.clone()

@@ -76,6 +76,9 @@ class Design:
         refit: the crude columns enter every fit (refitted baseline) or none (fixed).
         Y_base: ``(K, M, 6)`` the fixed baseline's own window-average prediction
             (``None`` when refitted).
+        dropped: ``(term, eta) -> frozenset`` of the block's coefficients held at 0 by
+            their physical sign (set by :func:`.select.select_terms`; the selection's
+            fits leave those columns out).
     """
 
     Y: Tensor
@@ -95,6 +98,7 @@ class Design:
     Y_base: Tensor | None = None
     n_basis: dict = field(default_factory=dict)
     grams: dict = field(default_factory=dict)
+    dropped: dict = field(default_factory=dict)
 
     @property
     def n_crude(self) -> int:
@@ -105,12 +109,18 @@ class Design:
         """The baseline's columns in every fit: the crude ones if refitted, else none."""
         return list(range(self.n_crude)) if self.refit else []
 
-    def columns(self, keys) -> list[int]:
-        """Baseline columns then those of the blocks ``keys``."""
+    def kept(self, key) -> list[int]:
+        """The coefficients of block ``key`` that its fits estimate (not :attr:`dropped`)."""
+        drop = self.dropped.get(key, ())
+        return [j for j in range(self.blocks[key][1]) if j not in drop]
+
+    def columns(self, keys, full: bool = False) -> list[int]:
+        """Baseline columns then those of the blocks ``keys`` (``full``: with the
+        coefficients held at 0 by their sign too)."""
         cols = self.base_cols
         for key in keys:
             s, J = self.blocks[key]
-            cols += list(range(s, s + J))
+            cols += [s + j for j in (range(J) if full else self.kept(key))]
         return cols
 
     def stats(self):

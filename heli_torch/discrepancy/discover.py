@@ -45,7 +45,8 @@ REPORT_SCHEMA = {
                 "time_windows [[episode, t0_s, t1_s]], regime {variable: [lo, hi]}}, coefficients {name: {value, stderr}} "
                 "(per-episode terms: their mean; per_episode [{episode, t_s, name: value}] beside), hyper {name: value}, "
                 "variance_explained (fraction of the baseline residual on its axes), cv_gain (with every other "
-                "finding in), wald_chi2, affected_axis (u..r, att), fit_in_regime {baseline, augmented: multi_step_rmse}}",
+                "finding in), wald_chi2, affected_axis (u..r, att), held_at_zero [coefficient names held at 0 by their "
+                "physical sign], fit_in_regime {baseline, augmented: multi_step_rmse}}",
     "fit": "{baseline, augmented}: {one_step_rmse, multi_step_rmse: {u, v, w (m/s), p, q, r (rad/s), att (rad)}, "
            "horizon_s, n_rollouts, n_diverged}, on held-out episodes",
     "locate": "{noise_level {row: sigma}, structured_ratio {row}, windows [...], regimes [...], axes {row: chi2/dof}}",
@@ -285,6 +286,7 @@ def discover(
             "hyper": {term.hyper_name: list(eta) if isinstance(eta, tuple) else eta} if term.hyper_name else {},
             "variance_explained": round(sel.variance_explained[name], 5), "cv_gain": round(sel.gain.get(name, 0.0), 5),
             "wald_chi2": round(sel.wald[name], 2), "affected_axis": affected,
+            "held_at_zero": [term.coef_names[j] for j in sorted(design.dropped.get((name, eta), ()))],
         }  # fmt: skip
         if name in per_ep:
             f["per_episode"] = per_ep[name]

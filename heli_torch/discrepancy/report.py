@@ -129,8 +129,10 @@ def _markdown(report: dict, figs: list) -> str:
         md.append("")
         md.append(f"- variance explained: {100 * f['variance_explained']:.1f} %; CV gain {100 * f['cv_gain']:.1f} %; "
                   f"Wald chi2 {f['wald_chi2']:.1f}")  # fmt: skip
+        held = set(f.get("held_at_zero") or ())
         for k, c in f["coefficients"].items():
-            md.append(f"- `{k}` = {c['value']:.5g} ± {c['stderr']:.2g}")
+            md.append(f"- `{k}` = 0, held there by its physical sign (its free estimate had the wrong one)" if k in held
+                      else f"- `{k}` = {c['value']:.5g} ± {c['stderr']:.2g}")  # fmt: skip
         for k, v in f["hyper"].items():
             md.append(f"- `{k}` = {v}")
         w = f["where"]

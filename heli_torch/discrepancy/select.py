@@ -21,8 +21,13 @@ pieces, each held out in turn,
 
     CV_row = sum_folds || W (y_f - X_f theta_{-f}) ||^2_row
 
-The best term is accepted if its coefficients have their physical signs (a lag or a
-lift gain is positive), if it lowers ``CV`` on its own rows by at least ``min_gain``
+Physical signs are constraints, not a pass/fail on the free fit: before the search, each
+candidate's coefficients are fitted with the baseline alone, and one whose estimate has
+the unphysical sign is held at 0 (the boundary of the feasible set; the most significant
+violation first, then the fit is redone, an active set), so a term with one mechanism
+absent (a rotor droop with no cyclic profile load) is scored on the mechanisms present
+(:func:`_sign_constrain`). The best term is accepted if its estimated coefficients have
+their physical signs in the model it joins (a lag or a lift gain is positive), if it lowers ``CV`` on its own rows by at least ``min_gain``
 (relative to the model without it), if it is *material*: in sample it removes at least
 ``min_gain`` of the baseline's residual on those rows (the bar ``unexplained`` uses; a
 gain relative to what is left after a large effect can be a few per cent of almost
@@ -319,14 +324,40 @@ class _Stepwise:
         return g >= self.o.min_gain and g_in >= self.o.min_gain and self.test(with_, key)[0], g
 
     def test(self, keys: list, key) -> tuple[bool, Tensor, float]:
-        """Physical signs and Wald test of ``key``'s coefficients in the model ``keys``."""
+        """Physical signs and Wald test of ``key``'s estimated coefficients (those not
+        held at 0 by their sign) in the model ``keys``."""
         cols = self.d.columns(keys)
-        s0, J = self.d.blocks[key]
-        sub = [cols.index(s0 + j) for j in range(J)]
-        c, _, chi2 = _wald(self.d, cols, sub, self.o.ridge)
+        s0, _ = self.d.blocks[key]
+        kept = self.d.kept(key)
+        c, _, chi2 = _wald(self.d, cols, [cols.index(s0 + j) for j in kept], self.o.ridge)
         signs = TERMS[key[0]].signs
-        physical = all(sg * float(v) >= 0 for sg, v in zip(signs, c)) if signs else True
-        return physical and chi2 > _chi2_quantile(J, self.o.alpha), c, chi2
+        physical = all(signs[j] * float(v) >= 0 for j, v in zip(kept, c)) if signs else True
+        return physical and chi2 > _chi2_quantile(len(kept), self.o.alpha), c, chi2
+
+
+def _sign_constrain(design: Design, opts: SelectionOptions) -> None:
+    """``design.dropped``: per candidate block with physical signs, the coefficients held
+    at 0 (module docstring): fitted with the baseline alone, the most significant sign
+    violation (``sign * c / se`` most negative) is dropped and the fit redone, until every
+    estimated coefficient has its sign (a block may keep none: it is no candidate)."""
+    design.dropped = {}
+    for key in design.blocks:
+        signs = TERMS[key[0]].signs
+        if not signs:
+            continue
+        drop: set = set()
+        while True:
+            design.dropped[key] = frozenset(drop)
+            kept = design.kept(key)
+            if not kept:
+                break
+            cols = design.columns([key])
+            s0 = design.blocks[key][0]
+            c, se, _ = _wald(design, cols, [cols.index(s0 + j) for j in kept], opts.ridge)
+            viol = [(signs[j] * float(v) / max(float(e), 1e-300), j) for j, v, e in zip(kept, c, se) if signs[j] * float(v) < 0]
+            if not viol:
+                break
+            drop.add(min(viol)[1])
 
 
 def select_terms(design: Design, candidates: list[str] | None = None, opts: SelectionOptions | None = None) -> Selection:
@@ -342,6 +373,7 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
     for n in names:
         if not any(key[0] == n for key in design.blocks):
             raise ValueError(f"candidate {n!r} has no columns in the design; built with {sorted({k[0] for k in design.blocks})}")
+    _sign_constrain(design, opts)
     st = _Stepwise(design, opts)
     cv_base = st.cv([])
     gain, history, removed = {}, [], set()
@@ -357,7 +389,7 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
                 continue
             base = [k for k in st.chosen if k[0] != t.refines]
             rows = _rows_of(n)
-            for key in (k for k in design.blocks if k[0] == n):
+            for key in (k for k in design.blocks if k[0] == n and design.kept(k)):
                 cv = st.cv(base + [key])
                 scores.append((_gain(cv_cur, cv, rows), key, base))
         if not scores:
@@ -387,9 +419,12 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
     w = (1.0 / design.sigma).to(r_fin)
     for key in st.chosen:
         s0, J = design.blocks[key]
-        sub = [cols.index(s0 + j) for j in range(J)]
-        c, se, chi2 = _wald(design, cols, sub, opts.ridge)
-        coefs[key[0]], stderr[key[0]], wald[key[0]] = c, se, chi2
+        kept = design.kept(key)
+        c, se, chi2 = _wald(design, cols, [cols.index(s0 + j) for j in kept], opts.ridge)
+        ki = torch.tensor(kept, dtype=torch.long)
+        coefs[key[0]] = c.new_zeros(J).index_copy(0, ki, c)  # held at 0 by their sign: 0 (stderr 0)
+        stderr[key[0]] = se.new_zeros(J).index_copy(0, ki, se)
+        wald[key[0]] = chi2
         rows = _rows_of(key[0])
         _, r_drop = fit_columns(design, design.columns(st.without(key)), opts.ridge)
         ss = lambda rr: float(((rr * w)[..., rows] ** 2).sum())  # noqa: E731
@@ -421,7 +456,7 @@ def _backward(st: _Stepwise, removed: set, gain: dict, history: list) -> None:
         for key in list(st.chosen):  # eta re-chosen with the others in
             others = [k for k in st.chosen if k != key]
             without, rows = st.without(key), _rows_of(key[0])
-            grid = sorted((k for k in d.blocks if k[0] == key[0]), key=lambda k: float(st.cv(others + [k])[rows].sum()))
+            grid = sorted((k for k in d.blocks if k[0] == key[0] and d.kept(k)), key=lambda k: float(st.cv(others + [k])[rows].sum()))
             best = next((k for k in grid if st.accepts(without, others + [k], k)[0]), key)
             if best != key:
                 st.chosen = [best if k == key else k for k in st.chosen]
