@@ -157,7 +157,8 @@ def run_case(cfg: dict) -> dict:
         "case": case_name(cfg), "effect": cfg.get("effect") if not cfg.get("foreign") else f"foreign:{cfg['foreign']}",
         "mode": mode, "flights": "foreign" if cfg.get("foreign") else cfg["flights"], "seed": int(cfg["seed"]),
         "truth": truth, "quick": bool(cfg["quick"]), "found": found,
-        "findings": [{k: f.get(k) for k in ("effect", "variance_explained", "cv_gain", "coefficients", "hyper", "where")} for f in d.findings],
+        "findings": [{k: f.get(k) for k in ("effect", "variance_explained", "cv_gain", "coefficients", "hyper", "where",
+                                            "held_at_zero", "indistinguishable_from")} for f in d.findings],
         "sindy_found": [p["effect"] for p in peer], "sindy": peer, "improvement": improvement,
         "fit": d.fit, "history": d.selection.history, "seconds": {"recordings": t_rec, "ours": t_ours, "sindy": t_peer},
     }  # fmt: skip
@@ -181,7 +182,8 @@ def summarise(results_dir: Path) -> str:
     for r in rows:
         by.setdefault((r["effect"], r.get("mode", "identify"), r.get("flights", "excitation")), []).append(r)
     lines = ["| case | simulation | flights | seeds | ours: right, nothing wrong | ours: any wrong | PySINDy: right, nothing wrong | "
-             "1 s RMS ratio on affected axis (median, worst) | seconds/case |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "1 s RMS ratio on affected axis (median, worst) | halved (ratio <= 0.5) | seconds/case |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     tot = {"ours": 0, "peer": 0, "n": 0}
 
     def order(k):
@@ -200,10 +202,11 @@ def summarise(results_dir: Path) -> str:
         tot["n"] += n
         ratios = sorted(v["ratio"] for r in rs for v in r["improvement"].values() if v.get("ratio") is not None)
         med = f"{ratios[len(ratios) // 2]:.2f}, {ratios[-1]:.2f}" if ratios else "-"
+        halved = f"{sum(x <= 0.5 for x in ratios)}/{len(ratios)}" if ratios else "-"
         sec = sum(r["seconds"]["recordings"] + r["seconds"]["ours"] for r in rs) / n
         label = "null (no effect)" if eff == "none" else eff
-        lines.append(f"| {label} | {mode} | {flights} | {n} | {ok}/{n} | {bad}/{n} | {pk}/{n} | {med} | {sec:.0f} |")
-    lines.append(f"| **all** | | | {tot['n']} | {tot['ours']}/{tot['n']} | | {tot['peer']}/{tot['n']} | | |")
+        lines.append(f"| {label} | {mode} | {flights} | {n} | {ok}/{n} | {bad}/{n} | {pk}/{n} | {med} | {halved} | {sec:.0f} |")
+    lines.append(f"| **all** | | | {tot['n']} | {tot['ours']}/{tot['n']} | | {tot['peer']}/{tot['n']} | | | |")
     return "\n".join(lines)
 
 

@@ -385,6 +385,34 @@ def _two_value_design(c_a: float, c_b: float):
                   regime={}, seg=seg, dt=0.1, window=1, consts=CONSTS, n_segments=4 * K, refit=False)  # fmt: skip
 
 
+def _rival_design(same: bool):
+    """``actuator_lag`` and ``recording_latency`` on ``acc_p`` with columns ``x_a`` and
+    ``x_b``. ``same``: ``x_b = x_a + 0.05 n`` and the residual is ``(x_a + x_b) / 2 +
+    noise``, which either column explains equally (the data cannot tell them apart);
+    else independent columns and the residual ``x_a + noise``."""
+    d = _two_value_design(1.0, 0.0)
+    if same:
+        g = torch.Generator().manual_seed(2)
+        xa = d.X[..., 3, 0]
+        d.X[..., 3, 1] = xa + 0.05 * torch.randn(xa.shape, generator=g, dtype=xa.dtype)
+        d.Y[..., 3] = d.Y[..., 3] - xa + 0.5 * (xa + d.X[..., 3, 1])
+    d.blocks = {("actuator_lag", 0.03): (0, 1), ("recording_latency", 0.06): (1, 1)}
+    return d
+
+
+@pytest.mark.parametrize("same", [True, False])
+def test_an_effect_the_data_cannot_tell_apart_is_reported_beside_the_one_named(same):
+    """Two effects with (nearly) the same column: whichever is named, the other is
+    reported as indistinguishable; with independent columns nothing is."""
+    d = _rival_design(same)
+    sel = select_terms(d, None, SelectionOptions())
+    assert len(sel.terms) == 1, sel.history
+    name = sel.terms[0][0]
+    other = {"actuator_lag": "recording_latency", "recording_latency": "actuator_lag"}[name]
+    alts = [a["effect"] for a in sel.alternatives.get(name, [])]
+    assert alts == ([other] if same else []), (same, sel.alternatives, sel.history)
+
+
 def test_backward_retest_re_chooses_only_values_that_pass_the_acceptance_tests():
     """The value with the better CV has an unphysical sign (y = -x_a + x_b / 2): the
     forward step accepts 0.08; the re-test must keep it there, not move it to 0.03 (which

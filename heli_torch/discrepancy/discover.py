@@ -46,7 +46,8 @@ REPORT_SCHEMA = {
                 "(per-episode terms: their mean; per_episode [{episode, t_s, name: value}] beside), hyper {name: value}, "
                 "variance_explained (fraction of the baseline residual on its axes), cv_gain (with every other "
                 "finding in), wald_chi2, affected_axis (u..r, att), held_at_zero [coefficient names held at 0 by their "
-                "physical sign], fit_in_regime {baseline, augmented: multi_step_rmse}}",
+                "physical sign], indistinguishable_from [{effect, eta, cv_gain, t}: other effects that explained "
+                "its rows as well on these flights], fit_in_regime {baseline, augmented: multi_step_rmse}}",
     "fit": "{baseline, augmented}: {one_step_rmse, multi_step_rmse: {u, v, w (m/s), p, q, r (rad/s), att (rad)}, "
            "horizon_s, n_rollouts, n_diverged}, on held-out episodes",
     "locate": "{noise_level {row: sigma}, structured_ratio {row}, windows [...], regimes [...], axes {row: chi2/dof}}",
@@ -287,6 +288,8 @@ def discover(
             "variance_explained": round(sel.variance_explained[name], 5), "cv_gain": round(sel.gain.get(name, 0.0), 5),
             "wald_chi2": round(sel.wald[name], 2), "affected_axis": affected,
             "held_at_zero": [term.coef_names[j] for j in sorted(design.dropped.get((name, eta), ()))],
+            "indistinguishable_from": [{**a, "eta": list(a["eta"]) if isinstance(a["eta"], tuple) else a["eta"]}
+                                       for a in sel.alternatives.get(name, [])],
         }  # fmt: skip
         if name in per_ep:
             f["per_episode"] = per_ep[name]

@@ -99,6 +99,11 @@ def summary_lines(report: dict) -> list[str]:
         lines.append(f"{i + 1}. {f['effect']} on {'/'.join(f['axes'])}: explains {100 * f['variance_explained']:.1f} % "
                      f"of the residual there" + (f" ({co})" if co else ""))  # fmt: skip
         lines.append(f"   {f['explanation']}")
+        if f.get("indistinguishable_from"):
+            lines.append("   these flights explain it as well by: " + ", ".join(a["effect"] for a in f["indistinguishable_from"])
+                         + " (fly richer excitation to tell them apart)")  # fmt: skip
+        if f.get("held_at_zero"):
+            lines.append("   held at 0 by its physical sign: " + ", ".join(f["held_at_zero"]))
         if "fit_in_regime" in f:
             a = f["affected_axis"]
             b, g = f["fit_in_regime"]["baseline"][a], f["fit_in_regime"]["augmented"][a]
@@ -129,6 +134,9 @@ def _markdown(report: dict, figs: list) -> str:
         md.append("")
         md.append(f"- variance explained: {100 * f['variance_explained']:.1f} %; CV gain {100 * f['cv_gain']:.1f} %; "
                   f"Wald chi2 {f['wald_chi2']:.1f}")  # fmt: skip
+        for a in f.get("indistinguishable_from") or ():
+            md.append(f"- these flights cannot tell it apart from `{a['effect']}` (CV gain {100 * a['cv_gain']:.1f} %, "
+                      f"paired block t = {a['t']:.2f}): fly richer excitation to separate them")  # fmt: skip
         held = set(f.get("held_at_zero") or ())
         for k, c in f["coefficients"].items():
             md.append(f"- `{k}` = 0, held there by its physical sign (its free estimate had the wrong one)" if k in held

@@ -57,6 +57,12 @@ wind) are candidates only once the term they refine is in, and replace it.
 (the structured part ``tot_final^2 - sigma_n^2`` at least ``min_gain`` of the baseline
 residual variance ``tot_base^2`` on that row: the size every accepted term must explain),
 is reported as ``unexplained``, its ``variance_explained`` that fraction (the terms' scale).
+
+**Alternatives.** When a term is accepted, every other effect of that step that passes
+the acceptance tests too and predicts the held-out blocks on the accepted term's rows as
+well within the blocks' noise (paired per-block CV differences, ``t < 2``) is reported beside
+it: on these flights the data cannot tell them apart (a servo lag of 30 ms and a
+recording latency of 60 ms, with gusts and a wind on top), and the finding says so.
 """
 
 from __future__ import annotations
@@ -121,6 +127,9 @@ class Selection:
     structured_ratio: dict
     history: list = field(default_factory=list)
     unexplained_fraction: dict = field(default_factory=dict)
+    # {name: [{"effect", "eta", "cv_gain", "t"}]}: other terms that, when it was accepted,
+    # explained its rows as well as it did within the folds' noise (:func:`_indistinguishable`)
+    alternatives: dict = field(default_factory=dict)
 
 
 def _solve(G: Tensor, b: Tensor, ridge: float) -> Tensor:
@@ -147,18 +156,33 @@ def fit_columns(design: Design, cols: list[int], ridge: float = 1e-8) -> tuple[T
     return th, r
 
 
-def _cv_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
-    """Leave-one-block-out CV sum of squares per row ``(9,)`` (noise units)."""
+def _cv_folds(design: Design, cols: list[int], ridge: float) -> Tensor:
+    """Leave-one-block-out CV sum of squares per held-out block and row ``(S, 9)``."""
     G, b, yy = design.stats()
     if not cols:
-        return yy.sum(0)
+        return yy
     ci = torch.tensor(cols, device=G.device, dtype=torch.long)
     Gs, bs = G[:, :, ci][..., ci], b[:, :, ci]  # (S, 9, C, C), (S, 9, C)
     Gt, bt = Gs.sum((0, 1)), bs.sum((0, 1))
     Gf, bf = Gs.sum(1), bs.sum(1)
     th = _solve(Gt - Gf, bt - bf, ridge)  # (S, C) trained without fold s
-    sse = yy - 2 * (bs * th[:, None]).sum(-1) + torch.einsum("sp,srpq,sq->sr", th, Gs, th)
-    return sse.sum(0)
+    return yy - 2 * (bs * th[:, None]).sum(-1) + torch.einsum("sp,srpq,sq->sr", th, Gs, th)
+
+
+def _cv_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
+    """Leave-one-block-out CV sum of squares per row ``(9,)`` (noise units)."""
+    return _cv_folds(design, cols, ridge).sum(0)
+
+
+def _indistinguishable(st: "_Stepwise", accepted: list, rival: list, rows: list[int], z: float = 2.0) -> tuple[bool, float]:
+    """Whether the model ``rival`` predicts the held-out blocks on ``rows`` (the accepted
+    term's) as well as ``accepted`` within the blocks' noise: the paired per-block CV differences ``D_s``
+    (rival minus accepted), ``t = sum D / (sqrt(S) sd(D))`` below ``z``; with ``t``."""
+    D = (st.cvf(rival)[:, rows] - st.cvf(accepted)[:, rows]).sum(-1)
+    S = D.shape[0]
+    sd = float(D.std()) if S > 1 else float("inf")
+    t = float(D.sum()) / max(math.sqrt(S) * sd, 1e-300)
+    return t < z, t
 
 
 def _sse_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
@@ -291,11 +315,15 @@ class _Stepwise:
         self.replaced: dict = {}  # refinement name -> the key it replaced
         self._cv: dict = {}
 
-    def cv(self, keys) -> Tensor:
-        k = tuple(sorted(keys, key=str))
+    def cvf(self, keys) -> Tensor:
+        """Per held-out block and row ``(S, 9)`` (cached)."""
+        k = ("folds",) + tuple(sorted(keys, key=str))
         if k not in self._cv:
-            self._cv[k] = _cv_rows(self.d, self.d.columns(list(keys)), self.o.ridge)
+            self._cv[k] = _cv_folds(self.d, self.d.columns(list(keys)), self.o.ridge)
         return self._cv[k]
+
+    def cv(self, keys) -> Tensor:
+        return self.cvf(keys).sum(0)
 
     def sse(self, keys) -> Tensor:
         k = ("sse",) + tuple(sorted(keys, key=str))
@@ -376,7 +404,7 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
     _sign_constrain(design, opts)
     st = _Stepwise(design, opts)
     cv_base = st.cv([])
-    gain, history, removed = {}, [], set()
+    gain, history, removed, alternatives = {}, [], set(), {}
     for _ in range(3 * opts.max_terms):
         if len(st.chosen) >= opts.max_terms:
             break
@@ -407,6 +435,16 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
             break
         g, key, base = accepted
         t = TERMS[key[0]]
+        alts, seen = [], {key[0]}
+        for g2, key2, base2 in scores:  # other effects this step could not tell apart from it
+            if key2[0] in seen or g2 < opts.min_gain:
+                continue
+            seen.add(key2[0])
+            same, tstat = _indistinguishable(st, base + [key], base2 + [key2], _rows_of(key[0]))
+            if same and st.accepts(st.chosen, base2 + [key2], key2)[0]:
+                alts.append({"effect": key2[0], "eta": key2[1], "cv_gain": round(g2, 5), "t": round(tstat, 2)})
+        if alts:
+            alternatives[key[0]] = alts
         if t.refines:
             st.replaced[key[0]] = next(k for k in st.chosen if k[0] == t.refines)
         st.chosen = base + [key]
@@ -441,6 +479,7 @@ def select_terms(design: Design, candidates: list[str] | None = None, opts: Sele
         cv={"baseline": cv_base, "final": st.cv(st.chosen)}, gain=gain, variance_explained=ve,
         unexplained=unexplained, residual_baseline=r_base, residual_final=r_fin,
         structured_ratio=ratio, history=history, unexplained_fraction=frac,
+        alternatives={k[0]: alternatives[k[0]] for k in st.chosen if k[0] in alternatives},
     )  # fmt: skip
 
 
