@@ -363,6 +363,16 @@ class _Stepwise:
         return physical and chi2 > _chi2_quantile(len(kept), self.o.alpha), c, chi2
 
 
+def _coef_quick(design: Design, cols: list[int], sub: list[int], ridge: float) -> Tensor:
+    """The least-squares coefficients at positions ``sub`` of ``cols`` (those of
+    :func:`fit_columns` and :func:`_wald`) from the cached Grams, without residuals or
+    the sandwich covariance."""
+    G, b, _ = design.stats()
+    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
+    th = _solve(G.sum((0, 1))[ci][:, ci], b.sum((0, 1))[ci], ridge)
+    return th[torch.tensor(sub, device=G.device, dtype=torch.long)]
+
+
 def _sign_constrain(design: Design, opts: SelectionOptions) -> None:
     """``design.dropped``: per candidate block with physical signs, the coefficients held
     at 0 (module docstring): fitted with the baseline alone, the most significant sign
@@ -381,11 +391,15 @@ def _sign_constrain(design: Design, opts: SelectionOptions) -> None:
                 break
             cols = design.columns([key])
             s0 = design.blocks[key][0]
-            c, se, _ = _wald(design, cols, [cols.index(s0 + j) for j in kept], opts.ridge)
-            viol = [(signs[j] * float(v) / max(float(e), 1e-300), j) for j, v, e in zip(kept, c, se) if signs[j] * float(v) < 0]
-            if not viol:
+            sub = [cols.index(s0 + j) for j in kept]
+            c = _coef_quick(design, cols, sub, opts.ridge)
+            bad = [j for j, v in zip(kept, c) if signs[j] * float(v) < 0]
+            if len(bad) > 1:  # which violation is the most significant: the sandwich standard errors
+                c, se, _ = _wald(design, cols, sub, opts.ridge)
+                bad = [min((signs[j] * float(v) / max(float(e), 1e-300), j) for j, v, e in zip(kept, c, se) if signs[j] * float(v) < 0)[1]]
+            if not bad:
                 break
-            drop.add(min(viol)[1])
+            drop.add(bad[0])
 
 
 def select_terms(design: Design, candidates: list[str] | None = None, opts: SelectionOptions | None = None) -> Selection:
