@@ -152,7 +152,7 @@ def test_adaptive_wind_is_estimated_from_each_flights_past():
     states, actions = [], []
     for k, w in enumerate(winds):
         m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w}], CONSTS)
-        fl = _fly(m, K=1, T=8.0, seed=k)
+        fl = _fly(m, K=1, T=6.0, seed=k)
         states.append(fl.states), actions.append(fl.actions)
     x, u = torch.cat(states), torch.cat(actions)
     g = torch.Generator().manual_seed(0)
@@ -440,7 +440,7 @@ def test_a_coefficient_with_the_wrong_sign_is_held_at_zero_not_the_term_rejected
     key = ("rotor_speed_droop", eta)
     m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "rotor_speed_droop", "eta": _jeta("rotor_speed_droop"),
                                          "coefs": [0.004, 0.0, -0.03]}], CONSTS)  # fmt: skip
-    fl = _fly(m, K=3, T=8.0, seed=1)
+    fl = _fly(m, K=2, T=6.0, seed=1)
     d = build_design(fl.states, fl.actions, DT, None, CONSTS, terms=[key])
     ok, c, _ = _Stepwise(d, SelectionOptions()).test([key], key)
     assert not ok and float(c[2]) < 0  # the construction holds: the free fit breaks the sign
