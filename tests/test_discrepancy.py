@@ -119,16 +119,19 @@ def test_parameter_term_names_the_wrong_parameter_of_a_fixed_model(name):
     assert float((Xt - proj).norm() / Xt.norm()) < 1e-3
 
 
+def _wind_flights(winds, T):
+    """One flight of ``T`` s per steady wind ``[w_n, w_e]`` (crude model + the wind term):
+    ``(states, actions)`` stacked."""
+    fls = [_fly(AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w}], CONSTS), K=1, T=T, seed=k)
+           for k, w in enumerate(winds)]  # fmt: skip
+    return torch.cat([f.states for f in fls]), torch.cat([f.actions for f in fls])
+
+
 def test_changing_wind_is_recovered_per_flight():
     """Three flights in three steady winds: the per-flight term returns each one; the
     augmented model predicts with their mean."""
     winds = [[2.0, -1.5], [0.0, 0.0], [-1.0, 2.5]]
-    states, actions = [], []
-    for k, w in enumerate(winds):
-        m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w}], CONSTS)
-        fl = _fly(m, K=1, T=5.0, seed=k)
-        states.append(fl.states), actions.append(fl.actions)
-    states, actions = torch.cat(states), torch.cat(actions)
+    states, actions = _wind_flights(winds, 5.0)
     d = build_design(states, actions, DT, None, CONSTS, terms=["changing_wind"])
     key = ("changing_wind", None)
     d.blocks = {key: d.blocks[key]}
@@ -149,12 +152,7 @@ def test_adaptive_wind_is_estimated_from_each_flights_past():
     the training mean, reaches each flight's own wind within seconds, uses only frames
     before the one it estimates at, and rolls out exactly as the model with that wind."""
     winds = [[2.0, -1.5], [0.0, 0.0]]
-    states, actions = [], []
-    for k, w in enumerate(winds):
-        m = AugmentedModel(DEFAULT_PARAMS, [{"effect": "wind", "coefs": w}], CONSTS)
-        fl = _fly(m, K=1, T=6.0, seed=k)
-        states.append(fl.states), actions.append(fl.actions)
-    x, u = torch.cat(states), torch.cat(actions)
+    x, u = _wind_flights(winds, 6.0)
     g = torch.Generator().manual_seed(0)
     x = x.clone()
     x[..., 3:6] += 0.02 * torch.randn(x[..., 3:6].shape, generator=g, dtype=x.dtype)
