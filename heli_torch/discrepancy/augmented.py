@@ -170,20 +170,32 @@ class AugmentedModel(DynamicsModel):
         """Hidden states along recorded episodes ``(K, N, hidden_dim)``: the filtered
         controls ``actions (K, N, 4)`` (from equilibrium at frame 0), and the adaptive
         coefficients estimated from each episode's past frames (module docstring)."""
-        dt_ = self.theta.dtype
-        x13, u = states[..., :STATE_DIM].to(dt_), actions.to(dt_)
-        parts = {}
-        for j, e in enumerate(self._dynamic_terms()):
-            if e["term"].hidden and not e["adaptive"]:
-                parts[j] = hidden_path(e["term"], u, dt, self.consts, e["eta"], x13)[0]
-            elif e["adaptive"]:  # placeholder (the prior mean) while the other hidden states are filled in
-                parts[j] = getattr(self, e["buffer"]).to(dt_).expand(*u.shape[:-1], -1).clone()
+        x13, u, parts = self._hidden_parts(states, actions, dt)
         if not parts:
             return actions.new_zeros(*actions.shape[:-1], 0)
         for j, e in enumerate(self._dynamic_terms()):
             if e["adaptive"]:
                 parts[j] = self._adapt_filter(j, e, x13, u, dt, parts, lengths)
         return torch.cat([parts[j] for j in sorted(parts)], -1).to(states.dtype)
+
+    def _hidden_parts(self, states: Tensor, actions: Tensor, dt: float) -> tuple[Tensor, Tensor, dict]:
+        """``(x13, u, parts)`` in the model's dtype: per dynamic term with hidden states (by
+        index), those filtered from the recorded controls, an adaptive term's its prior
+        mean (a placeholder until :meth:`_adapt_filter` fills it in)."""
+        dt_ = self.theta.dtype
+        x13, u = states[..., :STATE_DIM].to(dt_), actions.to(dt_)
+        parts = {}
+        for j, e in enumerate(self._dynamic_terms()):
+            if e["adaptive"]:
+                parts[j] = getattr(self, e["buffer"]).to(dt_).expand(*u.shape[:-1], -1).clone()
+            elif e["term"].hidden:
+                parts[j] = hidden_path(e["term"], u, dt, self.consts, e["eta"], x13)[0]
+        return x13, u, parts
+
+    @staticmethod
+    def hidden_of(e: dict, hidden: Tensor) -> Tensor:
+        """Term entry ``e``'s part of the hidden states ``hidden (..., hidden_dim)``."""
+        return hidden[..., e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM]
 
     def adaptive_residual(self, j: int, x13: Tensor, u: Tensor, dt: float, parts: dict) -> tuple[Tensor, Tensor, list]:
         """One-step residual ``e (K, N-1, r)`` of the body accelerations on the rows of the
@@ -217,11 +229,7 @@ class AugmentedModel(DynamicsModel):
         """White-noise level ``(6,)`` of the one-step residual on each adaptive term's rows
         (0 on the others), by term index, from recordings (discovery: the training
         flights), for the terms' ``"noise_std"``."""
-        dt_ = self.theta.dtype
-        x13, u = states[..., :STATE_DIM].to(dt_), actions.to(dt_)
-        parts = {j: (getattr(self, e["buffer"]).to(dt_).expand(*u.shape[:-1], -1) if e["adaptive"]
-                     else hidden_path(e["term"], u, dt, self.consts, e["eta"], x13)[0])
-                 for j, e in enumerate(self._dynamic_terms()) if e["term"].hidden or e["adaptive"]}  # fmt: skip
+        x13, u, parts = self._hidden_parts(states, actions, dt)
         out = {}
         for j, e in enumerate(self._dynamic_terms()):
             if e["adaptive"]:

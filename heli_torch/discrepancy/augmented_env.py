@@ -70,7 +70,7 @@ class TermCorrection:
         a = x.new_zeros(x.shape[0], 6)
         rates = []
         for e in m._dynamic_terms():
-            ae, rate = m.term_accel(e, x, u, z[:, e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM])
+            ae, rate = m.term_accel(e, x, u, m.hidden_of(e, z))
             a = a + ae
             if rate is not None:
                 rates.append(rate)
@@ -127,7 +127,7 @@ class TermCorrection:
             term, eta = e["term"], e["eta"]
             if not term.hidden and not e["adaptive"]:
                 continue
-            z = self.z[:, e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM]
+            z = m.hidden_of(e, self.z)
             if e["adaptive"]:  # estimated coefficients: constant over a prediction
                 parts.append(z)
                 continue

@@ -29,7 +29,6 @@ from torch import Tensor
 
 from ..dynamics.crude import PARAM_NAMES, CrudeModel
 from ..dynamics.prediction import check_episodes
-from ..state import STATE_DIM
 from .augmented import AugmentedModel
 from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
@@ -144,9 +143,19 @@ def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt
         z = hidden_path(term, u, dt, model.consts, e["eta"], x[..., :13])[0]
     Phi = term.phi(x[..., :13], u, z, None, model.consts, e["eta"])
     if e["adaptive"]:
-        c = model.hidden_from_recording(x, u, dt, lengths)[..., e["slice"].start - STATE_DIM : e["slice"].stop - STATE_DIM]
+        c = model.hidden_of(e, model.hidden_from_recording(x, u, dt, lengths))
         return (Phi @ c.to(Phi).unsqueeze(-1)).squeeze(-1)
     return Phi @ getattr(model, e["buffer"]).to(x.dtype)
+
+
+def regime_mask(contribution: Tensor, lengths: Tensor, H: int, top: float = 0.2) -> Tensor:
+    """``(K, N)`` bool: the start frames (inside each episode) where a term's contribution
+    ``(K, N)``, averaged over the ``H`` frames ahead, is in its top ``top`` fraction (the
+    regime the held-out fit is scored in)."""
+    ahead = torch.nn.functional.avg_pool1d(
+        torch.nn.functional.pad(contribution[:, None], (0, H), mode="replicate"), H + 1, 1)[:, 0, : contribution.shape[1]]
+    valid = torch.arange(contribution.shape[1])[None] < lengths[:, None]
+    return (ahead >= torch.quantile(ahead[valid], 1.0 - top)) & valid
 
 
 def _crude_fit(design: Design) -> dict[str, float]:
@@ -261,13 +270,13 @@ def discover(
         terms.append({"effect": n, "eta": list(eta) if isinstance(eta, tuple) else eta, "coefs": c.tolist(),
                       "stderr": se.tolist(), **({"per_episode": per_ep[n]} if n in per_ep else {})})  # fmt: skip
     aug_params = crude_params(sel.theta) if refit else dict(crude.params)
-    augmented = AugmentedModel(aug_params, terms, consts)
-    adaptive = None  # per-flight terms (a changing wind) on held-out flights: estimated from each flight's past
-    if any(TERMS[n].per_episode for n, _ in sel.terms):
+    per_flight = any(TERMS[n].per_episode for n, _ in sel.terms)
+    if per_flight:  # the noise level its filter needs, from the training flights
         for i, sd in AugmentedModel(aug_params, terms, consts, adaptive=True).residual_noise(xt, ut, dt, lt).items():
             terms[i]["noise_std"] = sd
-        augmented = AugmentedModel(aug_params, terms, consts)
-        adaptive = AugmentedModel(aug_params, terms, consts, adaptive=True)
+    augmented = AugmentedModel(aug_params, terms, consts)
+    # per-flight terms (a changing wind) on held-out flights: estimated from each flight's past
+    adaptive = AugmentedModel(aug_params, terms, consts, adaptive=True) if per_flight else None
     findings = []
     w = 1.0 / design.sigma
     for i, (name, eta) in enumerate(sel.terms):
@@ -331,11 +340,7 @@ def discover(
                 continue
             i = [n for n, _ in sel.terms].index(f["effect"])
             cf = (_contribution_frames(augmented if adaptive is None else adaptive, i, xs, us, dt, ls) / design.sigma).norm(dim=-1)
-            ahead = torch.nn.functional.avg_pool1d(
-                torch.nn.functional.pad(cf[:, None], (0, H), mode="replicate"), H + 1, 1)[:, 0, : cf.shape[1]]
-            valid = torch.arange(cf.shape[1])[None] < ls[:, None]
-            thr = torch.quantile(ahead[valid], 0.8)
-            masks[f["effect"]] = (ahead >= thr) & valid
+            masks[f["effect"]] = regime_mask(cf, ls, H)
         fit = {"baseline": prediction_rmse(baseline, xs, us, dt, ls, horizon_s, stride=stride, masks=masks),
                "augmented": prediction_rmse(aug_pred, xs, us, dt, ls, horizon_s, stride=stride, masks=masks)}  # fmt: skip
         if adaptive is not None:

@@ -149,11 +149,18 @@ def _solve(G: Tensor, b: Tensor, ridge: float) -> Tensor:
 def fit_columns(design: Design, cols: list[int], ridge: float = 1e-8) -> tuple[Tensor, Tensor]:
     """In-sample weighted least squares on columns ``cols``: ``(theta (C,), residual
     (K, M, 9))`` (residual in row units, zero on invalid windows)."""
-    G, b, _ = design.stats()
-    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
-    th = _solve(G.sum((0, 1))[ci][:, ci], b.sum((0, 1))[ci], ridge)
+    th = _theta(design, cols, ridge)
+    ci = torch.tensor(cols, device=th.device, dtype=torch.long)
     r = (design.Y - design.X[..., ci] @ th) * design.valid[..., None]
     return th, r
+
+
+def _theta(design: Design, cols: list[int], ridge: float) -> Tensor:
+    """The weighted least-squares coefficients ``(C,)`` on columns ``cols``, from the
+    cached Grams (no residuals)."""
+    G, b, _ = design.stats()
+    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
+    return _solve(G.sum((0, 1))[ci][:, ci], b.sum((0, 1))[ci], ridge)
 
 
 def _cv_folds(design: Design, cols: list[int], ridge: float) -> Tensor:
@@ -167,11 +174,6 @@ def _cv_folds(design: Design, cols: list[int], ridge: float) -> Tensor:
     Gf, bf = Gs.sum(1), bs.sum(1)
     th = _solve(Gt - Gf, bt - bf, ridge)  # (S, C) trained without fold s
     return yy - 2 * (bs * th[:, None]).sum(-1) + torch.einsum("sp,srpq,sq->sr", th, Gs, th)
-
-
-def _cv_rows(design: Design, cols: list[int], ridge: float) -> Tensor:
-    """Leave-one-block-out CV sum of squares per row ``(9,)`` (noise units)."""
-    return _cv_folds(design, cols, ridge).sum(0)
 
 
 def _indistinguishable(st: "_Stepwise", accepted: list, rival: list, rows: list[int], z: float = 2.0) -> tuple[bool, float]:
@@ -363,16 +365,6 @@ class _Stepwise:
         return physical and chi2 > _chi2_quantile(len(kept), self.o.alpha), c, chi2
 
 
-def _coef_quick(design: Design, cols: list[int], sub: list[int], ridge: float) -> Tensor:
-    """The least-squares coefficients at positions ``sub`` of ``cols`` (those of
-    :func:`fit_columns` and :func:`_wald`) from the cached Grams, without residuals or
-    the sandwich covariance."""
-    G, b, _ = design.stats()
-    ci = torch.tensor(cols, device=G.device, dtype=torch.long)
-    th = _solve(G.sum((0, 1))[ci][:, ci], b.sum((0, 1))[ci], ridge)
-    return th[torch.tensor(sub, device=G.device, dtype=torch.long)]
-
-
 def _sign_constrain(design: Design, opts: SelectionOptions) -> None:
     """``design.dropped``: per candidate block with physical signs, the coefficients held
     at 0 (module docstring): fitted with the baseline alone, the most significant sign
@@ -392,7 +384,7 @@ def _sign_constrain(design: Design, opts: SelectionOptions) -> None:
             cols = design.columns([key])
             s0 = design.blocks[key][0]
             sub = [cols.index(s0 + j) for j in kept]
-            c = _coef_quick(design, cols, sub, opts.ridge)
+            c = _theta(design, cols, opts.ridge)[sub]
             bad = [j for j, v in zip(kept, c) if signs[j] * float(v) < 0]
             if len(bad) > 1:  # which violation is the most significant: the sandwich standard errors
                 c, se, _ = _wald(design, cols, sub, opts.ridge)

@@ -13,7 +13,7 @@ torch.set_num_threads(1)
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from heli_torch.discrepancy import discover
 from heli_torch.discrepancy.augmented import AugmentedModel
-from heli_torch.discrepancy.discover import _contribution_frames
+from heli_torch.discrepancy.discover import _contribution_frames, regime_mask
 from heli_torch.discrepancy.evaluate import prediction_rmse
 from heli_torch.workflows.scenarios import SIM_EFFECT, make_recordings, scenario_config
 
@@ -56,10 +56,7 @@ for effect in a.effects:
         oracle = AugmentedModel(base, terms, r.augmented.consts)
         i = [n for n, _ in r.selection.terms].index(effect)
         cf = (_contribution_frames(r.augmented, i, x, u, rec.dt) / r.design.sigma).norm(dim=-1)
-        H = int(round(1.0 / rec.dt))
-        ahead = torch.nn.functional.avg_pool1d(torch.nn.functional.pad(cf[:, None], (0, H), mode="replicate"), H + 1, 1)[:, 0, : cf.shape[1]]
-        valid = torch.arange(cf.shape[1])[None] < ls[:, None]
-        mask = (ahead >= torch.quantile(ahead[valid], 0.8)) & valid
+        mask = regime_mask(cf, ls, int(round(1.0 / rec.dt)))
         res = prediction_rmse(oracle, x, u, rec.dt, ls, 1.0, masks={"m": mask})
         b, g, o = f["fit_in_regime"]["baseline"][ax], f["fit_in_regime"]["augmented"][ax], res["in_mask"]["m"][ax]
         row = {"effect": effect, "seed": seed, "axis": ax, "baseline": b, "augmented": g, "oracle": o,
