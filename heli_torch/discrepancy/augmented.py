@@ -59,7 +59,7 @@ from torch import Tensor
 from ..dynamics.base import DynamicsModel, rigid_body_derivative
 from ..dynamics.crude import DEFAULT_PARAMS, PARAM_NAMES, crude_accel, params_to_tensor
 from ..state import STATE_DIM
-from .terms import TERMS, TermConsts, hidden_path, shifted_controls
+from .terms import TERMS, TermConsts, hidden_path, rotor_input, shifted_controls
 
 __all__ = ["AugmentedModel", "load_augmented", "MODEL_KIND"]
 
@@ -75,6 +75,8 @@ class AugmentedModel(DynamicsModel):
         consts: the baseline constants the terms were built with.
         adaptive: per-episode terms carry their coefficients as hidden states estimated
             from each recording's past (module docstring); default: their mean.
+        composed: the effects compose (:meth:`compose`; what discovery fits); False: every
+            term reads the recorded state and controls (files written before).
     """
 
     def __init__(
@@ -84,9 +86,11 @@ class AugmentedModel(DynamicsModel):
         consts: TermConsts | Mapping[str, float],
         dtype: torch.dtype = torch.float64,
         adaptive: bool = False,
+        composed: bool = False,
     ):
         super().__init__()
         self.adaptive = bool(adaptive)
+        self.composed = bool(composed)
         self.register_buffer("theta", params_to_tensor(crude_params, PARAM_NAMES, DEFAULT_PARAMS, dtype))
         self.consts = consts if isinstance(consts, TermConsts) else TermConsts(**dict(consts))
         self.terms = []
@@ -130,13 +134,39 @@ class AugmentedModel(DynamicsModel):
         a = term.phi(x13, u, z if term.hidden else None, None, self.consts, eta)[..., :6, :] @ c
         return a, (term.hidden_rate(z, x13, u, self.consts, eta) if term.hidden else None)
 
+    @staticmethod
+    def _own_inputs(e: dict) -> bool:
+        """The term reads the recorded state and controls even when composed (it is the
+        composition: a servo lag, a logging delay, the wind)."""
+        return e["term"].on_input or e["term"].name in ("wind", "changing_wind")
+
+    def compose(self, x13: Tensor, u: Tensor, hidden: Tensor | None) -> tuple[Tensor, Tensor]:
+        r"""``(x_a, u_r)``: the state and controls every other term reads when the effects
+        compose (:mod:`.terms`, ``on_input``): the velocity relative to the steady wind,
+        ``v - (c_n, c_e, 0)``, and the rotor's inputs ``u_r = u + f (z - u)`` of a servo
+        lag (``z`` its hidden servo positions, ``f`` its fraction). A logging delay is
+        applied to the recorded actions themselves (:meth:`correct_actions`), so every
+        part already reads them."""
+        if not self.composed:
+            return x13, u
+        xa, ur = x13, u
+        for e in self._dynamic_terms():
+            term, c = e["term"], getattr(self, e["buffer"]).to(x13.dtype)
+            if term.on_input and term.hidden and hidden is not None:
+                ur = ur + c[0] * (self.hidden_of(e, hidden) - u)
+            elif term.name == "wind":
+                xa = torch.cat((xa[..., :3], xa[..., 3:6] - torch.cat((c[:2], c.new_zeros(1))), xa[..., 6:]), -1)
+        return xa, ur
+
     def accel(self, x: Tensor, u: Tensor, t: Tensor | int | None = None) -> Tensor:
         """Body accelerations ``(..., 6)`` then hidden-state rates ``(..., hidden_dim)``."""
         x13 = x[..., :STATE_DIM]
         a = crude_accel(x13, u, self.theta.to(x.dtype))
+        xa, ur = self.compose(x13, u, x[..., STATE_DIM:])
         rates = []
         for e in self._dynamic_terms():
-            ae, rate = self.term_accel(e, x13, u, x[..., e["slice"]])
+            own = self._own_inputs(e)
+            ae, rate = self.term_accel(e, x13 if own else xa, u if own else ur, x[..., e["slice"]])
             a = a + ae
             if rate is not None:
                 rates.append(rate)
@@ -184,13 +214,25 @@ class AugmentedModel(DynamicsModel):
         mean (a placeholder until :meth:`_adapt_filter` fills it in)."""
         dt_ = self.theta.dtype
         x13, u = states[..., :STATE_DIM].to(dt_), actions.to(dt_)
+        xa, ur = self.recorded_inputs(x13, u, dt)
         parts = {}
         for j, e in enumerate(self._dynamic_terms()):
+            own = self._own_inputs(e)
             if e["adaptive"]:
                 parts[j] = getattr(self, e["buffer"]).to(dt_).expand(*u.shape[:-1], -1).clone()
             elif e["term"].hidden:
-                parts[j] = hidden_path(e["term"], u, dt, self.consts, e["eta"], x13)[0]
+                parts[j] = hidden_path(e["term"], u if own else ur, dt, self.consts, e["eta"], x13 if own else xa)[0]
         return x13, u, parts
+
+    def recorded_inputs(self, x13: Tensor, u: Tensor, dt: float, lengths: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """:meth:`compose` along recordings ``(K, N, .)``: the servo positions filtered from
+        the recorded controls (:func:`.terms.rotor_input`, their interval values)."""
+        if not self.composed:
+            return x13, u
+        xa, _ = self.compose(x13, u, None)
+        effects = [(e["term"], e["eta"], float(getattr(self, e["buffer"])[0])) for e in self._dynamic_terms()
+                   if e["term"].on_input and e["term"].hidden]  # fmt: skip
+        return xa, (rotor_input(u, dt, effects, self.consts, x13, lengths) if effects else u)
 
     @staticmethod
     def hidden_of(e: dict, hidden: Tensor) -> Tensor:
@@ -318,7 +360,7 @@ class AugmentedModel(DynamicsModel):
                 d["noise_std"] = e["noise_std"]
             terms.append(d)
         return {"kind": MODEL_KIND, "version": 1, "crude_params": self.params, "consts": self.consts.as_dict(),
-                "terms": terms, "state_dim": self.state_dim}  # fmt: skip
+                "terms": terms, "state_dim": self.state_dim, "composed": self.composed}  # fmt: skip
 
     def save(self, path: str | Path) -> Path:
         p = Path(path)
@@ -329,7 +371,8 @@ class AugmentedModel(DynamicsModel):
     def from_dict(cls, d: Mapping, dtype: torch.dtype = torch.float64, adaptive: bool = False) -> "AugmentedModel":
         if not isinstance(d, Mapping) or d.get("kind") != MODEL_KIND:
             raise ValueError(f"expected a mapping with kind={MODEL_KIND!r}")
-        return cls(d["crude_params"], list(d["terms"]), d["consts"], dtype=dtype, adaptive=adaptive)
+        return cls(d["crude_params"], list(d["terms"]), d["consts"], dtype=dtype, adaptive=adaptive,
+                   composed=bool(d.get("composed", False)))
 
     def extra_repr(self) -> str:
         return f"terms={[e['term'].name for e in self.terms]}, state_dim={self.state_dim}"

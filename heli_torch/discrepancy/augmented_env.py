@@ -69,8 +69,10 @@ class TermCorrection:
         m = self.model
         a = x.new_zeros(x.shape[0], 6)
         rates = []
+        xa, ur = m.compose(x, u, z)
         for e in m._dynamic_terms():
-            ae, rate = m.term_accel(e, x, u, m.hidden_of(e, z))
+            own = m._own_inputs(e)
+            ae, rate = m.term_accel(e, x if own else xa, u if own else ur, m.hidden_of(e, z))
             a = a + ae
             if rate is not None:
                 rates.append(rate)
@@ -123,6 +125,7 @@ class TermCorrection:
 
         m, h = self.model, self.dt
         parts = []
+        xa, ur = m.compose(x, u, self.z)
         for e in m._dynamic_terms():
             term, eta = e["term"], e["eta"]
             if not term.hidden and not e["adaptive"]:
@@ -139,7 +142,8 @@ class TermCorrection:
             aug = np.zeros((nh + nv, nh + nv))
             aug[:nh, :nh], aug[:nh, nh:] = A, B
             E = torch.as_tensor(expm(aug * h), dtype=z.dtype)
-            v = term.source(x, u, m.consts).to(z)
+            own = m._own_inputs(e)
+            v = term.source(x if own else xa, u if own else ur, m.consts).to(z)
             parts.append(z @ E[:nh, :nh].T + v @ E[:nh, nh:].T)
         return torch.cat(parts, -1)
 

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ..dynamics._lsq import kernel_weights, window_filter
+from ..dynamics._lsq import column_spectra, kernel_weights, window_filter
 from ..dynamics.crude import AXIS_TERMS, PARAM_NAMES, crude_features
 from ..dynamics.prediction import check_episodes
 from ..geometry import quat_conj, quat_log, quat_mul, quat_rotate_inv, quat_to_rotmat
@@ -99,6 +99,7 @@ class Design:
     n_basis: dict = field(default_factory=dict)
     grams: dict = field(default_factory=dict)
     dropped: dict = field(default_factory=dict)
+    spectra_cache: dict = field(default_factory=dict)
 
     @property
     def n_crude(self) -> int:
@@ -122,6 +123,21 @@ class Design:
             s, J = self.blocks[key]
             cols += [s + j for j in (range(J) if full else self.kept(key))]
         return cols
+
+    def spectra(self, cols: list[int]) -> Tensor:
+        """Half-spectrum DFT ``(K, M + 1, 9, C)`` of the weighted columns ``cols``
+        (:func:`heli_torch.dynamics._lsq.column_spectra`, for the sandwich covariance);
+        the baseline's columns, in every such fit, are transformed once."""
+        w = (1.0 / self.sigma).to(self.X)[:, None]
+        base = self.base_cols
+        if not base or cols[: len(base)] != base:
+            return column_spectra(self.X[..., cols] * w, self.valid)
+        if "base" not in self.spectra_cache:
+            self.spectra_cache["base"] = column_spectra(self.X[..., base] * w, self.valid)
+        rest = cols[len(base) :]
+        if not rest:
+            return self.spectra_cache["base"]
+        return torch.cat((self.spectra_cache["base"], column_spectra(self.X[..., rest] * w, self.valid)), -1)
 
     def stats(self):
         """Per-segment weighted sufficient statistics ``(G (S, 9, P, P), b (S, 9, P),
@@ -201,6 +217,8 @@ def build_design(
     sigma: Tensor | None = None,
     baseline: Tensor | None = None,
     burn_in_s: float = 1.0,
+    inputs: Tensor | None = None,
+    wind: Tensor | None = None,
 ) -> Design:
     """Build the joint design of the crude model and the candidate ``terms`` (default
     all of :data:`.terms.TERMS`, each at every grid value; an entry ``(name, eta)`` at
@@ -218,6 +236,12 @@ def build_design(
         baseline: ``(K, N-1, 6)`` a fixed simulation model's interval-average prediction
             (:func:`crude_interval_accel`, :func:`.replay.replay_interval_accel`); None:
             the crude model is refitted with every term.
+        inputs: ``(K, N, 4)`` the controls the candidate terms read (default the recorded
+            ``actions``): the rotor's inputs with a servo lag or a logging delay in the
+            model (:func:`.terms.rotor_input`); the ``on_input`` terms themselves, and the
+            crude columns, read the recorded ones.
+        wind: ``(3,)`` NED m/s, a steady wind in the model: the candidate terms other than
+            the wind's own read the velocity relative to the air.
         burn_in_s: the first seconds of every episode are left out: the hidden states
             (servo positions, rotor speed) start from an equilibrium with the first
             recorded input, which a recording need not have begun in (measured: a
@@ -261,11 +285,14 @@ def build_design(
     cols = [torch.cat((crude, crude.new_zeros(K, M, N_ROWS - 6, crude.shape[-1])), -2)]
     blocks, n_basis = {}, {}
     start = len(PARAM_NAMES)
+    x_air = None if wind is None else torch.cat((x[..., :3], x[..., 3:6] - wind.to(x), x[..., 6:]), -1)
     for item in terms if terms is not None else list(TERMS):
         name, grid = (item, TERMS[item].grid) if isinstance(item, str) else (item[0], (item[1],))
         term = TERMS[name]
         for eta in grid:
-            f = term_features(term, x, u, h, consts, eta, lengths)  # (K, N-1, 9, J)
+            ut = u if inputs is None or term.on_input else inputs.to(u)
+            xt = x if wind is None or name in ("wind", "changing_wind") else x_air
+            f = term_features(term, xt, ut, h, consts, eta, lengths)  # (K, N-1, 9, J)
             if term.per_episode:
                 B = episode_basis(N - 1, h, eta, f.dtype).to(dev)  # (N-1, nb)
                 eye = torch.eye(K, dtype=f.dtype, device=dev)

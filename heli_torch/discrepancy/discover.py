@@ -33,7 +33,7 @@ from .augmented import AugmentedModel
 from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
 from .select import SelectionOptions, Selection, crude_params, fit_columns, locate, noise_level, select_terms
-from .terms import AXES, TERMS, TermConsts, hidden_path, shifted_controls
+from .terms import AXES, TERMS, TermConsts, hidden_path, rotor_input, shifted_controls
 
 __all__ = ["discover", "Discovery", "REPORT_SCHEMA", "split_episodes"]
 
@@ -136,12 +136,15 @@ def _contribution_frames(model: AugmentedModel, i: int, x: Tensor, u: Tensor, dt
     recording's past, :meth:`~.augmented.AugmentedModel.hidden_from_recording`)."""
     e = model.terms[i]
     term = e["term"]
+    x13 = x[..., :13]
+    if not model._own_inputs(e):  # composed: the air velocity, the rotor's inputs
+        x13, u = model.recorded_inputs(x13.to(model.theta.dtype), u.to(model.theta.dtype), dt, lengths)
     z = None
     if term.sequence:
         z = shifted_controls(u, dt, e["eta"])
     elif term.hidden:
-        z = hidden_path(term, u, dt, model.consts, e["eta"], x[..., :13])[0]
-    Phi = term.phi(x[..., :13], u, z, None, model.consts, e["eta"])
+        z = hidden_path(term, u, dt, model.consts, e["eta"], x13)[0]
+    Phi = term.phi(x13, u, z, None, model.consts, e["eta"])
     if e["adaptive"]:
         c = model.hidden_of(e, model.hidden_from_recording(x, u, dt, lengths))
         return (Phi @ c.to(Phi).unsqueeze(-1)).squeeze(-1)
@@ -170,6 +173,133 @@ def _crude_fit(design: Design) -> dict[str, float]:
     d = torch.sqrt(torch.diagonal(A)).clamp(min=1e-12)
     th = torch.linalg.lstsq(A / d[:, None] / d[None, :], (b / d)[:, None]).solution[:, 0] / d
     return crude_params(th)
+
+
+def _const_change(a: TermConsts, b: TermConsts) -> float:
+    """Largest relative change between two sets of term constants, ``|a - b| / max(|b|, 1)``."""
+    da, db = a.as_dict(), b.as_dict()
+    return max(abs(da[k] - db[k]) / max(abs(db[k]), 1.0) for k in db)
+
+
+def _composition(terms: list, coefs: dict) -> tuple[list, Tensor | None]:
+    """What the terms ``[(name, eta)]`` with coefficients ``{name: (J,)}`` do to the other
+    terms' inputs (:mod:`.terms`, ``on_input``): ``([(term, eta, f)], wind (3,) NED or None)``."""
+    effects = [(TERMS[n], eta, float(coefs[n][0])) for n, eta in terms if TERMS[n].on_input]
+    wind = None
+    if "wind" in coefs:
+        c = coefs["wind"]
+        wind = torch.cat((c[:2], c.new_zeros(1)))
+    return [e for e in effects if e[2] != 0.0], wind
+
+
+def _state_change(a: tuple, b: tuple) -> float:
+    """Largest change between two linearisation points ``(consts, effects, wind)``: the
+    constants relative (:func:`_const_change`), the input fractions and the wind (m/s)."""
+    ch = _const_change(a[0], b[0])
+    fa, fb = {(t.name, e): f for t, e, f in a[1]}, {(t.name, e): f for t, e, f in b[1]}
+    ch = max([ch] + [abs(fa.get(k, 0.0) - fb.get(k, 0.0)) for k in set(fa) | set(fb)])
+    if (a[2] is None) != (b[2] is None):
+        return max(ch, 1.0)
+    if a[2] is not None:
+        ch = max(ch, float((a[2] - b[2]).abs().max()))
+    return ch
+
+
+def _linearised_design(xt, ut, dt, lt, point: tuple, terms, sigma, y_base) -> Design:
+    consts, effects, wind = point
+    inputs = rotor_input(ut, dt, effects, consts, xt, lt) if effects else None
+    return build_design(xt, ut, dt, lt, consts, terms, sigma=sigma, baseline=y_base, inputs=inputs, wind=wind)
+
+
+def _self_consistent(xt, ut, dt, lt, design: Design, sel: Selection, point: tuple, y_base, opts: SelectionOptions) -> tuple:
+    """The fixed point of the plug-in for the selected terms (their hyper-parameters and
+    sign-held coefficients kept): the linearisation point ``(consts, effects, wind)`` at
+    which the fit of the terms built there returns that point. The constants move only
+    with a refitted baseline (``theta_0 <- theta^``); the on-input effects' fractions
+    and the wind always do."""
+    keys = list(sel.terms)
+    if design.refit:
+        point = (TermConsts.from_params(crude_params(sel.theta)), *_composition(keys, sel.coefs))
+    else:
+        point = (point[0], *_composition(keys, sel.coefs))
+    for _ in range(opts.relinearise_iters):
+        d = _linearised_design(xt, ut, dt, lt, point, keys, design.sigma, y_base)
+        d.dropped = {k: v for k, v in design.dropped.items() if k in d.blocks}
+        cols = d.columns(keys)
+        th = fit_columns(d, cols, opts.ridge)[0]
+        coefs = {}
+        for key in keys:
+            s0, J = d.blocks[key]
+            coefs[key[0]] = torch.stack([th[cols.index(s0 + j)] if s0 + j in cols else th.new_zeros(()) for j in range(J)])
+        consts = TermConsts.from_params(crude_params(th[: d.n_crude])) if d.refit else point[0]
+        new = (consts, *_composition(keys, coefs))
+        done = _state_change(new, point) < 0.1 * opts.relinearise_tol
+        point = new
+        if done:
+            break
+    return point
+
+
+def _relinearise(xt, ut, dt, lt, candidates, design: Design, sel: Selection, consts: TermConsts, y_base,
+                 opts: SelectionOptions):  # fmt: skip
+    r"""Remove the plug-in's deviation from the joint model.
+
+    The terms are linear in their coefficients because what they share with the crude
+    model and with each other is plugged in. (1) The crude constants: ``C_i`` in a servo
+    lag or a logging delay, ``T^ = -(C_4 u_4 + D_4)`` in the rotor terms, ``A`` in the
+    wind; at first from the crude model identified before discovery, which has absorbed
+    what it could of the effect. With a 60 ms logging delay the roll gain ``C_1`` is
+    identified at 18.6 against the true 33.0 (heave ``C_4`` at 39.4 against 42.2), so a
+    term whose one coefficient scales all four ``C_i (u_i(t - delta) - u_i)`` cannot fit
+    every axis, and the refitted crude parameters take up the rest (roll damping -10.5
+    against -12.8; the 1 s error only 0.58x the baseline's). (2) The composition of
+    effects: in the helicopter the rotor, its torque and its thrust act on the servo
+    positions, not the stick, and on the air, not the ground, velocity. So once a servo
+    lag (or a logging delay) is in the model every other term reads the rotor's inputs
+    ``u_r = u + f (z - u)`` (:func:`.terms.rotor_input`), and once a wind is, the velocity
+    relative to it. Without (2), in wind + servo lag + collective-yaw coupling the yaw
+    term's induced power is computed at the ground speed and the commanded collective, the
+    yaw residual stays structured (4.9x white: ``unexplained``) and the 30 ms lag fits
+    better than the true 50 ms; with both, the 50 ms lag wins (fraction 0.99) and the
+    refitted crude parameters are within 2 % of the truth (yaw damping -8.00 against
+    -8.16).
+
+    So: with the terms chosen, the linearisation point ``(consts, effects, wind)`` is
+    iterated to the plug-in's fixed point (:func:`_self_consistent`). Then the selection
+    is run again: first over every candidate at the new constants, without composition
+    (a candidate built on the rotor inputs or the air velocity of an effect that is not in
+    the model would stand in for it: an inertia error read at the lagged inputs is a
+    second servo lag), then over the effects it named, each at every hyper-parameter
+    value, composed at the new point (the effects it did not name dropped from the point),
+    where the hyper-parameters are re-chosen and what is left unexplained is judged. This
+    repeats until the point moves less than ``opts.relinearise_tol`` or for
+    ``opts.relinearise`` passes. On that delay: ``C_1`` 32.2, ``B_x`` -12.4, the fraction
+    1.00, the 1 s error 0.06-0.09x.
+
+    Returns ``(design, selection, point, history)``, history one record per pass.
+    """
+    history = []
+    point = (consts, [], None)
+    for _ in range(opts.relinearise):
+        if not sel.terms:
+            break
+        new = _self_consistent(xt, ut, dt, lt, design, sel, point, y_base, opts)
+        change = _state_change(new, point)
+        history.append({"terms": [[n, list(e) if isinstance(e, tuple) else e] for n, e in sel.terms],
+                        "change": round(change, 5)})  # fmt: skip
+        if change < opts.relinearise_tol:
+            break
+        point = new
+        full = _linearised_design(xt, ut, dt, lt, (point[0], [], None), candidates, design.sigma, y_base)
+        sel = select_terms(full, None, opts)
+        design = full
+        if not sel.terms:
+            break
+        names = sorted({n for n, _ in sel.terms})
+        point = (point[0], [e for e in point[1] if e[0].name in names], point[2] if "wind" in names else None)
+        design = _linearised_design(xt, ut, dt, lt, point, names, design.sigma, y_base)
+        sel = select_terms(design, None, opts)
+    return design, sel, point, history
 
 
 def _per_episode(design: Design, key, c: Tensor, train: list) -> tuple[Tensor, list]:
@@ -257,6 +387,9 @@ def discover(
     consts = TermConsts.from_params(crude.params)
     design = build_design(xt, ut, dt, lt, consts, candidates, baseline=y_base)
     sel = select_terms(design, None, opts)
+    # the terms re-linearised at the joint model: constants (refitted baseline), inputs, wind
+    design, sel, point, relinearised = _relinearise(xt, ut, dt, lt, candidates, design, sel, consts, y_base, opts)
+    consts, composed = point[0], opts.relinearise > 0
     sig_n, _ = noise_level(design, sel.residual_baseline)
     located = locate(design, sel.residual_baseline, sig_n, opts)
     located["noise_level"] = {n: float(s * w) for n, s, w in zip(ROW_NAMES, sig_n, design.sigma)}
@@ -272,11 +405,11 @@ def discover(
     aug_params = crude_params(sel.theta) if refit else dict(crude.params)
     per_flight = any(TERMS[n].per_episode for n, _ in sel.terms)
     if per_flight:  # the noise level its filter needs, from the training flights
-        for i, sd in AugmentedModel(aug_params, terms, consts, adaptive=True).residual_noise(xt, ut, dt, lt).items():
+        for i, sd in AugmentedModel(aug_params, terms, consts, adaptive=True, composed=composed).residual_noise(xt, ut, dt, lt).items():
             terms[i]["noise_std"] = sd
-    augmented = AugmentedModel(aug_params, terms, consts)
+    augmented = AugmentedModel(aug_params, terms, consts, composed=composed)
     # per-flight terms (a changing wind) on held-out flights: estimated from each flight's past
-    adaptive = AugmentedModel(aug_params, terms, consts, adaptive=True) if per_flight else None
+    adaptive = AugmentedModel(aug_params, terms, consts, adaptive=True, composed=composed) if per_flight else None
     findings = []
     w = 1.0 / design.sigma
     for i, (name, eta) in enumerate(sel.terms):
@@ -351,6 +484,7 @@ def discover(
         for k in ("baseline", "augmented"):
             fit[k].pop("in_mask", None)
     extra = {"options": vars(opts).copy(), "data": {"frames": int(lengths.sum())}, "source": source,
+             "relinearised": relinearised, "term_consts": consts.as_dict(),
              "baseline_params": dict(crude.params), "replay": replay,
              "env_deterministic": None if replay is None else replay.deterministic}  # fmt: skip
     return Discovery(findings, augmented, baseline, fit, sel, design, located, train, test, float(dt), extra)

@@ -92,6 +92,11 @@ class SelectionOptions:
     ridge: float = 1e-8  # relative ridge of each solve (numerical only)
     locate_s: float = 2.0
     locate_alpha: float = 1e-3
+    # a refitted baseline: passes re-linearising the terms' crude constants at the joint fit
+    # (0: the constants of the crude model identified before discovery), and their tolerance
+    relinearise: int = 3
+    relinearise_tol: float = 0.01
+    relinearise_iters: int = 12  # fixed-point iterations per pass
 
 
 @dataclass
@@ -203,13 +208,11 @@ def _wald(design: Design, cols: list[int], sub: list[int], ridge: float) -> tupl
     (sandwich covariance, spectral score covariance)."""
     w = (1.0 / design.sigma).to(design.X)
     ci = torch.tensor(cols, device=design.X.device, dtype=torch.long)
-    Xw = design.X[..., ci] * w[:, None]
     th, r = fit_columns(design, cols, ridge)
-    rw = r * w
     G, _, _ = design.stats()
     A = G.sum((0, 1))[ci][:, ci]
     Ainv = torch.linalg.pinv(A)
-    S = spectral_meat(Xw, rw, design.valid)
+    S = spectral_meat(None, r * w, design.valid, Xf=design.spectra(cols))
     cov = Ainv @ S @ Ainv
     si = torch.tensor(sub, device=A.device, dtype=torch.long)
     c, C = th[si], cov[si][:, si]

@@ -202,6 +202,11 @@ class Term:
         primary_axis: the prediction axis (``u .. r``, ``att``) it corrects, where its
             largest contribution is not (a gyro bias: the attitude, its rate rows being
             the crude offsets' when refitted).
+        on_input: the effect changes the controls the rotor acts on (a servo lag, a
+            logging delay): ``u_r = u + f (z - u)``, ``f`` its one coefficient and ``z`` its
+            delayed controls (:func:`rotor_input`). Every other term reads ``u_r``: the
+            effects compose as they do in the helicopter, where the rotor, its torque and
+            its thrust see the servo positions, not the stick.
     """
 
     name: str
@@ -222,6 +227,7 @@ class Term:
     per_episode: bool = False
     refines: str | None = None
     primary_axis: str | None = None  # the prediction axis it corrects (default: its largest contribution)
+    on_input: bool = False
 
     def taus(self, eta) -> tuple[float, ...]:
         """Time constants (s) of first-order hidden filters for hyper value ``eta``:
@@ -414,6 +420,28 @@ def shifted_controls(u: Tensor, dt: float, delta: float, lengths: Tensor | None 
     return (1.0 - f) * take(n) + f * take(n + 1)
 
 
+def rotor_input(u: Tensor, dt: float, effects, consts: "TermConsts", x: Tensor | None = None,
+                lengths: Tensor | None = None) -> Tensor:
+    r"""The controls the rotor acts on over each recorded interval ``(K, N, 4)``, with the
+    ``on_input`` effects ``[(term, eta, f)]`` (a servo lag, a logging delay)::
+
+        u_r = u + sum_I f_I (z_I - u)
+
+    ``z_I``: a logging delay's shifted controls (:func:`shifted_controls`, their interval
+    value), a servo lag's positions averaged over the interval by Simpson's rule (its
+    hidden path, :func:`hidden_path`). ``f = 1`` is the effect itself; the term's
+    columns ``C_i (z_i - u_i)`` are this change through the crude model's gains."""
+    out = u
+    for term, eta, f in effects:
+        if term.sequence:
+            z = shifted_controls(u, dt, eta, lengths)
+        else:
+            zf, zm = hidden_path(term, u, dt, consts, eta, x)
+            z = torch.cat(((zf[:, :-1] + 4.0 * zm + zf[:, 1:]) / 6.0, zf[:, -1:]), 1)
+        out = out + float(f) * (z - u)
+    return out
+
+
 def _phi_latency(x, u, z, t, c, delta):
     return _phi_lag(x, u, z, t, c, delta)
 
@@ -548,11 +576,11 @@ TERMS: dict[str, Term] = {
         Term("actuator_lag", "The servos reach commanded positions with a first-order lag, so the rotor "
              "responds to a delayed, smoothed version of the stick.", (P_, Q_, R_, W),
              ("lag_fraction",), _phi_lag, (0.015, 0.03, 0.05, 0.08),
-             "servo_tau_s", 4, lambda x, u, c: u, signs=(1,)),
+             "servo_tau_s", 4, lambda x, u, c: u, signs=(1,), on_input=True),
         Term("recording_latency", "The actions in the log are offset in time from the state (logged ahead of it: "
              "delta > 0, or behind: delta < 0), so the state answers each logged action a fixed time early or late.",
              (P_, Q_, R_, W), ("latency_fraction",), _phi_latency, (-0.08, -0.06, -0.04, -0.02, 0.02, 0.04, 0.06, 0.08, 0.12),
-             "latency_s", signs=(1,), kind="recording", sequence=True),
+             "latency_s", signs=(1,), kind="recording", sequence=True, on_input=True),
         Term("collective_yaw_coupling", "The main rotor's drag torque grows with collective (induced power) and "
              "yaws the fuselage; the tail rotor thrust that balances it also pushes and rolls it sideways.",
              (R_, V_, P_), ("yaw_per_power", "side_force_per_tail", "roll_per_tail"), _phi_cyy, (2.0, 3.0, 4.5),

@@ -79,7 +79,7 @@ def ridge_solve(X: Tensor, Y: Tensor, valid: Tensor, lam: Tensor, theta0: Tensor
     return RidgeSolution(theta, inv_s / (d[:, None] * d[None, :]), A, r, deficient)
 
 
-def spectral_meat(X: Tensor, r: Tensor, valid: Tensor, bins: int = 6) -> Tensor:
+def spectral_meat(X: Tensor | None, r: Tensor, valid: Tensor, bins: int = 6, Xf: Tensor | None = None) -> Tensor:
     r"""Covariance ``S (P, P)`` of the score ``sum_{k,m,c} X_kmc r_kmc`` from the residual
     spectrum (a frequency-domain sandwich):
 
@@ -92,23 +92,40 @@ def spectral_meat(X: Tensor, r: Tensor, valid: Tensor, bins: int = 6) -> Tensor:
     of the regressors, whatever its correlation; unlike a lag-window HAC it does not sum
     near-cancelling autocovariances, which is what differenced measurement noise gives
     overlapping windows on slow regressors.
+
+    ``X`` and ``r`` are real, so the sum runs over the half spectrum (bins ``0 .. M``,
+    the interior ones twice). ``Xf``: :func:`column_spectra` of ``X`` precomputed (then
+    ``X`` may be None), for callers that reuse columns.
     """
-    vm = valid.to(X)
+    vm = valid.to(r)
     K, M = vm.shape
     T = 2 * M
     nk = vm.sum(1)
-    t = torch.arange(M, device=X.device, dtype=X.dtype)
+    t = torch.arange(M, device=r.device, dtype=r.dtype)
     taper = torch.sin(math.pi * (t[None, :] + 0.5) / nk[:, None].clamp(min=1)) ** 2 * vm  # (K, M)
-    R = torch.fft.fft(r * vm[..., None] * taper[..., None], n=T, dim=1)  # (K, T, r)
+    R = torch.fft.rfft(r * vm[..., None] * taper[..., None], n=T, dim=1)  # (K, M + 1, r)
     per = R.abs() ** 2 / (taper**2).sum(1).clamp(min=1e-300)[:, None, None]
-    f = (per * nk[:, None, None]).sum(0) / nk.sum().clamp(min=1)  # (T, r)
+    f = (per * nk[:, None, None]).sum(0) / nk.sum().clamp(min=1)  # (M + 1, r); the rest mirrors it
     m = 2 * bins  # raw bins are 2 apart at T = 2M
-    fp = torch.cat((f[-m:], f, f[:m]), 0).T[:, None, :]  # circular in frequency
-    kern = torch.full((1, 1, 2 * m + 1), 1.0 / (2 * m + 1), dtype=X.dtype, device=X.device)
-    f = torch.nn.functional.conv1d(fp, kern)[:, 0, :].T  # (T, r)
-    Xf = torch.fft.fft(X * vm[..., None, None], n=T, dim=1)  # (K, T, r, P)
-    S = torch.einsum("ktrp,ktrq,tr->pq", Xf, Xf.conj(), f.to(Xf)).real / T
+    fp = torch.cat((f[1 : m + 1].flip(0), f, f[M - m : M].flip(0)), 0).T[:, None, :]  # circular, even
+    kern = torch.full((1, 1, 2 * m + 1), 1.0 / (2 * m + 1), dtype=r.dtype, device=r.device)
+    f = torch.nn.functional.conv1d(fp, kern)[:, 0, :].T  # (M + 1, r)
+    twice = torch.full((M + 1, 1), 2.0, dtype=r.dtype, device=r.device)
+    twice[0] = twice[M] = 1.0  # DC and Nyquist appear once in the full spectrum
+    if Xf is None:
+        Xf = column_spectra(X, valid)
+    P = Xf.shape[-1]
+    Z = torch.view_as_real(Xf).movedim(-1, 2)  # (K, M + 1, 2, r, P): Re, Im
+    Zw = Z * (f * twice / T)[None, :, None, :, None]
+    S = Zw.reshape(-1, P).T @ Z.reshape(-1, P)
     return 0.5 * (S + S.T)
+
+
+def column_spectra(X: Tensor, valid: Tensor) -> Tensor:
+    """Half-spectrum DFT ``(K, M + 1, r, P)`` of the valid samples of ``X (K, M, r, P)``
+    zero-padded to ``2M`` (what :func:`spectral_meat` sums)."""
+    vm = valid.to(X)
+    return torch.fft.rfft(X * vm[..., None, None], n=2 * vm.shape[1], dim=1)
 
 
 def hac_meat(X: Tensor, r: Tensor, valid: Tensor, lag: int) -> Tensor:
