@@ -145,7 +145,7 @@ def run_case(cfg: dict) -> dict:
     t_ours = time.time() - t0
     found = [f["effect"] for f in d.findings]
     t1 = time.time()
-    peer = sindy_peer(d.design, float(cfg["sindy_threshold"]), opts.min_gain)
+    peer = sindy_peer(d.candidates_design, float(cfg["sindy_threshold"]), opts.min_gain)  # every candidate
     t_peer = time.time() - t1
     improvement = {}
     for f in d.findings:

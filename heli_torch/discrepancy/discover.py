@@ -52,7 +52,8 @@ REPORT_SCHEMA = {
     "locate": "{noise_level {row: sigma}, structured_ratio {row}, windows [...], regimes [...], axes {row: chi2/dof}}",
     "model": "{source (identify, params, env), refit, baseline_params, augmented (the saved model's dict), terms [effect]}",
     "data": "{episodes, train_episodes, test_episodes, frames, dt}",
-    "selection": "{history (best candidates per step, re-chosen and removed terms), options}",
+    "selection": "{history (best candidates per step, re-chosen and removed terms), options, relinearised [{terms, "
+                 "change}: one per pass re-linearising the terms at the joint model]}",
 }  # fmt: skip
 
 
@@ -70,7 +71,9 @@ def split_episodes(K: int, holdout: float) -> tuple[list[int], list[int]]:
 class Discovery:
     """Result of :func:`discover`: ``findings`` (report dicts), the fitted
     ``augmented`` model, the ``baseline`` (a crude model or a simulator predictor),
-    ``fit`` before/after, ``selection``, ``design`` (training), ``locate`` and the split."""
+    ``fit`` before/after, ``selection``, ``design`` (training; after re-linearisation the
+    named effects' terms at the joint model), ``locate``, the split, and
+    ``candidates_design``: every candidate term at the final constants, not composed."""
 
     findings: list
     augmented: AugmentedModel
@@ -83,6 +86,7 @@ class Discovery:
     test: list
     dt: float
     extra: dict = field(default_factory=dict)
+    candidates_design: Design | None = None  # every candidate at the final constants, not composed (a peer's input)
 
     def report(self) -> dict:
         return {
@@ -95,7 +99,8 @@ class Discovery:
                       "terms": [f["effect"] for f in self.findings]},
             "data": {"episodes": len(self.train) + len(set(self.test) - set(self.train)), "train_episodes": self.train,
                      "test_episodes": self.test, "dt": self.dt, **self.extra.get("data", {})},
-            "selection": {"history": self.selection.history, "options": self.extra.get("options", {})},
+            "selection": {"history": self.selection.history, "options": self.extra.get("options", {}),
+                          "relinearised": self.extra.get("relinearised", [])},
         }  # fmt: skip
 
 
@@ -276,10 +281,12 @@ def _relinearise(xt, ut, dt, lt, candidates, design: Design, sel: Selection, con
     ``opts.relinearise`` passes. On that delay: ``C_1`` 32.2, ``B_x`` -12.4, the fraction
     1.00, the 1 s error 0.06-0.09x.
 
-    Returns ``(design, selection, point, history)``, history one record per pass.
+    Returns ``(design, selection, point, history, full)``: history one record per pass,
+    ``full`` the last design over every candidate (at the final constants, not composed).
     """
     history = []
     point = (consts, [], None)
+    full = design
     for _ in range(opts.relinearise):
         if not sel.terms:
             break
@@ -299,7 +306,7 @@ def _relinearise(xt, ut, dt, lt, candidates, design: Design, sel: Selection, con
         point = (point[0], [e for e in point[1] if e[0].name in names], point[2] if "wind" in names else None)
         design = _linearised_design(xt, ut, dt, lt, point, names, design.sigma, y_base)
         sel = select_terms(design, None, opts)
-    return design, sel, point, history
+    return design, sel, point, history, full
 
 
 def _per_episode(design: Design, key, c: Tensor, train: list) -> tuple[Tensor, list]:
@@ -388,7 +395,7 @@ def discover(
     design = build_design(xt, ut, dt, lt, consts, candidates, baseline=y_base)
     sel = select_terms(design, None, opts)
     # the terms re-linearised at the joint model: constants (refitted baseline), inputs, wind
-    design, sel, point, relinearised = _relinearise(xt, ut, dt, lt, candidates, design, sel, consts, y_base, opts)
+    design, sel, point, relinearised, full = _relinearise(xt, ut, dt, lt, candidates, design, sel, consts, y_base, opts)
     consts, composed = point[0], opts.relinearise > 0
     sig_n, _ = noise_level(design, sel.residual_baseline)
     located = locate(design, sel.residual_baseline, sig_n, opts)
@@ -487,7 +494,7 @@ def discover(
              "relinearised": relinearised, "term_consts": consts.as_dict(),
              "baseline_params": dict(crude.params), "replay": replay,
              "env_deterministic": None if replay is None else replay.deterministic}  # fmt: skip
-    return Discovery(findings, augmented, baseline, fit, sel, design, located, train, test, float(dt), extra)
+    return Discovery(findings, augmented, baseline, fit, sel, design, located, train, test, float(dt), extra, full)
 
 
 _ = fit_columns
