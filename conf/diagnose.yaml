@@ -42,7 +42,7 @@ selection:              # heli_torch.discrepancy.SelectionOptions
   alpha: 1.0e-06
   max_terms: 4
   unexplained_ratio: 4.0
-  relinearise: 3        # passes re-linearising the terms at the joint model (0: the identified crude model's constants, no composition)
+  relinearise: 4        # passes re-linearising the terms at the joint model (0: the identified crude model's constants, no composition)
 figures: true
 threads: null
 

@@ -276,7 +276,9 @@ def _relinearise(xt, ut, dt, lt, candidates, design: Design, sel: Selection, con
     the model would stand in for it: an inertia error read at the lagged inputs is a
     second servo lag), then over the effects it named, each at every hyper-parameter
     value, composed at the new point (the effects it did not name dropped from the point),
-    where the hyper-parameters are re-chosen and what is left unexplained is judged. This
+    where the hyper-parameters are re-chosen and what is left unexplained is judged (with
+    a servo lag or a logging delay named, both compete there: which one it is shows only
+    composed; a refinement, the changing wind, brings its base). This
     repeats until the point moves less than ``opts.relinearise_tol`` or for
     ``opts.relinearise`` passes. On that delay: ``C_1`` 32.2, ``B_x`` -12.4, the fraction
     1.00, the 1 s error 0.06-0.09x.
@@ -302,10 +304,15 @@ def _relinearise(xt, ut, dt, lt, candidates, design: Design, sel: Selection, con
         design = full
         if not sel.terms:
             break
-        names = sorted({n for n, _ in sel.terms})
+        names = {n for n, _ in sel.terms}
+        if any(TERMS[n].on_input for n in names):  # a servo lag and a logging delay compete composed
+            names |= {n for n, t in TERMS.items() if t.on_input and (candidates is None or n in candidates)}
+        names = sorted(names | {TERMS[n].refines for n in names if TERMS[n].refines})  # a refinement needs its base
         point = (point[0], [e for e in point[1] if e[0].name in names], point[2] if "wind" in names else None)
         design = _linearised_design(xt, ut, dt, lt, point, names, design.sigma, y_base)
+        named = sel
         sel = select_terms(design, None, opts)
+        sel.history = named.history + [[{"composed": names}]] + sel.history  # the naming, then the composed re-choice
     return design, sel, point, history, full
 
 

@@ -94,7 +94,7 @@ class SelectionOptions:
     locate_alpha: float = 1e-3
     # a refitted baseline: passes re-linearising the terms' crude constants at the joint fit
     # (0: the constants of the crude model identified before discovery), and their tolerance
-    relinearise: int = 3
+    relinearise: int = 4
     relinearise_tol: float = 0.01
     relinearise_iters: int = 12  # fixed-point iterations per pass
 

@@ -182,7 +182,7 @@ class DiagnoseConfig:
     horizon_s: float = 1.0
     candidates: Optional[List[str]] = None
     selection: Dict[str, Any] = field(default_factory=lambda: {"min_gain": 0.04, "alpha": 1.0e-06, "max_terms": 4,
-                                                               "unexplained_ratio": 4.0, "relinearise": 3})
+                                                               "unexplained_ratio": 4.0, "relinearise": 4})
     figures: bool = True
     threads: Optional[int] = None
 
