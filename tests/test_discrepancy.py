@@ -461,6 +461,60 @@ def _noisy(fl, std=(0.01, 0.02, 0.005), seed=0):
     return s
 
 
+def _crude_error(d, names):
+    p = d.report()["model"]["augmented"]["crude_params"]
+    return max(abs(p[k] - DEFAULT_PARAMS[k]) / abs(DEFAULT_PARAMS[k]) for k in names)
+
+
+GAINS = ("B_x", "B_y", "B_z", "C_1", "C_2", "C_3", "C_4")
+
+
+def test_the_terms_are_relinearised_at_the_joint_model():
+    """Truth: the crude model flying with a servo lag (50 ms), a wind and the collective-
+    yaw coupling, composed as in a helicopter (the rotor and its torque act on the servo
+    positions and the air velocity). The crude model identified without them has absorbed
+    what it could, and terms built on its gains, on the stick and on the ground speed
+    cannot explain the data (``relinearise=0``, the old plug-in: the lag 30 ms at fraction
+    1.6, the wind 35 % too strong, the refitted gains 25 % off). Re-linearised at the joint
+    model (the default), every coefficient is the truth's."""
+    truth = [{"effect": "wind", "coefs": [2.0, -1.5]}, {"effect": "actuator_lag", "eta": 0.05, "coefs": [1.0]},
+             {"effect": "collective_yaw_coupling", "eta": 3.0, "coefs": [-0.1, -2.0, 1.0]}]  # fmt: skip
+    fl = _fly(AugmentedModel(DEFAULT_PARAMS, truth, CONSTS, composed=True), K=4, T=8.0, seed=2)
+    cands = ["wind", "actuator_lag", "recording_latency", "collective_yaw_coupling", "mass_offset"]
+    out = {}
+    for r in (3, 0):
+        d = discover(_noisy(fl), fl.actions, DT, holdout=0.0, evaluate=False, candidates=cands,
+                     options=SelectionOptions(relinearise=r))  # fmt: skip
+        by = {f["effect"]: f for f in d.findings}
+        coef = {n: [v["value"] for v in f["coefficients"].values()] for n, f in by.items()}
+        err = max(abs(a - b) / max(abs(b), 0.5) for t in truth if t["effect"] in coef for a, b in zip(coef[t["effect"]], t["coefs"]))
+        out[r] = (d, by, err, _crude_error(d, GAINS))
+    d, by, err, crude_err = out[3]
+    assert sorted(by) == ["actuator_lag", "collective_yaw_coupling", "wind"], sorted(by)
+    assert by["actuator_lag"]["hyper"]["servo_tau_s"] == 0.05 and by["collective_yaw_coupling"]["hyper"]["hover_induced_velocity_m_s"] == 3.0
+    assert err < 0.03 and crude_err < 0.01, (err, crude_err)
+    assert d.augmented.composed and d.extra["relinearised"][-1]["change"] < SelectionOptions().relinearise_tol
+    _, by0, err0, crude_err0 = out[0]
+    assert err0 > 0.2 and crude_err0 > 0.1, (err0, crude_err0)  # what the re-linearisation removes
+
+
+def test_a_logging_delay_is_fitted_with_the_gains_it_hid():
+    """A log 3 frames (60 ms) ahead of the state: the crude model identified on it has
+    lost 10-45 % of its control gains; re-linearised, the latency is fitted at fraction 1
+    and the gains within 2 %."""
+    fl = _fly(AugmentedModel(DEFAULT_PARAMS, [], CONSTS), K=4, T=8.0, seed=3)
+    s, a = _noisy(fl)[:, :-3], fl.actions[:, 3:]
+    from heli_torch.dynamics.identify import identify
+
+    before = identify(s, a, DT).params
+    assert max(abs(before[k] - DEFAULT_PARAMS[k]) / abs(DEFAULT_PARAMS[k]) for k in GAINS) > 0.1
+    d = discover(s, a, DT, holdout=0.0, evaluate=False, candidates=["recording_latency", "actuator_lag"])
+    assert [f["effect"] for f in d.findings] == ["recording_latency"]
+    f = d.findings[0]
+    assert f["hyper"]["latency_s"] == 0.06 and abs(f["coefficients"]["latency_fraction"]["value"] - 1.0) < 0.03
+    assert _crude_error(d, GAINS) < 0.02
+
+
 def test_selection_names_the_effect_and_nothing_on_null():
     """Closed-loop, noisy, baseline identified on the same data (concealment): the
     hidden effect is named first; with no effect nothing is found."""

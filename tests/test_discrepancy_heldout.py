@@ -12,12 +12,17 @@ a low hover within a metre of the ground, climbs, legs, turns; sensor noise, gus
 all candidates, the baseline identified on the same recordings (so it has absorbed what
 it can of the effect). Shorter than the benchmark's missions (CI time); the benchmark
 (``benchmarks/bench_discrepancy.py effect=rotor_speed_droop@lag,mass_change@ramp
-flights=missions``) runs them at full length over seeds.
+flights=missions``) runs them at full length over seeds. The droop flies 25 s (named
+alone for seeds 0-5 at 25, 30 and 40 s); the mass ramp keeps its 60 s, over which the
+payload grows by its 20 % (the ramp's rate is fixed: a shorter flight is a smaller effect).
+The simulator flies under ``torch.inference_mode`` (the same recordings, bit for bit,
+with less per-op overhead); discovery runs on ordinary tensors, as it always does.
 """
 
 from __future__ import annotations
 
 import pytest
+import torch
 
 from heli_torch.discrepancy import discover
 from heli_torch.state import STATE_DIM
@@ -26,12 +31,14 @@ from heli_torch.workflows.scenarios import make_recordings
 
 @pytest.mark.parametrize(
     "effect,duration_s",
-    [("rotor_speed_droop@lag", 40.0), ("mass_change@ramp", 60.0)],
+    [("rotor_speed_droop@lag", 25.0), ("mass_change@ramp", 60.0)],
 )
 def test_held_out_kinds_are_named_alone(effect, duration_s):
-    rec = make_recordings(effect, seed=0, episodes=2, duration_s=duration_s, flights="missions")
-    assert rec.states.shape[-1] == STATE_DIM  # no rotor-speed (or mass) channel in the recordings
-    d = discover(rec.states, rec.actions, rec.dt, rec.lengths, holdout=0.0, evaluate=False)
+    with torch.inference_mode():
+        rec = make_recordings(effect, seed=0, episodes=2, duration_s=duration_s, flights="missions")
+    states, actions, lengths = rec.states.clone(), rec.actions.clone(), rec.lengths.clone()  # ordinary tensors again
+    assert states.shape[-1] == STATE_DIM  # no rotor-speed (or mass) channel in the recordings
+    d = discover(states, actions, rec.dt, lengths, holdout=0.0, evaluate=False)
     found = [f["effect"] for f in d.findings]
     truth = effect.split("@")[0]
     assert found == [truth], found  # named first, with no stand-in (quadratic_drag, ground_effect) beside it

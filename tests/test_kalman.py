@@ -454,7 +454,12 @@ def _neg_log_post(states, f, h, y, x0, P0, Q, R, minus=lambda a, b: a - b):
 
 def _levenberg_marquardt(resid, z0, iters=100):
     """Dense Levenberg-Marquardt on 0.5 |resid(z)|^2 (an independent reference: no
-    Kalman recursion, the full (T n) x (T n) normal equations, adaptive damping)."""
+    Kalman recursion, the full (T n) x (T n) normal equations, adaptive damping).
+
+    Stops when the gradient vanishes or an accepted step no longer moves ``z`` beyond
+    round-off (|step| <= 1e-13 (1 + |z|)): the gradient's float64 floor is ~3e-11 on
+    the quaternion walk, where without the step test all ``iters`` iterations ran and
+    the last ~88 moved ``z`` by under 1e-15 in all."""
     z, lam = z0.clone(), 1e-3
     cost = 0.5 * resid(z).square().sum()
     for _ in range(iters):
@@ -470,6 +475,8 @@ def _levenberg_marquardt(resid, z0, iters=100):
                 z, cost, lam = z + step, new, max(lam / 10, 1e-12)
                 break
             lam *= 10
+        if step.abs().max() <= 1e-13 * (1.0 + z.abs().max()):
+            break
     return z
 
 
@@ -809,7 +816,7 @@ def test_em_is_monotone_and_recovers_noise(B):
     model = LinearGaussianSSM(F, torch.zeros(n, dtype=D), torch.eye(n, dtype=D), H, torch.zeros(2, dtype=D),
                               torch.eye(2, dtype=D), torch.zeros(B, n, dtype=D), torch.eye(n, dtype=D).expand(B, n, n))  # fmt: skip
     lls = []
-    for _ in range(40):
+    for _ in range(30):  # EM is slow here: |q/q* - 1| 0.12 (B=1) / 0.10 (B=2) after 30 iterations, 0.07 after 40
         res = parallel_smoother(model, y)
         lls.append(res.log_likelihood)
         st = noise_statistics(res, model, y)

@@ -50,18 +50,21 @@ def test_equal_weights_and_no_ridge_equal_least_squares():
 
 
 def _rollout_error(model, X, u, dt, horizon, starts, tv):
-    errs = []
-    for j0 in starts:
-        x = X[:, j0]
-        for i in range(horizon):
-            j = j0 + i
-            if tv:
-                x = model.step(x, u[:, j], dt / 2, t=torch.full((X.shape[0],), 2 * j))
-                x = model.step(x, u[:, j], dt / 2, t=torch.full((X.shape[0],), 2 * j + 1))
-            else:
-                x = model.step(x, u[:, j], dt)
-        errs.append(boxminus(x, X[:, j0 + horizon]))
-    return torch.stack(errs)  # (S, K, 12)
+    """Open-loop ``horizon``-frame rollouts from every start frame, all starts flown as
+    one batch (start-major, ``S K`` rows; each row its own time index)."""
+    K, S = X.shape[0], len(starts)
+    j0 = torch.tensor(starts)
+    x = X[:, j0].transpose(0, 1).reshape(S * K, -1)
+    for i in range(horizon):
+        j = j0 + i
+        uj = u[:, j].transpose(0, 1).reshape(S * K, -1)
+        if tv:
+            tj = (2 * j).repeat_interleave(K)
+            x = model.step(x, uj, dt / 2, t=tj)
+            x = model.step(x, uj, dt / 2, t=tj + 1)
+        else:
+            x = model.step(x, uj, dt)
+    return boxminus(x.reshape(S, K, -1), X[:, j0 + horizon].transpose(0, 1))  # (S, K, 12)
 
 
 def test_local_models_beat_the_crude_model_on_held_out_data(tmp_path):

@@ -102,16 +102,29 @@ RUNS = {
 }
 
 
+@pytest.fixture(scope="module")
+def default_run(demos, tmp_path_factory):
+    """The default run ``(out_dir, summary)``: checked as the option ``default`` and the
+    learned directory the eval.py options fly (trained once per module and worker)."""
+    root, _ = demos
+    out = tmp_path_factory.mktemp("optdef") / "learned"
+    return out, run_train(_cfg(root, out, {}))
+
+
 @pytest.mark.parametrize("name", list(RUNS))
-def test_documented_train_option_runs(name, demos, tmp_path, monkeypatch):
+def test_documented_train_option_runs(name, demos, tmp_path, monkeypatch, request):
     from pathlib import Path
 
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # model.params paths are relative to the project, as in the README
     root, s = demos
     over, check = RUNS[name]
     typed(TrainConfig, over)  # the schema accepts it
-    out = tmp_path / "o"
-    summary = run_train(_cfg(root, out, over))
+    if name == "default":
+        assert over == {}
+        out, summary = request.getfixturevalue("default_run")
+    else:
+        out = tmp_path / "o"
+        summary = run_train(_cfg(root, out, over))
     assert np.isfinite(summary["objective"]).all()
     assert json.loads((out / "summary.json").read_text())["hidden_steps"] == summary["hidden_steps"]
     err = _pos_error(out, s)
@@ -168,11 +181,8 @@ def test_float32_learns_what_float64_learns(demos, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def learned_dir(demos, tmp_path_factory):
-    root, _ = demos
-    out = tmp_path_factory.mktemp("optev") / "learned"
-    run_train(_cfg(root, out, {}))
-    return out
+def learned_dir(default_run):
+    return default_run[0]
 
 
 def _eval_cfg(learned, out, over):
