@@ -20,8 +20,10 @@ cyclic pitch ``u_4^2``, ``u_1^2 + u_2^2``, first order, recovering through the
 governor's integral if it has one), so discovery estimates them by filtering the recorded controls and states;
 nothing needs a recorded rotor speed or servo position. ``recording_latency`` reads
 the recorded controls shifted in time instead (:func:`shifted_controls`). Quantities the terms share (paper-free notation, baseline
-crude parameters ``theta_0`` fixed at the values identified before discovery, a
-plug-in that keeps every term linear; deviation from a joint nonlinear fit):
+crude parameters ``theta_0`` plugged in, which keeps every term linear: first the values
+identified before discovery, then re-linearised at the joint model, ``theta_0`` the crude
+parameters fitted beside the terms and the effects composed, :func:`rotor_input` and
+``heli_torch.discrepancy.discover._relinearise``):
 
     T^ = -(C_4 u_4 + D_4)            thrust per unit mass (m/s^2, up > 0)
     V  = sqrt(u_b^2 + v_b^2)         horizontal body speed (m/s), ground-relative
