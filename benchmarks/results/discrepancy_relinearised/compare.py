@@ -2,7 +2,8 @@ import json, glob, os, sys
 sys.path.insert(0, "/work/main/benchmarks")
 os.environ.setdefault("HELI_TORCH_ROOT", "/work/main")
 from bench_discrepancy import _score
-new_dir, old_dir = "/work/wt/bench/benchmarks/results/discrepancy", "/work/main/benchmarks/results/discrepancy"
+new_dir = sys.argv[1] if len(sys.argv) > 1 else "/work/main/benchmarks/results/discrepancy_relinearised"
+old_dir = "/work/main/benchmarks/results/discrepancy"
 rows = {}
 for p in sorted(glob.glob(new_dir + "/*.json")):
     n = os.path.basename(p); d = json.load(open(p))
@@ -13,7 +14,8 @@ def rat(d): return [v["ratio"] for v in d["improvement"].values() if v.get("rati
 print("| case | simulation | flights | seeds | right, nothing wrong: new (old, same seeds) | PySINDy new | 1 s ratio median, worst: new (old) | halved: new (old) | seconds/case new (old) |")
 print("|---|---|---|---|---|---|---|---|---|")
 tot = [0, 0, 0, 0]
-for key in sorted(rows, key=lambda k: (k[0].startswith("foreign"), k[0] == "none", k[0].count("+"), k[1], k[2], k[0])):
+MODE = {"identify": 0, "sim": 1, "env": 2, "file": 3}
+for key in sorted(rows, key=lambda k: (k[0].startswith("foreign"), k[0] == "none", k[0].count("+"), MODE.get(k[1], 9), k[2], k[0])):
     rs = rows[key]; n = len(rs)
     okn = sum(_score(d["found"], d["truth"])["correct"] for d, _ in rs)
     oko = sum(_score(o["found"], o["truth"])["correct"] for _, o in rs if o)
