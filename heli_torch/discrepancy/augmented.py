@@ -59,7 +59,7 @@ from torch import Tensor
 from ..dynamics.base import DynamicsModel, rigid_body_derivative
 from ..dynamics.crude import DEFAULT_PARAMS, PARAM_NAMES, crude_accel, params_to_tensor
 from ..state import STATE_DIM
-from .terms import TERMS, TermConsts, hidden_path, rotor_input, shifted_controls
+from .terms import TERMS, TermConsts, air_relative, hidden_path, rotor_input, shifted_controls, wind_ned
 
 __all__ = ["AugmentedModel", "load_augmented", "MODEL_KIND"]
 
@@ -136,9 +136,9 @@ class AugmentedModel(DynamicsModel):
 
     @staticmethod
     def _own_inputs(e: dict) -> bool:
-        """The term reads the recorded state and controls even when composed (it is the
-        composition: a servo lag, a logging delay, the wind)."""
-        return e["term"].on_input or e["term"].name in ("wind", "changing_wind")
+        """The term reads the recorded state and controls even when composed
+        (:attr:`.terms.Term.composes`)."""
+        return e["term"].composes
 
     def compose(self, x13: Tensor, u: Tensor, hidden: Tensor | None) -> tuple[Tensor, Tensor]:
         r"""``(x_a, u_r)``: the state and controls every other term reads when the effects
@@ -155,7 +155,7 @@ class AugmentedModel(DynamicsModel):
             if term.on_input and term.hidden and hidden is not None:
                 ur = ur + c[0] * (self.hidden_of(e, hidden) - u)
             elif term.name == "wind":
-                xa = torch.cat((xa[..., :3], xa[..., 3:6] - torch.cat((c[:2], c.new_zeros(1))), xa[..., 6:]), -1)
+                xa = air_relative(xa, wind_ned(c))
         return xa, ur
 
     def accel(self, x: Tensor, u: Tensor, t: Tensor | int | None = None) -> Tensor:

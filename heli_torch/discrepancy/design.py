@@ -49,7 +49,7 @@ from ..dynamics.crude import AXIS_TERMS, PARAM_NAMES, crude_features
 from ..dynamics.prediction import check_episodes
 from ..geometry import quat_conj, quat_log, quat_mul, quat_rotate_inv, quat_to_rotmat
 from ..state import GRAVITY, QUAT, STATE_DIM
-from .terms import N_ROWS, TERMS, TermConsts, term_features
+from .terms import N_ROWS, TERMS, TermConsts, air_relative, term_features
 
 __all__ = ["Design", "build_design", "ROW_NAMES", "DYN_ROWS", "crude_interval_accel", "episode_basis"]
 
@@ -238,10 +238,11 @@ def build_design(
             the crude model is refitted with every term.
         inputs: ``(K, N, 4)`` the controls the candidate terms read (default the recorded
             ``actions``): the rotor's inputs with a servo lag or a logging delay in the
-            model (:func:`.terms.rotor_input`); the ``on_input`` terms themselves, and the
-            crude columns, read the recorded ones.
-        wind: ``(3,)`` NED m/s, a steady wind in the model: the candidate terms other than
-            the wind's own read the velocity relative to the air.
+            model (:func:`.terms.rotor_input`).
+        wind: ``(3,)`` NED m/s, a steady wind in the model: the candidate terms read the
+            velocity relative to the air (:func:`.terms.air_relative`). The terms that are
+            the composition (:attr:`.terms.Term.composes`: the servo lag, the logging
+            delay, the wind) and the crude columns read the recorded state and controls.
         burn_in_s: the first seconds of every episode are left out: the hidden states
             (servo positions, rotor speed) start from an equilibrium with the first
             recorded input, which a recording need not have begun in (measured: a
@@ -285,13 +286,13 @@ def build_design(
     cols = [torch.cat((crude, crude.new_zeros(K, M, N_ROWS - 6, crude.shape[-1])), -2)]
     blocks, n_basis = {}, {}
     start = len(PARAM_NAMES)
-    x_air = None if wind is None else torch.cat((x[..., :3], x[..., 3:6] - wind.to(x), x[..., 6:]), -1)
+    x_air = None if wind is None else air_relative(x, wind)
     for item in terms if terms is not None else list(TERMS):
         name, grid = (item, TERMS[item].grid) if isinstance(item, str) else (item[0], (item[1],))
         term = TERMS[name]
         for eta in grid:
-            ut = u if inputs is None or term.on_input else inputs.to(u)
-            xt = x if wind is None or name in ("wind", "changing_wind") else x_air
+            ut = u if inputs is None or term.composes else inputs.to(u)  # as AugmentedModel.compose
+            xt = x if wind is None or term.composes else x_air
             f = term_features(term, xt, ut, h, consts, eta, lengths)  # (K, N-1, 9, J)
             if term.per_episode:
                 B = episode_basis(N - 1, h, eta, f.dtype).to(dev)  # (N-1, nb)

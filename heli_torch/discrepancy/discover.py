@@ -33,7 +33,7 @@ from .augmented import AugmentedModel
 from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
 from .select import SelectionOptions, Selection, crude_params, fit_columns, locate, noise_level, select_terms
-from .terms import AXES, TERMS, TermConsts, hidden_path, rotor_input, shifted_controls
+from .terms import AXES, TERMS, TermConsts, hidden_path, rotor_input, shifted_controls, wind_ned
 
 __all__ = ["discover", "Discovery", "REPORT_SCHEMA", "split_episodes"]
 
@@ -190,10 +190,7 @@ def _composition(terms: list, coefs: dict) -> tuple[list, Tensor | None]:
     """What the terms ``[(name, eta)]`` with coefficients ``{name: (J,)}`` do to the other
     terms' inputs (:mod:`.terms`, ``on_input``): ``([(term, eta, f)], wind (3,) NED or None)``."""
     effects = [(TERMS[n], eta, float(coefs[n][0])) for n, eta in terms if TERMS[n].on_input]
-    wind = None
-    if "wind" in coefs:
-        c = coefs["wind"]
-        wind = torch.cat((c[:2], c.new_zeros(1)))
+    wind = wind_ned(coefs["wind"]) if "wind" in coefs else None
     return [e for e in effects if e[2] != 0.0], wind
 
 
@@ -498,7 +495,7 @@ def discover(
         for k in ("baseline", "augmented"):
             fit[k].pop("in_mask", None)
     extra = {"options": vars(opts).copy(), "data": {"frames": int(lengths.sum())}, "source": source,
-             "relinearised": relinearised, "term_consts": consts.as_dict(),
+             "relinearised": relinearised,
              "baseline_params": dict(crude.params), "replay": replay,
              "env_deterministic": None if replay is None else replay.deterministic}  # fmt: skip
     return Discovery(findings, augmented, baseline, fit, sel, design, located, train, test, float(dt), extra, full)

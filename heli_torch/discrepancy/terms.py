@@ -231,6 +231,13 @@ class Term:
     primary_axis: str | None = None  # the prediction axis it corrects (default: its largest contribution)
     on_input: bool = False
 
+    @property
+    def composes(self) -> bool:
+        """It is the composition, so it reads the recorded state and controls even when the
+        effects compose: a servo lag, a logging delay (``on_input``), the wind (the air
+        velocity the others read)."""
+        return self.on_input or self.name in WIND_TERMS
+
     def taus(self, eta) -> tuple[float, ...]:
         """Time constants (s) of first-order hidden filters for hyper value ``eta``:
         ``eta`` itself (one for all hidden states) or a tuple, one per hidden state."""
@@ -420,6 +427,19 @@ def shifted_controls(u: Tensor, dt: float, delta: float, lengths: Tensor | None 
     hi = (torch.full((K,), N, device=u.device) if lengths is None else lengths.to(u.device)) - 1
     take = lambda j: torch.take_along_dim(u, torch.minimum((idx[None] - j).clamp(min=0), hi[:, None])[..., None], 1)  # noqa: E731
     return (1.0 - f) * take(n) + f * take(n + 1)
+
+
+WIND_TERMS = ("wind", "changing_wind")
+
+
+def wind_ned(c: Tensor) -> Tensor:
+    """A wind term's coefficients ``(wind_n, wind_e)`` as the NED wind ``(3,)`` (m/s)."""
+    return torch.cat((c[:2], c.new_zeros(1)))
+
+
+def air_relative(x: Tensor, wind: Tensor) -> Tensor:
+    """States ``x (..., 13)`` with the velocity relative to the air, ``v - wind`` (NED)."""
+    return torch.cat((x[..., :3], x[..., 3:6] - wind.to(x), x[..., 6:]), -1)
 
 
 def rotor_input(u: Tensor, dt: float, effects, consts: "TermConsts", x: Tensor | None = None,
