@@ -498,6 +498,39 @@ def test_the_terms_are_relinearised_at_the_joint_model():
     assert err0 > 0.2 and crude_err0 > 0.1, (err0, crude_err0)  # what the re-linearisation removes
 
 
+def test_each_input_effect_is_composed_with_its_own_inputs():
+    """A servo lag and a logging delay both act on the rotor's inputs; which one it is
+    shows only with the other terms composed with its inputs. Named the delay (as the
+    forward step did in the benchmark's triple, seed 4, by 0.003 of CV gain), the
+    composed stage tries the lag as its own model, at its own fixed point, and the truth
+    (the 50 ms lag) wins with the point it is composed at (not the delay's, which the
+    stage used for every term before: then the lag was named at the delay's point)."""
+    import importlib
+
+    from heli_torch.dynamics.identify import identify
+
+    D = importlib.import_module("heli_torch.discrepancy.discover")
+    truth = [{"effect": "wind", "coefs": [2.0, -1.5]}, {"effect": "actuator_lag", "eta": 0.05, "coefs": [1.0]},
+             {"effect": "collective_yaw_coupling", "eta": 3.0, "coefs": [-0.1, -2.0, 1.0]}]  # fmt: skip
+    fl = _fly(AugmentedModel(DEFAULT_PARAMS, truth, CONSTS, composed=True), K=4, T=8.0, seed=2)
+    x, u = _noisy(fl), fl.actions
+    lengths = torch.full((x.shape[0],), x.shape[1])
+    cands = ["wind", "actuator_lag", "recording_latency", "collective_yaw_coupling", "mass_offset"]
+    opts = SelectionOptions()
+    consts = TermConsts.from_params(identify(x, u, DT).params)
+    full = build_design(x, u, DT, lengths, consts, cands)
+    named = select_terms(full, ["wind", "recording_latency", "collective_yaw_coupling"], opts)
+    assert ("recording_latency", 0.06) in named.terms
+    point = D._self_consistent(x, u, DT, lengths, full, named, (consts, [], None), None, opts)
+    assert [e[0].name for e in point[1]] == ["recording_latency"]
+    design, sel, point = D._composed_stage(x, u, DT, lengths, cands, full, named, point, None, opts)
+    assert sorted(sel.terms, key=str) == [("actuator_lag", 0.05), ("collective_yaw_coupling", 3.0), ("wind", None)]
+    assert [e[0].name for e in point[1]] == ["actuator_lag"]  # its fixed point (the next pass moves it to 50 ms)
+    rival = sel.history[-1][0]
+    assert rival["rival"] == "recording_latency" and rival["cv"] > rival["cv_winner"] and rival["t"] > 2.0, rival
+    assert "recording_latency" not in {a["effect"] for a in sel.alternatives.get("actuator_lag", [])}
+
+
 def test_a_logging_delay_is_fitted_with_the_gains_it_hid():
     """A log 3 frames (60 ms) ahead of the state: the crude model identified on it has
     lost 10-45 % of its control gains; re-linearised, the latency is fitted at fraction 1

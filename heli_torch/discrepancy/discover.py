@@ -22,6 +22,7 @@ the last, so held-out episodes spread over the recording.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -32,7 +33,7 @@ from ..dynamics.prediction import check_episodes
 from .augmented import AugmentedModel
 from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
-from .select import SelectionOptions, Selection, crude_params, fit_columns, locate, noise_level, select_terms
+from .select import SelectionOptions, Selection, _cv_folds, _rows_of, crude_params, fit_columns, locate, noise_level, select_terms
 from .terms import AXES, TERMS, TermConsts, hidden_path, rotor_input, shifted_controls, wind_ned
 
 __all__ = ["discover", "Discovery", "REPORT_SCHEMA", "split_episodes"]
@@ -301,16 +302,60 @@ def _relinearise(xt, ut, dt, lt, candidates, design: Design, sel: Selection, con
         design = full
         if not sel.terms:
             break
-        names = {n for n, _ in sel.terms}
-        if any(TERMS[n].on_input for n in names):  # a servo lag and a logging delay compete composed
-            names |= {n for n, t in TERMS.items() if t.on_input and (candidates is None or n in candidates)}
-        names = sorted(names | {TERMS[n].refines for n in names if TERMS[n].refines})  # a refinement needs its base
-        point = (point[0], [e for e in point[1] if e[0].name in names], point[2] if "wind" in names else None)
-        design = _linearised_design(xt, ut, dt, lt, point, names, design.sigma, y_base)
-        named = sel
-        sel = select_terms(design, None, opts)
-        sel.history = named.history + [[{"composed": names}]] + sel.history  # the naming, then the composed re-choice
+        design, sel, point = _composed_stage(xt, ut, dt, lt, candidates, full, sel, point, y_base, opts)
+        if not sel.terms:
+            break
     return design, sel, point, history, full
+
+
+def _composed_stage(xt, ut, dt, lt, candidates, full: Design, named: Selection, point: tuple, y_base,
+                    opts: SelectionOptions):  # fmt: skip
+    r"""The named effects re-chosen composed (:func:`_relinearise`): ``(design, selection, point)``.
+
+    A servo lag and a logging delay both act on the rotor's inputs, and which one it is
+    shows only composed: with one of them in the model every other term reads its
+    ``u_r = u + f (z - u)``. So each on-input alternative ``a`` (every such candidate, when
+    one is named) is its own composed model, the other terms composed with ``a``'s inputs
+    only, not with the named one's: the one named keeps the linearisation point it has
+    (``point``), a rival gets its own, the plug-in's fixed point of the named terms with
+    ``a`` in place of the on-input one (selected on ``full``, :func:`_self_consistent`).
+    Each is re-selected on its composed design and the lowest total block-CV wins (same
+    targets, rows and blocks: comparable). Composing every term with the named
+    alternative's inputs let that alternative win by construction: in wind + a 50 ms lag
+    + collective-yaw coupling (seed 4) the forward step took a logging delay first by
+    0.003 of CV gain and the yaw term, composed with the delay's inputs, kept it named.
+    A rival within the blocks' noise (paired per-block CV differences, ``t < 2``) is
+    reported beside the winner as indistinguishable."""
+    names = {n for n, _ in named.terms}
+    on_input = sorted(n for n, t in TERMS.items() if t.on_input and (candidates is None or n in candidates))
+    rivals = on_input if names & set(on_input) else [None]
+    tried = []
+    for a in rivals:
+        na = {n for n in names if not TERMS[n].on_input} | ({a} if a else set())
+        na = sorted(na | {TERMS[n].refines for n in na if TERMS[n].refines})  # a refinement needs its base
+        if a is None or any(e[0].name == a for e in point[1]):
+            pt = (point[0], [e for e in point[1] if e[0].name in na], point[2] if "wind" in na else None)
+        else:
+            pt = _self_consistent(xt, ut, dt, lt, full, select_terms(full, na, opts), (point[0], [], None), y_base, opts)
+        d = _linearised_design(xt, ut, dt, lt, pt, na, full.sigma, y_base)
+        s = select_terms(d, None, opts)
+        s.history = named.history + [[{"composed": na}]] + s.history  # the naming, then the composed re-choice
+        tried.append((float(s.cv["final"].sum()), a, d, s, pt))
+    tried.sort(key=lambda r: r[0])
+    _, win, design, sel, point = tried[0]
+    if len(tried) > 1:
+        rows = sorted({r for n in on_input for r in _rows_of(n)})
+        folds = lambda d_, s_: _cv_folds(d_, d_.columns(s_.terms), opts.ridge)[:, rows].sum(-1)  # noqa: E731
+        f0 = folds(design, sel)
+        for cv, a, d, s, _ in tried[1:]:
+            D = folds(d, s) - f0
+            t = float(D.sum()) / max(math.sqrt(D.shape[0]) * float(D.std()), 1e-300)
+            sel.history.append([{"rival": a, "cv": round(cv, 2), "winner": win, "cv_winner": round(tried[0][0], 2), "t": round(t, 2)}])
+            eta = next((e for n, e in s.terms if n == a), None)
+            if t < 2.0 and eta is not None and win in {n for n, _ in sel.terms}:
+                sel.alternatives.setdefault(win, []).append(
+                    {"effect": a, "eta": eta, "cv_gain": round(s.gain.get(a, 0.0), 5), "t": round(t, 2)})
+    return design, sel, point
 
 
 def _per_episode(design: Design, key, c: Tensor, train: list) -> tuple[Tensor, list]:

@@ -115,9 +115,10 @@ def spectral_meat(X: Tensor | None, r: Tensor, valid: Tensor, bins: int = 6, Xf:
     if Xf is None:
         Xf = column_spectra(X, valid)
     P = Xf.shape[-1]
-    Z = torch.view_as_real(Xf).movedim(-1, 2)  # (K, M + 1, 2, r, P): Re, Im
-    Zw = Z * (f * twice / T)[None, :, None, :, None]
-    S = Zw.reshape(-1, P).T @ Z.reshape(-1, P)
+    # Re(X^H diag(w) X) = Re X^T w Re X + Im X^T w Im X, one complex product on views
+    # (splitting Re and Im is a copy of the spectra: 1.5x slower, measured)
+    Xw = (Xf * (f * twice / T)[None, :, :, None]).reshape(-1, P)
+    S = (Xw.mH @ Xf.reshape(-1, P)).real
     return 0.5 * (S + S.T)
 
 
