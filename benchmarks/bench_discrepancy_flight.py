@@ -63,8 +63,6 @@ def run(effect: str, seed: int, work: Path, rows: list[str]) -> dict:
     case.mkdir(parents=True, exist_ok=True)
     crude_path = write_json(case / "crude_params.json", d.baseline.params)
     aug_path = d.augmented.save(case / "augmented_model.json")
-    if d.augmented.state_dim != 13:
-        return {"effect": effect, "seed": seed, "found": found, "skipped": f"the augmented model has hidden states ({d.augmented.state_dim})"}
     learned = _target(work)
     res = {"effect": effect, "seed": seed, "found": found, "seconds": {"discovery": t_disc}, "rows": {}}
     for label, path in (("crude", crude_path), ("augmented", aug_path)):

@@ -78,3 +78,70 @@ def test_eval_flies_a_foreign_env_with_no_extra_flags(learned, tmp_path, capsys)
     assert run_cli(lambda: run_eval(cfg)) == 2
     lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and "cannot be made with env.kwargs ['dt']" in lines[0], lines
+
+
+
+def test_eval_flies_an_augmented_model_with_hidden_states(tmp_path):
+    """A discovered servo lag adds hidden states (the servo positions). The controller
+    observes them (``HiddenStateObserver``: carried by the model from the controls
+    applied; for a lag, exact up to the RK4 step). In a world with that lag (50 ms), on a
+    target the lagged helicopter can fly, the augmented model tracks the attitude better
+    than the crude model alone (measured 0.84 against 1.94 deg at 3 s, 0.3 stick),
+    position alike. ``eval.py model.params=augmented_model.json`` takes it
+    (``benchmarks/bench_discrepancy_flight.py`` flies it there)."""
+    import math
+
+    import torch
+
+    from heli_torch.control.feedforward import inverse_controls
+    from heli_torch.discrepancy import AugmentedModel, TermConsts
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.sim import SimConfig
+    from heli_torch.state import hover_state
+    from heli_torch.workflows.evaluate import HiddenStateObserver, _weights, fly, make_controller, score_flight, with_hidden_states
+
+    base = dict(SimConfig.all_off().base)
+    crude = CrudeModel(base)
+    lag = AugmentedModel(base, [{"effect": "actuator_lag", "eta": 0.05, "coefs": [1.0]}], TermConsts.from_params(base), composed=True)
+    assert lag.state_dim == 17
+    # the target: the lagged model's own flight under sinusoidal sticks from hover (feasible in that world)
+    T, dt = 30, 0.05
+    t = torch.arange(T, dtype=torch.float64)[:, None] * dt
+    x0 = hover_state(altitude=40.0)
+    u0 = inverse_controls(crude, x0[None], torch.zeros(1, 6, dtype=torch.float64))[0]
+    w = 2 * math.pi * torch.tensor([1.3, 0.9, 0.7, 1.1], dtype=torch.float64)
+    ur = u0 + 0.3 * torch.tensor([1.0, 1.0, 0.4, 0.1], dtype=torch.float64) * torch.sin(w * t + torch.tensor([0.0, 1.0, 2.0, 0.5]))
+    xs = [lag.extend_state(x0[None], u0[None])]
+    for k in range(T - 1):
+        xs.append(lag.step(xs[-1], ur[k][None], dt))
+    xr = torch.cat(xs)[:, :13]
+    cfg = {"control": {"dt": dt, "horizon": 10, "iters_per_step": 1}}
+    env = make_env({"id": "HeliScenarioLag-v0", "entry_point": "heli_torch.workflows.scenarios:scenario_env",
+                    "kwargs": {"effects": ["actuator_lag"], "gusts": 0.0, "sensors": False}})  # fmt: skip
+    err = {}
+    for name, m in (("crude", crude), ("lag", lag)):
+        obs, wts, xc = None, None, xr
+        if m.state_dim > 13:
+            xc, wts = with_hidden_states(m, xr, ur, dt, _weights(cfg, xr.dtype))
+            obs = HiddenStateObserver(m, xc[0, 13:])
+            assert xc.shape == (T, 17) and wts["Q"].shape == (16, 16) and float(wts["Q"][12:, 12:].abs().sum()) == 0.0
+        f = fly(env, make_controller(m, xc, ur, cfg, wts), xc[0], (T - 1) * dt, 0, observer=obs)
+        assert f.measured.shape[-1] == 13 and not f.crashed
+        err[name] = score_flight(f, xr, dt)["vs_target"]
+    assert err["lag"]["rms_att_deg"] < 0.6 * err["crude"]["rms_att_deg"], err
+    assert err["lag"]["rms_pos_m"] < 1.1 * err["crude"]["rms_pos_m"], err
+    # the observer on a control sequence: the servo positions filtered from it
+    x = lag.extend_state(x0[None], ur[:1])
+    obs, z = HiddenStateObserver(lag, x[0, 13:]), []
+    for k in range(T):
+        z.append(obs.z.reshape(-1).clone())
+        obs.advance(obs.extend(x0[None]), ur[k][None], dt)
+    ref = lag.hidden_from_recording(x0[None, None].expand(1, T, 13), ur[None], dt)[0]
+    assert torch.allclose(torch.stack(z), ref, atol=2e-3), float((torch.stack(z) - ref).abs().max())
+    # eval.py's model.params takes it (trajectory learning does not: one line)
+    from heli_torch.workflows.train import load_dynamics
+
+    path = str(lag.save(tmp_path / "augmented_model.json"))
+    assert load_dynamics({"params": path}, torch.float64, hidden_states=True).state_dim == 17
+    with pytest.raises(CommandError, match="adds hidden states.*eval.py flies it"):
+        load_dynamics({"params": path}, torch.float64)

@@ -116,16 +116,65 @@ class Flight:
     controller_failed: bool = False  # the solver returned a non-finite control (counted as a crash)
 
 
-def fly(env, rhc, x0: Tensor, duration: float, seed: int, reset_options: dict | None = None, rotor_state: bool = False) -> Flight:
+class HiddenStateObserver:
+    r"""The hidden states of a model with more state than the env measures (an augmented
+    model's servo positions, filtered load, clock: ``x = (x_13, z)``), for the controller.
+
+    An open-loop observer: ``z`` is carried by the model itself from the measured state
+    and the control applied over each env step,
+
+        z_{k+1} = [f((y_k, z_k), u_k, dt_env)]_z,
+
+    from the target's hidden state at the start. Exact for hidden states driven by the
+    controls alone (a servo lag: ``zdot = (u - z) / tau``; a clock), the model's own
+    estimate otherwise (a rotor speed behind the load it reads from the measured state)."""
+
+    def __init__(self, model, z0: Tensor, n_measured: int = 13):
+        self.model, self.z, self.n = model, z0.clone(), int(n_measured)
+
+    def extend(self, y: Tensor) -> Tensor:
+        """The controller's state ``(B, state_dim)`` from the measured ``y (B, n)``."""
+        return torch.cat((y, self.z.expand(y.shape[0], -1).to(y)), -1)
+
+    def advance(self, x: Tensor, u: Tensor, dt: float) -> None:
+        with torch.no_grad():
+            self.z = self.model.step(x.to(self.z), u.to(self.z), float(dt))[..., self.n :]
+
+
+def with_hidden_states(model, xr: Tensor, ur: Tensor, dt: float, weights: dict) -> tuple[Tensor, dict]:
+    """A 13-D target ``(xr (T, 13), ur (T, 4))`` for a model with hidden states: the
+    target's hidden states filtered along its controls
+    (:meth:`~heli_torch.discrepancy.AugmentedModel.hidden_from_recording`, from equilibrium),
+    and the cost weights with zero weight on them (the controller tracks the measured
+    state; the hidden ones are what the model needs to predict it). Returns
+    ``(x_ext (T, state_dim), weights)``."""
+    n = xr.shape[-1]
+    z = model.hidden_from_recording(xr[None], ur[None], dt)[0].to(xr)
+    pad = model.state_dim - n
+
+    def _pad(W):
+        out = W.new_zeros(W.shape[-1] + pad, W.shape[-1] + pad)
+        out[: W.shape[-1], : W.shape[-1]] = W
+        return out
+
+    w = {k: (_pad(v) if k in ("Q", "Q_terminal") and isinstance(v, Tensor) else v) for k, v in weights.items()}
+    return torch.cat((xr, z), -1), w
+
+
+def fly(env, rhc, x0: Tensor, duration: float, seed: int, reset_options: dict | None = None, rotor_state: bool = False,
+        observer: HiddenStateObserver | None = None) -> Flight:  # fmt: skip
     """Fly ``rhc`` (a :class:`~heli_torch.control.RecedingHorizonController`) in ``env``
     for ``duration`` s from ``x0`` (13-D, or 14-D with rotor speed): re-solve every
     ``rhc.dt``, its plan's feedback at the env steps between. ``rotor_state``: the
     controller's state is the observation plus ``info["rotor_speed"]`` (14-D, for the
-    rotor-speed model of autorotation)."""
+    rotor-speed model of autorotation). ``observer``: a model with hidden states
+    (:class:`HiddenStateObserver`); ``x0`` is then the controller's full start state."""
     dt_env = float(getattr(env, "dt", 0.02))
     dt_c = rhc.dt
     rhc.reset()
-    opts = {"state": x0[:13].numpy(), **({"rotor_speed": float(x0[13])} if x0.shape[0] > 13 else {}), **(reset_options or {})}
+    n_meas = 14 if rotor_state else 13
+    opts = {"state": x0[:13].numpy(), **({"rotor_speed": float(x0[13])} if rotor_state or (observer is None and x0.shape[0] > 13) else {}),
+            **(reset_options or {})}  # fmt: skip
     obs, info = env.reset(seed=int(seed), options=opts)
     t0 = time.perf_counter()
     rhc.full_horizon_solve(x0[None])
@@ -138,6 +187,8 @@ def fly(env, rhc, x0: Tensor, duration: float, seed: int, reset_options: dict | 
         x = torch.as_tensor(np.asarray(obs, dtype=np.float64))[None]
         if rotor_state:
             x = torch.cat((x, x.new_tensor([[float(info["rotor_speed"])]])), -1)
+        if observer is not None:
+            x = observer.extend(x[:, :n_meas])
         if t_now + 1e-9 >= next_solve:
             ts = time.perf_counter()
             u = rhc.act(x, int(round(t_now / dt_c)))
@@ -149,6 +200,9 @@ def fly(env, rhc, x0: Tensor, duration: float, seed: int, reset_options: dict | 
         if not bool(torch.isfinite(u).all()):  # the solver failed: the flight ends as a crash would
             controller_failed = True
             break
+        if observer is not None:
+            observer.advance(x, u, dt_env)
+            x = x[:, :n_meas]
         states.append(x[0])
         actions.append(u[0])
         if "true_state" in info:
@@ -348,7 +402,7 @@ def run_eval(cfg: dict) -> dict:
     if (cfg.get("model") or {}).get("params"):  # e.g. diagnose.py's augmented model, against the learned dir's crude one
         from .train import load_dynamics
 
-        crude = load_dynamics({"params": cfg["model"]["params"]}, dtype)
+        crude = load_dynamics({"params": cfg["model"]["params"]}, dtype, hidden_states=True)
         print(f"eval: rows hand/crude fly with {type(crude).__name__} from {cfg['model']['params']}")
 
     demos_root = L.demos_root()
@@ -367,8 +421,12 @@ def run_eval(cfg: dict) -> dict:
     flights: dict[str, Flight] = {}
 
     def run_row(name: str, model, xr, ur) -> None:
-        rhc = make_controller(model, xr, ur, cfg)
-        f = fly(env, rhc, xr[0], (xr.shape[0] - 1) * dt_c, seed)
+        observer, weights, xc = None, None, xr
+        if model.state_dim > xr.shape[-1]:  # an augmented model with hidden states (a servo lag): observed
+            xc, weights = with_hidden_states(model, xr, ur, dt_c, _weights(cfg, xr.dtype))
+            observer = HiddenStateObserver(model, xc[0, xr.shape[-1] :], xr.shape[-1])
+        rhc = make_controller(model, xc, ur, cfg, weights)
+        f = fly(env, rhc, xc[0], (xr.shape[0] - 1) * dt_c, seed, observer=observer)
         flights[name] = f
         results[name] = score_flight(f, xr, dt_c, intended, in_place)
         r = results[name]

@@ -55,12 +55,13 @@ def learning_config(d: dict | None, priors: list | None, dtype: torch.dtype) -> 
     return TrajectoryLearningConfig(**d, priors=[prior_from_dict(p) for p in (priors or [])], dtype=dtype)
 
 
-def load_dynamics(spec: dict, dtype: torch.dtype):
+def load_dynamics(spec: dict, dtype: torch.dtype, hidden_states: bool = False):
     """The learner's dynamics model f: ``{"params": path-or-null, "rotor": bool}``.
     ``params`` is a JSON file written by ``python -m heli_torch.workflows.identify`` (flat by
     name or under ``"params"``), or the ``augmented_model.json`` of ``diagnose.py``
-    (crude model plus the discovered terms, when they need no hidden state); null
-    uses the XCell defaults."""
+    (crude model plus the discovered terms; for trajectory learning only those with no
+    hidden state, ``hidden_states=True``: any, for the controller, which observes them);
+    null uses the XCell defaults."""
     import json
 
     from ..dynamics import CrudeModel
@@ -79,10 +80,10 @@ def load_dynamics(spec: dict, dtype: torch.dtype):
         from ..discrepancy.augmented import load_augmented
 
         model = load_augmented(p, dtype)
-        if model.state_dim != 13:
+        if model.state_dim != 13 and not hidden_states:
             raise CommandError(
                 f"model.params: {p} adds hidden states (state size {model.state_dim}); trajectory learning "
-                "needs a 13-D model: rerun diagnose.py restricted to terms without hidden states"
+                "needs a 13-D model: rerun diagnose.py restricted to terms without hidden states (eval.py flies it)"
             )
         return model
     from ..dynamics.identify import load_params
