@@ -34,11 +34,19 @@ __all__ = ["inverse_controls", "maneuver_reference"]
 def inverse_controls(model, x: Tensor, accel: Tensor, t: Tensor | int | None = None, eps: float = 1e-6,
                      u_min: float = -1.0, u_max: float = 1.0) -> Tensor:  # fmt: skip
     """Controls ``(..., 4)`` with ``model.accel(x, u, t)`` closest to ``accel (..., 6)``
-    (the six body accelerations; a rotor row, if any, is ignored)."""
+    (the six body accelerations; a rotor row, if any, is ignored). A model with hidden
+    states beyond ``x`` (an augmented model's, :meth:`extend_state`) is evaluated with them
+    at their equilibrium for ``u``."""
     zero = x.new_zeros(*x.shape[:-1], 4)
-    a0 = model.accel(x, zero, t)[..., :6]
+    if getattr(model, "state_dim", x.shape[-1]) > x.shape[-1] and hasattr(model, "extend_state"):
+        # hidden states (a servo lag's positions): at their equilibrium for the held control
+        # (the servos at the stick), the steady-state inversion
+        accel_of = lambda u: model.accel(model.extend_state(x, u), u, t)[..., :6]  # noqa: E731
+    else:
+        accel_of = lambda u: model.accel(x, u, t)[..., :6]  # noqa: E731
+    a0 = accel_of(zero)
     eye = torch.eye(4, dtype=x.dtype, device=x.device)
-    J = torch.stack([model.accel(x, zero + eye[i], t)[..., :6] - a0 for i in range(4)], -1)  # (..., 6, 4)
+    J = torch.stack([accel_of(zero + eye[i]) - a0 for i in range(4)], -1)  # (..., 6, 4)
     r = accel[..., :6] - a0
     G = J.transpose(-1, -2) @ J + eps * eye
     u = torch.linalg.solve(G, (J.transpose(-1, -2) @ r[..., None]))[..., 0]
