@@ -469,7 +469,18 @@ def _crude_error(d, names):
 GAINS = ("B_x", "B_y", "B_z", "C_1", "C_2", "C_3", "C_4")
 
 
-def test_the_terms_are_relinearised_at_the_joint_model():
+COMPOSED_TRUTH = [{"effect": "wind", "coefs": [2.0, -1.5]}, {"effect": "actuator_lag", "eta": 0.05, "coefs": [1.0]},
+                  {"effect": "collective_yaw_coupling", "eta": 3.0, "coefs": [-0.1, -2.0, 1.0]}]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def composed_flights():
+    """The crude model flying with a servo lag (50 ms), a wind and the collective-yaw
+    coupling, composed as in a helicopter (4 closed-loop flights of 8 s)."""
+    return _fly(AugmentedModel(DEFAULT_PARAMS, COMPOSED_TRUTH, CONSTS, composed=True), K=4, T=8.0, seed=2)
+
+
+def test_the_terms_are_relinearised_at_the_joint_model(composed_flights):
     """Truth: the crude model flying with a servo lag (50 ms), a wind and the collective-
     yaw coupling, composed as in a helicopter (the rotor and its torque act on the servo
     positions and the air velocity). The crude model identified without them has absorbed
@@ -477,9 +488,7 @@ def test_the_terms_are_relinearised_at_the_joint_model():
     cannot explain the data (``relinearise=0``, the old plug-in: the lag 30 ms at fraction
     1.6, the wind 35 % too strong, the refitted gains 25 % off). Re-linearised at the joint
     model (the default), every coefficient is the truth's."""
-    truth = [{"effect": "wind", "coefs": [2.0, -1.5]}, {"effect": "actuator_lag", "eta": 0.05, "coefs": [1.0]},
-             {"effect": "collective_yaw_coupling", "eta": 3.0, "coefs": [-0.1, -2.0, 1.0]}]  # fmt: skip
-    fl = _fly(AugmentedModel(DEFAULT_PARAMS, truth, CONSTS, composed=True), K=4, T=8.0, seed=2)
+    truth, fl = COMPOSED_TRUTH, composed_flights
     cands = ["wind", "actuator_lag", "recording_latency", "collective_yaw_coupling", "mass_offset"]
     out = {}
     for r in (3, 0):
@@ -498,7 +507,7 @@ def test_the_terms_are_relinearised_at_the_joint_model():
     assert err0 > 0.2 and crude_err0 > 0.1, (err0, crude_err0)  # what the re-linearisation removes
 
 
-def test_each_input_effect_is_composed_with_its_own_inputs():
+def test_each_input_effect_is_composed_with_its_own_inputs(composed_flights):
     """A servo lag and a logging delay both act on the rotor's inputs; which one it is
     shows only with the other terms composed with its inputs. Named the delay (as the
     forward step did in the benchmark's triple, seed 4, by 0.003 of CV gain), the
@@ -510,9 +519,7 @@ def test_each_input_effect_is_composed_with_its_own_inputs():
     from heli_torch.dynamics.identify import identify
 
     D = importlib.import_module("heli_torch.discrepancy.discover")
-    truth = [{"effect": "wind", "coefs": [2.0, -1.5]}, {"effect": "actuator_lag", "eta": 0.05, "coefs": [1.0]},
-             {"effect": "collective_yaw_coupling", "eta": 3.0, "coefs": [-0.1, -2.0, 1.0]}]  # fmt: skip
-    fl = _fly(AugmentedModel(DEFAULT_PARAMS, truth, CONSTS, composed=True), K=4, T=8.0, seed=2)
+    fl = composed_flights
     x, u = _noisy(fl), fl.actions
     lengths = torch.full((x.shape[0],), x.shape[1])
     cands = ["wind", "actuator_lag", "recording_latency", "collective_yaw_coupling", "mass_offset"]

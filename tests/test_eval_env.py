@@ -86,7 +86,7 @@ def test_eval_flies_an_augmented_model_with_hidden_states(tmp_path):
     observes them (``HiddenStateObserver``: carried by the model from the controls
     applied; for a lag, exact up to the RK4 step). In a world with that lag (50 ms), on a
     target the lagged helicopter can fly, the augmented model tracks the attitude better
-    than the crude model alone (measured 0.84 against 1.94 deg at 3 s, 0.3 stick),
+    than the crude model alone (measured 0.86 against 1.82 deg over 1.5 s, 0.3 stick),
     position alike. ``eval.py model.params=augmented_model.json`` takes it
     (``benchmarks/bench_discrepancy_flight.py`` flies it there)."""
     import math
