@@ -29,6 +29,8 @@ model:
   learn: false        # true: learn the crude model's parameters from the demos (maximum likelihood of each demo as a flight with its recorded
                       #       controls, EM through the extended smoother, from least squares on the demos; README "model learning"),
                       #       then the trajectory with it; written to out_dir/model.json (identify's format)
+  residual: 0         # with learn=true: H > 0 learns a neural residual on the crude accelerations with it (an MLP 13 -> H -> 6;
+                      #       heli_torch.dynamics.residual; README "A learned residual"); model.json then holds the residual model
 
 # prior knowledge (paper 2.2.3): "auto" = conf/prior_sets/<task>.yaml if it exists, else none;
 # a name = that file (e.g. priors=none);

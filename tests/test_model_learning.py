@@ -84,3 +84,33 @@ def test_model_learning_refuses_bad_input(quiet_flights):
         fit_model_to_demos(CrudeModel(learnable=True), bad, fl.actions, fl.lengths, fl.dt)
     with pytest.raises(ValueError, match="iterations"):
         fit_model_to_demos(CrudeModel(learnable=True), fl.states, fl.actions, fl.lengths, fl.dt, iterations=0)
+
+
+def test_a_neural_residual_learns_the_physics_the_crude_model_lacks(tmp_path):
+    """Issue 13 item 3. Ground truth: the simulator with one effect the crude model lacks,
+    a cyclic cross-coupling (pitch cyclic rolls the helicopter, and roll cyclic pitches
+    it), four 4 s closed-loop excitation flights, sensors on. The crude model plus a
+    neural residual (13 -> 16 -> 6), learned with the crude parameters by maximum
+    likelihood of three flights, predicts the fourth, held out, far better than least
+    squares on the same three (1 s open loop, measured: rates 0.044 against 0.33 rad/s,
+    attitude 1.4 against 6.3 deg; the crude model learned alone: 0.30, 5.6)."""
+    from heli_torch.dynamics.residual import NeuralResidualModel, load_residual
+    from heli_torch.workflows.train import _prediction
+
+    cfg = SimConfig.from_dict({e: {"enabled": e == "cyclic_cross_coupling"} for e in EFFECTS})
+    fl = excitation_flights(SimulatorPlant(HeliSim(cfg, batch_size=4, seed=0)), 4, 4.0, 0.02, seed=0)
+    s, a, n = fl.states[:3], fl.actions[:3], fl.lengths[:3]
+    lsq = identify(s, a, fl.dt, n).params
+    model = NeuralResidualModel(lsq, hidden=16).standardize(s, a, fl.dt, n)
+    assert torch.equal(model.accel(s[0], a[0]), CrudeModel(lsq).accel(s[0], a[0]))  # it starts as the crude model
+    fit = fit_model_to_demos(model, s, a, n, fl.dt, iterations=2, model_iters=10)
+    assert all(b >= a_ for a_, b in zip(fit.log_likelihood, fit.log_likelihood[1:])), fit.log_likelihood
+    held = (fl.states[3:], fl.actions[3:], fl.dt, fl.lengths[3:])
+    p_res, p_lsq = _prediction(model, *held), _prediction(CrudeModel(lsq), *held)
+    assert p_res["rate_rad_s"] < 0.3 * p_lsq["rate_rad_s"] and p_res["att_deg"] < 0.5 * p_lsq["att_deg"], (p_res, p_lsq)
+    # saved and loaded (model.params=FILE of train.py and eval.py): the same accelerations
+    path = model.save(tmp_path / "model.json")
+    loaded = load_dynamics({"params": str(path)}, torch.float64)
+    assert isinstance(loaded, NeuralResidualModel) and torch.allclose(loaded.accel(s[1], a[1]), model.accel(s[1], a[1]), atol=1e-12)
+    with pytest.raises(ValueError, match="kind must be"):
+        load_residual(DEFAULT_PARAMS)

@@ -46,6 +46,7 @@ class ModelOptions:
     ident_root: Optional[str] = None  # identification flights for params=auto
     rotor: bool = False  # the rotor-speed extension (needs observation.rotor_speed)
     learn: bool = False  # learn the crude model's parameters from the demos as flights, then the trajectory (README "Model learning")
+    residual: int = 0  # with learn: H > 0 adds a neural residual (13 -> H -> 6) learned with them (heli_torch.dynamics.residual)
 
 
 @dataclass

@@ -76,6 +76,13 @@ def load_dynamics(spec: dict, dtype: torch.dtype, hidden_states: bool = False):
         kind = json.loads(p.read_text()).get("kind")
     except (json.JSONDecodeError, AttributeError) as e:
         raise CommandError(f"model.params: {p} is not a JSON object ({e})") from None
+    if kind == "heli_torch.residual_model":
+        from ..dynamics.residual import load_residual
+
+        try:
+            return load_residual(p, dtype)
+        except ValueError as e:
+            raise CommandError(f"model.params: {e}") from None
     if kind == "heli_torch.augmented_model":
         from ..discrepancy.augmented import load_augmented
 
@@ -293,14 +300,17 @@ def _local_model_config(d: dict | None):
 # --------------------------------------------------------------------------- model.learn=true (issue 13)
 
 
-def learnable_model(model, lcfg: TrajectoryLearningConfig, demos):
+def learnable_model(model, lcfg: TrajectoryLearningConfig, demos, residual: int = 0):
     """``model.learn=true``: a trainable crude model started from least squares on the
     demos (heli_torch.dynamics.identify, the fit ``python -m heli_torch.identify`` makes),
     which trajectory learning first fits to the demos by maximum likelihood, each demo a
     flight with its recorded controls (``learn_model``: heli_torch.inference.model_learning),
     and then uses. The selected model is only checked to be a crude model: least squares on
     the same demos is the better start for the likelihood's ascent, whichever model
-    ``model.params`` selected (its 1 s prediction stays in the summary's model report)."""
+    ``model.params`` selected (its 1 s prediction stays in the summary's model report).
+    ``residual = H > 0``: the crude model plus a neural residual of H hidden units
+    (:class:`~heli_torch.dynamics.residual.NeuralResidualModel`, zero at the start,
+    standardised on the demos), learned with the crude parameters."""
     from dataclasses import replace
 
     from ..dynamics import CrudeModel
@@ -313,6 +323,13 @@ def learnable_model(model, lcfg: TrajectoryLearningConfig, demos):
     if int(demos.lengths.min()) < 3:
         raise CommandError(f"model.learn=true needs demos of at least 3 frames, got lengths {demos.lengths.tolist()}")
     start = identify(demos.state, demos.action, demos.dt, demos.lengths).params
+    if residual:
+        from ..dynamics.residual import NeuralResidualModel
+
+        dev = model.theta.device
+        learnable = NeuralResidualModel(start, hidden=residual, dtype=model.theta.dtype)
+        learnable.standardize(demos.state.to(model.theta.dtype).cpu(), demos.action.to(model.theta.dtype).cpu(), demos.dt, demos.lengths.cpu())
+        return learnable.to(dev), replace(lcfg, learn_model=True)
     learnable = CrudeModel(start, omega0=model.omega0, learnable=True, dtype=model.theta.dtype)
     return learnable.to(model.theta.device), replace(lcfg, learn_model=True)
 
@@ -326,11 +343,15 @@ def write_learned_model(out: Path, model, model_report: dict, demos, learned, su
     summary["model"]["learned"] = {"params": params, "started_from": "least squares on the demos", "objective": learned.model_objective,
                                    "prediction_1s_all_demos": pred}  # fmt: skip
     summary["model"]["used"] = "model.json"
+    fit = {"prediction": pred, "held_out": "none (in-sample: every demo)", "objective": learned.model_objective}
+    source = "learned from the demos as flights (model.learn=true, maximum likelihood), from least squares on the demos"
+    if hasattr(model, "hidden"):  # the neural residual (model.residual=H): its own kind, with the weights
+        summary["model"]["learned"]["residual_hidden_units"] = model.hidden
+        write_json(out / "summary.json", summary)
+        model.save(out / "model.json", {"fit": fit, "dataset": {"root": str(root), "source": source + ", with a neural residual"}})
+        return
     write_json(out / "summary.json", summary)
-    write_json(out / "model.json", {"params": params, "fit": {"prediction": pred, "held_out": "none (in-sample: every demo)",
-                                                              "objective": learned.model_objective},
-                                    "dataset": {"root": str(root), "source": "learned from the demos as flights (model.learn=true, "
-                                                "maximum likelihood), from least squares on the demos"}})  # fmt: skip
+    write_json(out / "model.json", {"params": params, "fit": fit, "dataset": {"root": str(root), "source": source}})
 
 
 def run_train(cfg: dict) -> dict:
@@ -382,6 +403,10 @@ def run_train(cfg: dict) -> dict:
     t0 = time.perf_counter()
     model_spec = asdict(c.model)
     learn_model = model_spec.pop("learn")  # model.learn (issue 13), see learnable_model
+    residual = int(model_spec.pop("residual"))
+    if residual < 0 or (residual and not learn_model):
+        raise CommandError(f"model.residual={residual}: a neural residual of H > 0 units is learned with model.learn=true; "
+                           "give model.learn=true model.residual=H, or model.residual=0")  # fmt: skip
     model, model_report = select_model(model_spec, demos, dtype, DEFAULT_PARAMS)
     model = model.to(device)
     t_model = time.perf_counter() - t0
@@ -390,7 +415,7 @@ def run_train(cfg: dict) -> dict:
     lcfg = learning_config(c.learning, priors, dtype)
     resume = c.resume
     if learn_model:
-        model, lcfg = learnable_model(model, lcfg, demos)
+        model, lcfg = learnable_model(model, lcfg, demos, residual)
 
     ckpt_path = out / CHECKPOINT
     resume_state = None
