@@ -12,7 +12,13 @@ crude models, each then used by train.py on those K-1 demos:
 * ``learn``: model.learn=true: the crude model learned from the K-1 demos by maximum
   likelihood, each demo a flight with its recorded controls (EM / ECME through the
   extended smoother, heli_torch.inference.model_learning), started from the
-  least-squares fit on them (whatever model.params selects), then the trajectory with it.
+  least-squares fit on them (whatever model.params selects), then the trajectory with it;
+* ``residual``: model.learn=true model.residual=H: the same, with a neural residual on
+  the crude accelerations learned with the crude parameters (heli_torch.dynamics.residual).
+
+``--sim-full DIR`` (demos of the full simulator, its effects on; no parameter truth) also
+flies the target learned with the identified model in the simulator with each model in
+turn and with the paper's local models (eval.py; :func:`flight`).
 
 Printed per model: the parameters' error against the truth (``--sim`` demos flown with
 every extra effect off, so the simulator is the crude model with its ``base``
@@ -62,8 +68,10 @@ def _case(root: Path, foreign: bool):
     return demos, tens["intended_state"].double(), dict(SimConfig().base)
 
 
-def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=("identify", "default", "learn")) -> list[dict]:
+def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=("identify", "default", "learn"),
+             residual: int = 16, param_truth: bool = True) -> list[dict]:  # fmt: skip
     demos, intended, truth = _case(root, foreign)
+    truth = truth if param_truth else None
     K = len(demos)
     train_eps = list(range(K - 1))
     tr = demos.select(train_eps)
@@ -73,14 +81,15 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
     ident = out / "identify.json"
     ident.write_text(json.dumps({"params": res.params}))
     rows = []
-    variants = (("identify", ident, False), ("default", DEFAULT_PARAMS, False), ("learn", DEFAULT_PARAMS, True))
-    for label, params, learn in variants:
+    variants = (("identify", ident, False, 0), ("default", DEFAULT_PARAMS, False, 0), ("learn", DEFAULT_PARAMS, True, 0),
+                ("residual", DEFAULT_PARAMS, True, residual))  # fmt: skip
+    for label, params, learn, hidden in variants:
         if label not in only:
             continue
         od = out / label
         cfg = {"dataset": {"root": str(root), "episodes": train_eps}, "out_dir": str(od), "overwrite": True,
-               "model": {"params": str(params), "learn": learn}, "priors": "auto", "learning": {"max_iters": iters},
-               "local_models": None, "tensorboard": False, "progress": False}  # fmt: skip
+               "model": {"params": str(params), "learn": learn, "residual": hidden}, "priors": "auto", "learning": {"max_iters": iters},
+               "local_models": {} if label == "identify" else None, "tensorboard": False, "progress": False}  # fmt: skip
         t0 = time.perf_counter()
         summary = run_train(cfg)
         wall = time.perf_counter() - t0
@@ -103,6 +112,34 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
         print(f"{name:10s} {label:9s} param_err {pe:>6s}  1s pred pos {pred['pos_m']:.2f} m vel {pred['vel_m_s']:.2f} m/s att {pred['att_deg']:.1f} deg"
               f"  traj pos {e['rms_pos']:.3f} m vel {e['rms_vel']:.3f} m/s att {e['rms_att_deg']:.2f} deg  learn {row['learn_s']:.0f} s"
               + ("" if row["model_s"] is None else f" (model {row['model_s']:.0f} s, L {row['objective']['initial']:.3f} -> {row['objective']['learned']:.3f})"), flush=True)
+    return rows
+
+
+def flight(name: str, out: Path, labels: list[str], seed: int = 0) -> list[dict]:
+    """The loop closed in flight (eval.py, receding-horizon DDP at 20 Hz, 2 s horizon, in
+    the project's simulator with every effect on): one target, the trajectory learned with
+    the identified model, flown by the controller with each model in turn (row "crude"
+    with ``model.params``), and with the paper's local models fitted along it (row
+    "local", regularised toward the identified model). Same seed: the same gusts and
+    sensor noise."""
+    from heli_torch.workflows.evaluate import run_eval
+
+    target = out / "identify"
+    rows = []
+    for label in labels:
+        model_file = {"identify": out / "identify.json", "default": DEFAULT_PARAMS}.get(label, out / label / "model.json")
+        compare = ["crude", "local"] if label == "identify" else ["crude"]
+        m = run_eval({"learned": str(target), "out_dir": str(out / f"flight_{label}"), "overwrite": True, "compare": compare,
+                      "refits": 0, "seed": seed, "threads": 1, "model": {"params": str(model_file)}})  # fmt: skip
+        for r in compare:
+            v = m["rows"][r]
+            lab = "local models" if r == "local" else label
+            row = {"case": name, "flight": lab, "rms_pos_vs_target_m": v["vs_target"]["rms_pos_m"],
+                   "rms_att_vs_target_deg": v["vs_target"]["rms_att_deg"], "rms_pos_vs_intended_m": v.get("vs_intended", {}).get("rms_pos_m"),
+                   "crashed": v["crashed"], "median_resolve_s": v["timing_s"]["median_resolve"]}  # fmt: skip
+            rows.append(row)
+            print(f"{name:10s} flight {lab:13s} vs target {row['rms_pos_vs_target_m']:.3f} m / {row['rms_att_vs_target_deg']:.2f} deg, "
+                  f"vs intended {row['rms_pos_vs_intended_m']:.3f} m, crashed {row['crashed']}, re-solve {row['median_resolve_s'] * 1e3:.0f} ms", flush=True)
     return rows
 
 
@@ -138,17 +175,24 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--only", default="identify,default,learn")
+    ap.add_argument("--sim-full", type=Path, default=None, help="demos of the full simulator (every effect on): no parameter truth; "
+                    "adds the flights (eval.py) with every model and the local models")  # fmt: skip
+    ap.add_argument("--only", default="identify,default,learn,residual")
+    ap.add_argument("--residual", type=int, default=16, help="hidden units of the learned neural residual (model.residual)")
     ap.add_argument("--from-default", type=int, default=0, help="also learn the model alone from the default, this many EM iterations")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
     if args.sim is not None:
-        rows += run_case("sim-quiet", args.sim, args.out / "sim", False, args.iters, args.only.split(","))
+        rows += run_case("sim-quiet", args.sim, args.out / "sim", False, args.iters, args.only.split(","), args.residual)
         if args.from_default:
             rows.append(from_default("sim-quiet", args.sim, False, args.from_default))
+    if args.sim_full is not None:
+        only = args.only.split(",")
+        rows += run_case("sim-full", args.sim_full, args.out / "sim_full", False, args.iters, only, args.residual, param_truth=False)
+        rows += flight("sim-full", args.out / "sim_full", [m for m in ("identify", "default", "learn", "residual") if m in only])
     if args.foreign is not None:
-        rows += run_case("racetrack", args.foreign, args.out / "racetrack", True, args.iters, args.only.split(","))
+        rows += run_case("racetrack", args.foreign, args.out / "racetrack", True, args.iters, args.only.split(","), args.residual)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(rows, indent=1))
 

@@ -92,6 +92,9 @@ RUNS = {
     "model.params=file": ({"model": {"params": "conf/identified/sim_crude.json"}}, None),
     "model.learn=true": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3}},
                          lambda sm, out: (out / "model.json").exists() and sm["model"]["learned"]["objective"]["iterations"] == 2),
+    "model.residual=4": ({"model": {"learn": True, "residual": 4}, "learning": {"model_em_iters": 1, "model_iters": 2}},
+                         lambda sm, out: json.loads((out / "model.json").read_text())["kind"] == "heli_torch.residual_model"
+                         and sm["model"]["learned"]["residual_hidden_units"] == 4),
     "priors=none": ({"priors": "none"}, lambda sm, out: sm["priors"] == []),
     "priors=flip_in_place": ({"priors": "flip_in_place"}, lambda sm, out: len(sm["priors"]) > 0),
     "priors=list": ({"priors": [{"kind": "altitude", "sigma": 0.5}]}, lambda sm, out: len(sm["priors"]) == 1),
@@ -145,6 +148,7 @@ REFUSED = {
     "dtype=float16": ({"dtype": "float16"}, "dtype"),
     "model.rotor=true without rotor speed": ({"model": {"rotor": True}}, "rotor"),
     "model.params=missing": ({"model": {"params": "no/such/model.json"}}, "model.json"),
+    "model.residual without model.learn": ({"model": {"residual": 8}}, "model.learn=true"),
     "priors=unknown set": ({"priors": "no_such_set"}, "no_such_set"),
     "priors=bad kind": ({"priors": [{"kind": "hover_here", "sigma": 1.0}]}, "hover_here"),
     "local_models.ridge=-1": ({"local_models": {"ridge": -1.0}}, "ridge"),
