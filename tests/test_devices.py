@@ -134,3 +134,23 @@ def test_control_on_device(device, dtype):
     ref = act(torch.device("cpu"), D, "auto")
     got = act(device, dtype, "off")
     torch.testing.assert_close(got, ref, rtol=1e-6 if dtype == D else 1e-2, atol=1e-6 if dtype == D else 1e-3)
+
+
+def test_neural_residual_model_on_device(device, dtype):
+    """The crude model plus a learned residual (heli_torch.dynamics.residual) steps on the
+    device in its dtype as on the CPU in float64, and its gradient reaches every weight."""
+    from heli_torch.dynamics.residual import NeuralResidualModel
+
+    ref = NeuralResidualModel(hidden=8)
+    with torch.no_grad():
+        ref.l2.weight.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(1))
+    x = torch.zeros(4, 13, dtype=torch.float64)
+    x[:, 6], x[:, 3:6], x[:, 10:13] = 1.0, torch.tensor([3.0, -1.0, 0.5]), torch.tensor([0.2, -0.1, 0.3])
+    u = torch.tensor([0.1, -0.2, 0.05, 0.3], dtype=torch.float64).expand(4, 4)
+    m = NeuralResidualModel(hidden=8, dtype=dtype).to(device)
+    m.load_state_dict({k: v.to(dtype) for k, v in ref.state_dict().items()})
+    out = m.step(x.to(device, dtype), u.to(device, dtype), 0.02)
+    assert out.device.type == device.type and out.dtype == dtype
+    torch.testing.assert_close(out.cpu().double(), ref.step(x, u, 0.02), **_tol(dtype))
+    out.sum().backward()
+    assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in m.parameters())
