@@ -108,11 +108,48 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
                "learn_s": summary["timings_s"]["learn"], "model_s": summary["timings_s"].get("model"), "wall_s": wall,
                "objective": summary["model"].get("learned", {}).get("objective"), "params": p}  # fmt: skip
         rows.append(row)
+        if label == "identify" and (od / "local_models.json").exists():
+            lp = local_model_prediction(od, held)
+            rows.append({"case": name, "model": "local models (identify)", "pred_pos_m": lp["pos_m"], "pred_vel_m_s": lp["vel_m_s"],
+                         "pred_att_deg": lp["att_deg"]})  # fmt: skip
+            print(f"{name:10s} local models (along the identify target): 1s pred pos {lp['pos_m']:.2f} m vel {lp['vel_m_s']:.2f} m/s "
+                  f"att {lp['att_deg']:.1f} deg ({lp['n_rollouts']} rollouts)", flush=True)
         pe = "-" if row["param_err"] is None else f"{row['param_err']:.3f}"
         print(f"{name:10s} {label:9s} param_err {pe:>6s}  1s pred pos {pred['pos_m']:.2f} m vel {pred['vel_m_s']:.2f} m/s att {pred['att_deg']:.1f} deg"
               f"  traj pos {e['rms_pos']:.3f} m vel {e['rms_vel']:.3f} m/s att {e['rms_att_deg']:.2f} deg  learn {row['learn_s']:.0f} s"
               + ("" if row["model_s"] is None else f" (model {row['model_s']:.0f} s, L {row['objective']['initial']:.3f} -> {row['objective']['learned']:.3f})"), flush=True)
     return rows
+
+
+def local_model_prediction(learned: Path, held, horizon_s: float = 1.0) -> dict:
+    """The 1 s open-loop prediction of the paper's local models (``learned/local_models``,
+    time-indexed along the learned trajectory) on the held-out demo. Local models need the
+    demo's time on the learned trajectory: the demo is aligned to it by the best time
+    alignment of its states (:func:`heli_torch.metrics.aligned_error`, position and
+    attitude), and the rollout from frame ``f`` uses the local model of the hidden step
+    aligned to each frame it passes (``theta[tau(f + j)]``), as the refits read the
+    training demos' alignment."""
+    from heli_torch.dynamics import TimeVaryingCrudeModel
+    from heli_torch.dynamics.prediction import _summarise
+    from heli_torch.models.local import load_local_models
+    from heli_torch.state import boxminus
+
+    lm = load_local_models(learned / "local_models")
+    traj = load_demos(learned / "trajectory")
+    xl = traj.state[0, : int(traj.lengths[0])].double()
+    n = int(held.lengths[0])
+    x, u = held.state[0, :n].double(), held.action[0, :n].double()
+    tau = aligned_error(xl, x)["tau"].double()  # (n,) in the resampled learned trajectory's frames
+    M = 2 * (n - 1) + 1
+    hidden = (tau * (xl.shape[0] - 1) / (M - 1)).round().long().clamp(0, lm.theta.shape[0] - 1)
+    per_frame = TimeVaryingCrudeModel(lm.theta[hidden].contiguous())  # theta of each demo frame
+    H = max(1, int(round(horizon_s / held.dt)))
+    starts = torch.arange(0, n - H, max(1, H // 4))
+    with torch.no_grad():
+        tt = starts[:, None] + torch.arange(H + 1)
+        pred = per_frame.rollout(x[tt[:, 0]], u[tt[:, :-1]], held.dt, t0=starts)
+        err = boxminus(pred, x[tt])
+    return _summarise(err, H * held.dt)
 
 
 def flight(name: str, out: Path, labels: list[str], seed: int = 0) -> list[dict]:
