@@ -130,9 +130,8 @@ def local_model_prediction(learned: Path, held, horizon_s: float = 1.0) -> dict:
     aligned to each frame it passes (``theta[tau(f + j)]``), as the refits read the
     training demos' alignment."""
     from heli_torch.dynamics import TimeVaryingCrudeModel
-    from heli_torch.dynamics.prediction import _summarise
+    from heli_torch.dynamics.prediction import multistep_prediction_error
     from heli_torch.models.local import load_local_models
-    from heli_torch.state import boxminus
 
     lm = load_local_models(learned / "local_models")
     traj = load_demos(learned / "trajectory")
@@ -143,13 +142,7 @@ def local_model_prediction(learned: Path, held, horizon_s: float = 1.0) -> dict:
     M = 2 * (n - 1) + 1
     hidden = (tau * (xl.shape[0] - 1) / (M - 1)).round().long().clamp(0, lm.theta.shape[0] - 1)
     per_frame = TimeVaryingCrudeModel(lm.theta[hidden].contiguous())  # theta of each demo frame
-    H = max(1, int(round(horizon_s / held.dt)))
-    starts = torch.arange(0, n - H, max(1, H // 4))
-    with torch.no_grad():
-        tt = starts[:, None] + torch.arange(H + 1)
-        pred = per_frame.rollout(x[tt[:, 0]], u[tt[:, :-1]], held.dt, t0=starts)
-        err = boxminus(pred, x[tt])
-    return _summarise(err, H * held.dt)
+    return multistep_prediction_error(per_frame, x[None], u[None], held.dt, horizon_s, time_indexed=True)
 
 
 def flight(name: str, out: Path, labels: list[str], seed: int = 0) -> list[dict]:

@@ -22,7 +22,6 @@ the last, so held-out episodes spread over the recording.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -33,7 +32,8 @@ from ..dynamics.prediction import check_episodes
 from .augmented import AugmentedModel
 from .design import DYN_ROWS, ROW_NAMES, Design, build_design, crude_interval_accel
 from .evaluate import AXIS_KEYS, prediction_rmse
-from .select import SelectionOptions, Selection, _cv_folds, _rows_of, crude_params, fit_columns, locate, noise_level, select_terms
+from .select import (SelectionOptions, Selection, _cv_folds, _rows_of, crude_params, fit_columns, locate, noise_level,
+                     paired_block_t, select_terms)
 from .terms import AXES, TERMS, TermConsts, hidden_path, rotor_input, shifted_controls, wind_ned
 
 __all__ = ["discover", "Discovery", "REPORT_SCHEMA", "split_episodes"]
@@ -348,8 +348,7 @@ def _composed_stage(xt, ut, dt, lt, candidates, full: Design, named: Selection, 
         folds = lambda d_, s_: _cv_folds(d_, d_.columns(s_.terms), opts.ridge)[:, rows].sum(-1)  # noqa: E731
         f0 = folds(design, sel)
         for cv, a, d, s, _ in tried[1:]:
-            D = folds(d, s) - f0
-            t = float(D.sum()) / max(math.sqrt(D.shape[0]) * float(D.std()), 1e-300)
+            t = paired_block_t(folds(d, s) - f0)
             sel.history.append([{"rival": a, "cv": round(cv, 2), "winner": win, "cv_winner": round(tried[0][0], 2), "t": round(t, 2)}])
             eta = next((e for n, e in s.terms if n == a), None)
             if t < 2.0 and eta is not None and win in {n for n, _ in sel.terms}:

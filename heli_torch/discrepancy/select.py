@@ -185,11 +185,16 @@ def _indistinguishable(st: "_Stepwise", accepted: list, rival: list, rows: list[
     """Whether the model ``rival`` predicts the held-out blocks on ``rows`` (the accepted
     term's) as well as ``accepted`` within the blocks' noise: the paired per-block CV differences ``D_s``
     (rival minus accepted), ``t = sum D / (sqrt(S) sd(D))`` below ``z``; with ``t``."""
-    D = (st.cvf(rival)[:, rows] - st.cvf(accepted)[:, rows]).sum(-1)
+    t = paired_block_t((st.cvf(rival)[:, rows] - st.cvf(accepted)[:, rows]).sum(-1))
+    return t < z, t
+
+
+def paired_block_t(D: Tensor) -> float:
+    """``t = sum D / (sqrt(S) sd(D))`` of the paired per-block CV differences ``D (S,)``
+    (rival minus accepted; 0 with a single block, where the noise is unknown)."""
     S = D.shape[0]
     sd = float(D.std()) if S > 1 else float("inf")
-    t = float(D.sum()) / max(math.sqrt(S) * sd, 1e-300)
-    return t < z, t
+    return float(D.sum()) / max(math.sqrt(S) * sd, 1e-300)
 
 
 def _sse_rows(design: Design, cols: list[int], ridge: float) -> Tensor:

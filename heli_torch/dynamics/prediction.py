@@ -54,7 +54,8 @@ def check_episodes(states: Tensor, actions: Tensor, lengths, need_dim: int | Non
 
 
 
-def _rollout_errors(model: DynamicsModel, states, actions, dt, H: int, lengths, stride: int, chunk: int = 4096):
+def _rollout_errors(model: DynamicsModel, states, actions, dt, H: int, lengths, stride: int, chunk: int = 4096,
+                    time_indexed: bool = False):  # fmt: skip
     x, u, lengths = check_episodes(states, actions, lengths)
     n = model.state_dim
     if x.shape[-1] < n:
@@ -79,7 +80,7 @@ def _rollout_errors(model: DynamicsModel, states, actions, dt, H: int, lengths, 
             tt = s[:, None] + steps  # (B, H+1)
             meas = x[e[:, None], tt]  # (B, H+1, n)
             uu = u[e[:, None], tt[:, :-1]]
-            pred = model.rollout(meas[:, 0], uu, dt).to(_D)  # float64 states, any model
+            pred = model.rollout(meas[:, 0], uu, dt, t0=s if time_indexed else 0).to(_D)  # float64 states, any model
             errs.append(boxminus(pred, meas))
     return torch.cat(errs)  # (M, H+1, n-1)
 
@@ -127,6 +128,7 @@ def multistep_prediction_error(
     horizon_s: float = 1.0,
     lengths: Tensor | None = None,
     stride: int | None = None,
+    time_indexed: bool = False,
 ) -> dict:
     """Open-loop prediction error of ``model`` on (held-out) recorded flights.
 
@@ -142,10 +144,12 @@ def multistep_prediction_error(
         component at the horizon, attitude in deg), ``mean_over_horizon`` (the same
         norms over steps 1..H), ``n_rollouts`` and ``n_nonfinite`` (diverged
         rollouts, left out of the RMS). Default ``stride = max(1, H // 4)``.
+        ``time_indexed``: a time-varying model indexed by the recording's frame (its
+        ``t`` is ``t0 + j``, not ``j``), e.g. local models mapped onto the frames.
     """
     H = max(1, int(round(horizon_s / dt)))
     stride = max(1, H // 4) if stride is None else int(stride)
-    return _summarise(_rollout_errors(model, states, actions, dt, H, lengths, stride), H * dt)
+    return _summarise(_rollout_errors(model, states, actions, dt, H, lengths, stride, time_indexed=time_indexed), H * dt)
 
 
 def one_step_error(

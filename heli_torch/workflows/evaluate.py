@@ -173,8 +173,8 @@ def fly(env, rhc, x0: Tensor, duration: float, seed: int, reset_options: dict | 
     dt_c = rhc.dt
     rhc.reset()
     n_meas = 14 if rotor_state else 13
-    opts = {"state": x0[:13].numpy(), **({"rotor_speed": float(x0[13])} if rotor_state or (observer is None and x0.shape[0] > 13) else {}),
-            **(reset_options or {})}  # fmt: skip
+    with_rotor = x0.shape[0] > 13 and observer is None  # else x0's entries past 13 are the model's hidden states
+    opts = {"state": x0[:13].numpy(), **({"rotor_speed": float(x0[13])} if with_rotor else {}), **(reset_options or {})}
     obs, info = env.reset(seed=int(seed), options=opts)
     t0 = time.perf_counter()
     rhc.full_horizon_solve(x0[None])

@@ -345,7 +345,9 @@ def write_learned_model(out: Path, model, model_report: dict, demos, learned, su
     summary["model"]["used"] = "model.json"
     fit = {"prediction": pred, "held_out": "none (in-sample: every demo)", "objective": learned.model_objective}
     source = "learned from the demos as flights (model.learn=true, maximum likelihood), from least squares on the demos"
-    if hasattr(model, "hidden"):  # the neural residual (model.residual=H): its own kind, with the weights
+    from ..dynamics.residual import NeuralResidualModel
+
+    if isinstance(model, NeuralResidualModel):  # model.residual=H: its own kind, with the weights
         summary["model"]["learned"]["residual_hidden_units"] = model.hidden
         write_json(out / "summary.json", summary)
         model.save(out / "model.json", {"fit": fit, "dataset": {"root": str(root), "source": source + ", with a neural residual"}})
