@@ -70,6 +70,33 @@ def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_
     assert lls[0] > lls[1]
 
 
+def test_model_learning_keeps_the_iterate_that_scores_best(quiet_flights):
+    """``score`` (train.py: the 1 s prediction error, ``learning.model_select=prediction``):
+    the parameters returned are the start or the iterate with the lowest score, and
+    learning stops after ``patience`` iterations without improvement. Ground truth here:
+    the score is the parameters' error against the simulator's own (known in this world),
+    so the kept model is the one closest to the truth among those the EM visited."""
+    fl, truth = quiet_flights
+    lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
+
+    def to_truth(m):
+        return _param_error({k: float(v) for k, v in m.params.items()}, truth)
+
+    model = CrudeModel(lsq, learnable=True)
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=2, model_iters=10, score=to_truth)
+    assert len(fit.scores) == fit.iterations + 1 and fit.scores[0] == pytest.approx(_param_error(lsq, truth))
+    assert fit.kept == min(range(len(fit.scores)), key=fit.scores.__getitem__)
+    assert to_truth(model) == pytest.approx(fit.scores[fit.kept], rel=1e-12) and to_truth(model) <= fit.scores[0]
+    # a score that every step makes worse (distance from the start): the start is returned
+    # exactly, after `patience` iterations
+    start = CrudeModel(lsq).theta.detach().clone()
+    model = CrudeModel(lsq, learnable=True)
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=5, model_iters=5, patience=1,
+                             score=lambda m: float((m.theta - start).norm()))  # fmt: skip
+    assert fit.iterations == 1 and fit.kept == 0 and fit.scores[1] > 0
+    assert torch.equal(model.theta.detach(), start)
+
+
 def test_model_learning_refuses_bad_input(quiet_flights):
     fl, _ = quiet_flights
     with pytest.raises(ValueError, match="no trainable parameters"):

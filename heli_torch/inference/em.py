@@ -434,14 +434,38 @@ def _learn_model(model: DynamicsModel, state: Tensor, action: Tensor, lengths: T
         raise ValueError(f"learn_model: the dynamics model {type(model).__name__} has no trainable parameters "
                          "(for the crude model: CrudeModel(learnable=True))")  # fmt: skip
     model0 = copy.deepcopy(model)
-    fit = fit_model_to_demos(model, state, action, lengths, dt, iterations=cfg.model_em_iters, model_iters=cfg.model_iters)
+    score = _prediction_score(state, action, lengths, dt) if cfg.model_select == "prediction" else None
+    fit = fit_model_to_demos(model, state, action, lengths, dt, iterations=cfg.model_em_iters, model_iters=cfg.model_iters,
+                             score=score)  # fmt: skip
     with torch.no_grad():
         vals = [demo_log_likelihood(m, state, action, lengths, dt, fit.q_std, fit.r_std) for m in (model0, model)]
-    return {
+    out = {
         "initial": vals[0], "learned": vals[1], "unit": "nats per demo frame (log-likelihood of the demos as flights)",
         "iterations": fit.iterations, "converged": fit.converged, "log_likelihood": fit.log_likelihood,
         "steps": fit.model_objective, "process_std": fit.q_std.tolist(), "sensor_std": fit.r_std.tolist(),
+        "select": cfg.model_select,
     }  # fmt: skip
+    if score is not None:
+        out["prediction_score"] = fit.scores  # log of the geometric mean 1 s error, start then each iteration
+        out["kept_iteration"] = fit.kept  # 0: the start (least squares) predicted best
+    return out
+
+
+def _prediction_score(state: Tensor, action: Tensor, lengths: Tensor, dt: float):
+    """``model_select="prediction"``: ``score(model)``, the mean over position, velocity,
+    attitude and rates of ``log e_q``, ``e_q`` the RMS open-loop 1 s prediction error on
+    the demos (:func:`~heli_torch.dynamics.prediction.multistep_prediction_error`), the
+    measure ``model.params=auto`` chooses by; a diverged rollout scores +inf."""
+    from ..dynamics.prediction import multistep_prediction_error
+
+    def score(model) -> float:
+        p = multistep_prediction_error(model, state, action, dt, 1.0, lengths)
+        vals = [p[k] for k in ("pos_m", "vel_m_s", "att_deg", "rate_rad_s")]
+        if p["n_nonfinite"] or not all(math.isfinite(v) for v in vals):
+            return math.inf
+        return sum(math.log(max(v, 1e-12)) for v in vals) / len(vals)
+
+    return score
 
 
 def _check_smoother(er, it: int) -> None:

@@ -90,6 +90,8 @@ class DemoModelFit:
         model_objective: per EM iteration, L_lin (nats per demo frame) before / after the th step.
         iterations: EM iterations run.
         converged: the last relative change of L was below ``tol``.
+        scores: with ``score``: its value at the start (index 0) and after every
+            iteration; ``kept``: the index of the parameters returned (0: the start).
     """
 
     params: dict
@@ -99,6 +101,8 @@ class DemoModelFit:
     model_objective: list = field(default_factory=list)
     iterations: int = 0
     converged: bool = False
+    scores: list = field(default_factory=list)
+    kept: int | None = None
 
 
 def _check(state: Tensor, action: Tensor, lengths: Tensor, model: DynamicsModel) -> None:
@@ -251,6 +255,8 @@ def fit_model_to_demos(
     noise_floor: float = 1e-10,
     joint_noise: bool = True,
     callback=None,
+    score=None,
+    patience: int = 3,
 ) -> DemoModelFit:
     """EM on the demos as flights (module docstring): ``model``'s trainable parameters
     (e.g. ``CrudeModel(learnable=True)``) are updated in place, from where they are.
@@ -264,6 +270,15 @@ def fit_model_to_demos(
         joint_noise: the L-BFGS step also moves ``log q, log r`` on L_lin (module
             docstring); without it only th, and (q, r) by the EM step alone.
         callback: ``callback(iteration, fit)`` after every iteration (progress).
+        score: ``score(model) -> float``, lower is better, evaluated at the start and
+            after every iteration; the parameters (and noise) with the lowest score are
+            the ones returned, the start included (``fit.kept``). The likelihood of a
+            model with white process noise is not the criterion a user judges a model
+            by: where the model lacks physics the data has, its maximum can predict
+            worse than where it started (train.py passes the 1 s prediction error on the
+            demos; README "model learning"). None: the last iterate.
+        patience: with ``score``, stop when it has not improved for this many
+            iterations (early stopping).
     """
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
@@ -281,6 +296,11 @@ def fit_model_to_demos(
     frames = sum(d.lengths)
     trans = frames - len(d.lengths)
     out = DemoModelFit({}, q, r)
+    best = None
+    if score is not None:
+        with torch.no_grad():
+            out.scores.append(float(score(model)))
+        best = (0, [p.detach().clone() for p in params], q, r)
     for it in range(iterations):
         post = _estep(d, nominal, q, r, p0)
         if it == 0:  # relinearise once at the smoothed states before the first M-step
@@ -332,11 +352,24 @@ def fit_model_to_demos(
             p0 = _prior_var(r)
             nominal = torch.stack([_advance(nominal[k], post[k][0], N) for k, N in enumerate(d.lengths)])
         out.iterations = it + 1
+        if score is not None:
+            with torch.no_grad():
+                out.scores.append(float(score(model)))
+            if out.scores[-1] < out.scores[best[0]]:
+                best = (it + 1, [p.detach().clone() for p in params], q, r)
         if callback is not None:
             callback(it, out)
+        if score is not None and it + 1 - best[0] >= patience:
+            break
         if len(out.log_likelihood) >= 2 and abs(out.log_likelihood[-1] - out.log_likelihood[-2]) < tol * max(1.0, abs(out.log_likelihood[-2])):
             out.converged = True
             break
+    if best is not None:
+        out.kept = best[0]
+        with torch.no_grad():
+            for p, s in zip(params, best[1]):
+                p.copy_(s)
+        q, r = best[2], best[3]
     out.q_std, out.r_std = q.sqrt(), r.sqrt()
     out.params = {k: float(v) for k, v in model.params.items()} if hasattr(model, "params") else {}
     return out

@@ -129,9 +129,14 @@ class TrajectoryLearningConfig:
     # recorded controls, ``model_em_iters`` EM iterations of ``model_iters`` L-BFGS
     # iterations each; the gradient is the demos' marginal likelihood's, Fisher's
     # identity). The model must have trainable parameters (CrudeModel(learnable=True)).
+    # ``model_select``: which of the start (least squares) and the EM iterates is kept:
+    # "prediction" the one with the lowest open-loop 1 s prediction error on the demos
+    # (geometric mean over position, velocity, attitude and rates), "likelihood" the
+    # last (the likelihood's ascent alone; README "model learning" for why not).
     learn_model: bool = False
     model_iters: int = 10
     model_em_iters: int = 10
+    model_select: str = "prediction"
 
     _CHOICES = {
         "alignment": ("hard", "soft"),
@@ -139,6 +144,7 @@ class TrajectoryLearningConfig:
         "demo_noise": ("shared", "per_demo"),
         "covariance": ("diag", "full"),
         "smoother": ("auto", "information", "parallel"),
+        "model_select": ("prediction", "likelihood"),
     }
 
     def __post_init__(self):

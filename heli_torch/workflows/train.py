@@ -343,6 +343,15 @@ def write_learned_model(out: Path, model, model_report: dict, demos, learned, su
     summary["model"]["learned"] = {"params": params, "started_from": "least squares on the demos", "objective": learned.model_objective,
                                    "prediction_1s_all_demos": pred}  # fmt: skip
     summary["model"]["used"] = "model.json"
+    obj = learned.model_objective or {}
+    kept = obj.get("kept_iteration")
+    if kept is not None:
+        sc = obj["prediction_score"]
+        what = ("the least-squares start: every iterate of the likelihood's ascent predicted the demos worse over 1 s"
+                if kept == 0 else f"iteration {kept} of {obj['iterations']}")  # fmt: skip
+        summary["model"]["learned"]["kept"] = what
+        print(f"train: model.learn kept {what} (1 s prediction score {sc[kept]:.3f}, start {sc[0]:.3f}, last {sc[-1]:.3f}; "
+              f"log geometric-mean error, lower is better; learning.model_select=likelihood keeps the last)")  # fmt: skip
     fit = {"prediction": pred, "held_out": "none (in-sample: every demo)", "objective": learned.model_objective}
     source = "learned from the demos as flights (model.learn=true, maximum likelihood), from least squares on the demos"
     from ..dynamics.residual import NeuralResidualModel
