@@ -70,12 +70,12 @@ def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_
     assert lls[0] > lls[1]
 
 
-def test_model_learning_keeps_the_iterate_that_scores_best(quiet_flights):
-    """``score`` (train.py: the 1 s prediction error, ``learning.model_select=prediction``):
-    the parameters returned are the start or the iterate with the lowest score, and
-    learning stops after ``patience`` iterations without improvement. Ground truth here:
-    the score is the parameters' error against the simulator's own (known in this world),
-    so the kept model is the one closest to the truth among those the EM visited."""
+def test_model_learning_keeps_the_last_iterate_that_scores_within_tolerance(quiet_flights):
+    """``score`` (train.py: the 1 s prediction error, ``learning.model_select=prediction``)
+    guards the likelihood's ascent: the parameters returned are the last iterate whose
+    score is within ``score_tol`` of the start's, or the start, and learning stops after
+    ``patience`` iterations in a row that are not. Ground truth here: the score is the
+    parameters' error against the simulator's own (known in this world)."""
     fl, truth = quiet_flights
     lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
 
@@ -83,18 +83,26 @@ def test_model_learning_keeps_the_iterate_that_scores_best(quiet_flights):
         return _param_error({k: float(v) for k, v in m.params.items()}, truth)
 
     model = CrudeModel(lsq, learnable=True)
-    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=2, model_iters=10, score=to_truth)
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=2, model_iters=10, score=to_truth,
+                             score_tol=0.0)  # fmt: skip
     assert len(fit.scores) == fit.iterations + 1 and fit.scores[0] == pytest.approx(_param_error(lsq, truth))
-    assert fit.kept == min(range(len(fit.scores)), key=fit.scores.__getitem__)
+    assert fit.kept == max(i for i, v in enumerate(fit.scores) if v <= fit.scores[0])
     assert to_truth(model) == pytest.approx(fit.scores[fit.kept], rel=1e-12) and to_truth(model) <= fit.scores[0]
     # a score that every step makes worse (distance from the start): the start is returned
-    # exactly, after `patience` iterations
+    # exactly, after `patience` iterations; with a tolerance wider than the steps, the last
     start = CrudeModel(lsq).theta.detach().clone()
+
+    def moved(m):
+        return float((m.theta - start).norm())
+
     model = CrudeModel(lsq, learnable=True)
     fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=5, model_iters=5, patience=1,
-                             score=lambda m: float((m.theta - start).norm()))  # fmt: skip
+                             score=moved, score_tol=0.0)  # fmt: skip
     assert fit.iterations == 1 and fit.kept == 0 and fit.scores[1] > 0
     assert torch.equal(model.theta.detach(), start)
+    model = CrudeModel(lsq, learnable=True)
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=1, model_iters=5, score=moved, score_tol=1e9)
+    assert fit.kept == 1 and moved(model) == pytest.approx(fit.scores[1], rel=1e-12) and moved(model) > 0
 
 
 def test_model_learning_refuses_bad_input(quiet_flights):

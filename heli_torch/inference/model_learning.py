@@ -91,7 +91,8 @@ class DemoModelFit:
         iterations: EM iterations run.
         converged: the last relative change of L was below ``tol``.
         scores: with ``score``: its value at the start (index 0) and after every
-            iteration; ``kept``: the index of the parameters returned (0: the start).
+            iteration; ``kept``: the index of the parameters returned (0: the start;
+            ``fit_model_to_demos``'s ``score``).
     """
 
     params: dict
@@ -256,6 +257,7 @@ def fit_model_to_demos(
     joint_noise: bool = True,
     callback=None,
     score=None,
+    score_tol: float = 0.02,
     patience: int = 3,
 ) -> DemoModelFit:
     """EM on the demos as flights (module docstring): ``model``'s trainable parameters
@@ -270,15 +272,19 @@ def fit_model_to_demos(
         joint_noise: the L-BFGS step also moves ``log q, log r`` on L_lin (module
             docstring); without it only th, and (q, r) by the EM step alone.
         callback: ``callback(iteration, fit)`` after every iteration (progress).
-        score: ``score(model) -> float``, lower is better, evaluated at the start and
-            after every iteration; the parameters (and noise) with the lowest score are
-            the ones returned, the start included (``fit.kept``). The likelihood of a
-            model with white process noise is not the criterion a user judges a model
-            by: where the model lacks physics the data has, its maximum can predict
-            worse than where it started (train.py passes the 1 s prediction error on the
-            demos; README "model learning"). None: the last iterate.
-        patience: with ``score``, stop when it has not improved for this many
-            iterations (early stopping).
+        score: ``score(model) -> float``, lower is better (train.py: the log of the
+            geometric-mean 1 s prediction error on the demos), evaluated at the start and
+            after every iteration: a guard, not the estimator. The parameters returned
+            are the last iterate whose score is within ``score_tol`` of the start's (the
+            start itself if none is, ``fit.kept``). Why: the likelihood of a model with
+            white process noise is the consistent estimator when the model's form is
+            right (the quiet simulator: closer to the truth than least squares, with the
+            same prediction), but where the model lacks physics the data has, its maximum
+            can predict worse than where it started (the full simulator's flips: 1.38
+            against 1.23 m; README "model learning"). None: the last iterate.
+        score_tol: how much worse than the start an iterate may score and still count.
+        patience: with ``score``, stop after this many iterations in a row that do not
+            count (early stopping).
     """
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
@@ -355,7 +361,7 @@ def fit_model_to_demos(
         if score is not None:
             with torch.no_grad():
                 out.scores.append(float(score(model)))
-            if out.scores[-1] < out.scores[best[0]]:
+            if out.scores[-1] <= out.scores[0] + score_tol:
                 best = (it + 1, [p.detach().clone() for p in params], q, r)
         if callback is not None:
             callback(it, out)

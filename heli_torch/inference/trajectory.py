@@ -130,9 +130,10 @@ class TrajectoryLearningConfig:
     # iterations each; the gradient is the demos' marginal likelihood's, Fisher's
     # identity). The model must have trainable parameters (CrudeModel(learnable=True)).
     # ``model_select``: which of the start (least squares) and the EM iterates is kept:
-    # "prediction" the one with the lowest open-loop 1 s prediction error on the demos
-    # (geometric mean over position, velocity, attitude and rates), "likelihood" the
-    # last (the likelihood's ascent alone; README "model learning" for why not).
+    # "prediction" the last whose open-loop 1 s prediction error on the demos (geometric
+    # mean over position, velocity, attitude and rates) is within 2 % of the start's
+    # (the start if none is; learning stops after 3 iterates in a row that are not),
+    # "likelihood" the last (the likelihood's ascent alone; README "model learning").
     learn_model: bool = False
     model_iters: int = 10
     model_em_iters: int = 10
