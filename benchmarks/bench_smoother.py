@@ -236,11 +236,9 @@ def main() -> None:
         ours = results["ours linear parallel"]
         checks = {name: results[name].mean.numpy() for name in results
                   if name.startswith(("ours linear sequential", "ours information", "ours E-step"))}
-        if "dynamax linear serial (jit)" in results:
-            checks["dynamax linear serial (jit)"] = np.asarray(results["dynamax linear serial (jit)"].smoothed_means)
-            checks["dynamax linear parallel (jit)"] = np.asarray(
-                results["dynamax linear parallel (jit)"].smoothed_means
-            )
+        for name in ("dynamax linear serial (jit)", "dynamax linear parallel (jit)"):  # the latter skipped by --no-dynamax-parallel
+            if name in results:
+                checks[name] = np.asarray(results[name].smoothed_means)
         if "pykalman linear (numpy)" in results:
             checks["pykalman linear (numpy)"] = results["pykalman linear (numpy)"][0]
         diffs = {name: float(np.abs(v - ours.mean.numpy()).max()) for name, v in checks.items()}

@@ -72,7 +72,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   smoother: auto      # E-step smoother: auto (information on CPU, parallel-in-time elsewhere) | information | parallel
   model_iters: 10     # model.learn=true: L-BFGS iterations of the model's parameters and noise per iteration of the demos' EM
   model_em_iters: 10  # model.learn=true: EM iterations of the model on the demos as flights (before the trajectory)
-  model_select: prediction  # model.learn=true: keep the last iterate that predicts the demos over 1 s within 2 % of least squares, else least squares (likelihood: the last)
+  model_select: prediction  # model.learn=true: keep the last iterate that predicts the demos over 1 s within 5 % of least squares, else least squares (likelihood: the last)
 
 local_models:         # paper section 4; null to skip
   sigma_s: 1.0        # time bandwidth of the weights exp(-(t - t')^2 / sigma^2), s

@@ -93,7 +93,7 @@ def test_model_learning_keeps_the_last_iterate_that_scores_within_tolerance(quie
     start = CrudeModel(lsq).theta.detach().clone()
 
     def moved(m):
-        return float((m.theta - start).norm())
+        return float((m.theta.detach() - start).norm())
 
     model = CrudeModel(lsq, learnable=True)
     fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=5, model_iters=5, patience=1,

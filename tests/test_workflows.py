@@ -294,6 +294,11 @@ def test_model_learn_writes_the_learned_model(dataset, tmp_path):
     for rec in obj["steps"]:
         assert rec["after"] >= rec["before"]
     assert learned["started_from"] == "least squares on the demos"
+    # model_select=prediction (the default): the 1 s prediction score of the start and of
+    # every iterate, and the kept one: the last within 5 % of the start, else the start
+    sc, kept = obj["prediction_score"], obj["kept_iteration"]
+    assert len(sc) == obj["iterations"] + 1 and all(math.isfinite(v) for v in sc)
+    assert kept == max(i for i, v in enumerate(sc) if v <= sc[0] + 0.05) and "kept" in learned
     saved = json.loads((out / "model.json").read_text())
     assert saved["params"] == learned["params"] and set(saved) >= {"params", "fit", "dataset"}
     assert saved["params"] != {k: v * 1.2 for k, v in DEFAULT_PARAMS.items()}

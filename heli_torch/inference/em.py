@@ -447,7 +447,7 @@ def _learn_model(model: DynamicsModel, state: Tensor, action: Tensor, lengths: T
     }  # fmt: skip
     if score is not None:
         out["prediction_score"] = fit.scores  # log of the geometric mean 1 s error, start then each iteration
-        out["kept_iteration"] = fit.kept  # 0: every iterate predicted the demos more than 2 % worse than the start
+        out["kept_iteration"] = fit.kept  # 0: every iterate predicted the demos more than 5 % worse than the start
     return out
 
 

@@ -56,6 +56,13 @@ uses the learned model (fixed): the demos' likelihood as flights does not depend
 intended trajectory, so fitting it before EM is the same as taking its M-steps inside
 EM, at a fraction of the cost.
 
+**A guard, not a second estimator** (``score``; train.py's ``learning.model_select=
+prediction``): the 1 s open-loop prediction error on the demos is evaluated at the start
+and after every iteration, and the last iterate that scores within ``score_tol`` of the
+start is returned (else the start). Where the crude form lacks physics the data has (the
+full simulator's flips) the likelihood's maximum predicted 12 % worse than least squares;
+where the form is right it is the better estimate and is kept.
+
 Deviation, measured in the README: the simulator's sensor errors are coloured
 (Ornstein-Uhlenbeck, 0.3-1 s), the model's v_t is white.
 """
@@ -257,7 +264,7 @@ def fit_model_to_demos(
     joint_noise: bool = True,
     callback=None,
     score=None,
-    score_tol: float = 0.02,
+    score_tol: float = 0.05,
     patience: int = 3,
 ) -> DemoModelFit:
     """EM on the demos as flights (module docstring): ``model``'s trainable parameters
@@ -282,7 +289,11 @@ def fit_model_to_demos(
             same prediction), but where the model lacks physics the data has, its maximum
             can predict worse than where it started (the full simulator's flips: 1.38
             against 1.23 m; README "model learning"). None: the last iterate.
-        score_tol: how much worse than the start an iterate may score and still count.
+        score_tol: how much worse than the start an iterate may score and still count
+            (0.05, about 5 % in the geometric-mean error: where the likelihood is right,
+            the quiet simulator's flips, and on the foreign racetrack the iterates' 1 s
+            scores swing by up to 4 % and 3 % about the start's; on the full
+            simulator's flips, which the crude form cannot fit, they are 8-18 % worse).
         patience: with ``score``, stop after this many iterations in a row that do not
             count (early stopping).
     """

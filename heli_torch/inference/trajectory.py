@@ -131,7 +131,7 @@ class TrajectoryLearningConfig:
     # identity). The model must have trainable parameters (CrudeModel(learnable=True)).
     # ``model_select``: which of the start (least squares) and the EM iterates is kept:
     # "prediction" the last whose open-loop 1 s prediction error on the demos (geometric
-    # mean over position, velocity, attitude and rates) is within 2 % of the start's
+    # mean over position, velocity, attitude and rates) is within 5 % of the start's
     # (the start if none is; learning stops after 3 iterates in a row that are not),
     # "likelihood" the last (the likelihood's ascent alone; README "model learning").
     learn_model: bool = False
