@@ -51,8 +51,13 @@ def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_
     lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
     default = load_dynamics({"params": str(DEFAULT_PARAMS)}, torch.float64).params
     model = CrudeModel(lsq, learnable=True)
-    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=3, model_iters=10)
+    to_truth = lambda m: _param_error({k: float(v) for k, v in m.params.items()}, truth)  # noqa: E731
+    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=3, model_iters=10, score=to_truth,
+                             score_tol=math.inf)  # fmt: skip
     learned = {k: float(v) for k, v in model.params.items()}
+    # the guard's bookkeeping (score = the error against the truth; every iterate counts): the last is kept
+    assert len(fit.scores) == 4 and fit.kept == 3 and fit.scores[0] == pytest.approx(_param_error(lsq, truth))
+    assert fit.scores[-1] == pytest.approx(to_truth(model), rel=1e-12)
     e_learn, e_lsq, e_def = (_param_error(p, truth) for p in (learned, lsq, default))
     assert e_learn < e_def, (e_learn, e_def)
     assert e_learn <= 1.10 * e_lsq, (e_learn, e_lsq)
@@ -70,39 +75,20 @@ def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_
     assert lls[0] > lls[1]
 
 
-def test_model_learning_keeps_the_last_iterate_that_scores_within_tolerance(quiet_flights):
+def test_model_learning_returns_the_start_when_no_iterate_scores_within_tolerance(quiet_flights):
     """``score`` (train.py: the 1 s prediction error, ``learning.model_select=prediction``)
-    guards the likelihood's ascent: the parameters returned are the last iterate whose
-    score is within ``score_tol`` of the start's, or the start, and learning stops after
-    ``patience`` iterations in a row that are not. Ground truth here: the score is the
-    parameters' error against the simulator's own (known in this world)."""
-    fl, truth = quiet_flights
+    guards the likelihood's ascent: the last iterate whose score is within ``score_tol`` of
+    the start's is returned, else the start, and learning stops after ``patience``
+    iterations in a row that do not count. Here the score is the distance from the start,
+    which every step makes worse: the start comes back exactly, after one iteration."""
+    fl, _ = quiet_flights
     lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
-
-    def to_truth(m):
-        return _param_error({k: float(v) for k, v in m.params.items()}, truth)
-
-    model = CrudeModel(lsq, learnable=True)
-    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=2, model_iters=10, score=to_truth,
-                             score_tol=0.0)  # fmt: skip
-    assert len(fit.scores) == fit.iterations + 1 and fit.scores[0] == pytest.approx(_param_error(lsq, truth))
-    assert fit.kept == max(i for i, v in enumerate(fit.scores) if v <= fit.scores[0])
-    assert to_truth(model) == pytest.approx(fit.scores[fit.kept], rel=1e-12) and to_truth(model) <= fit.scores[0]
-    # a score that every step makes worse (distance from the start): the start is returned
-    # exactly, after `patience` iterations; with a tolerance wider than the steps, the last
     start = CrudeModel(lsq).theta.detach().clone()
-
-    def moved(m):
-        return float((m.theta.detach() - start).norm())
-
     model = CrudeModel(lsq, learnable=True)
     fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=5, model_iters=5, patience=1,
-                             score=moved, score_tol=0.0)  # fmt: skip
-    assert fit.iterations == 1 and fit.kept == 0 and fit.scores[1] > 0
+                             score=lambda m: float((m.theta.detach() - start).norm()), score_tol=0.0)  # fmt: skip
+    assert fit.iterations == 1 and fit.kept == 0 and len(fit.scores) == 2 and fit.scores[1] > 0
     assert torch.equal(model.theta.detach(), start)
-    model = CrudeModel(lsq, learnable=True)
-    fit = fit_model_to_demos(model, fl.states, fl.actions, fl.lengths, fl.dt, iterations=1, model_iters=5, score=moved, score_tol=1e9)
-    assert fit.kept == 1 and moved(model) == pytest.approx(fit.scores[1], rel=1e-12) and moved(model) > 0
 
 
 def test_model_learning_refuses_bad_input(quiet_flights):
