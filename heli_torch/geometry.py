@@ -52,7 +52,7 @@ def quat_mul(q1: Tensor, q2: Tensor) -> Tensor:
 
 def quat_conj(q: Tensor) -> Tensor:
     """Conjugate (the inverse for unit quaternions)."""
-    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
+    return torch.cat((q[..., :1], -q[..., 1:]), -1)
 
 
 def quat_normalize(q: Tensor) -> Tensor:
@@ -65,12 +65,6 @@ def quat_canonical(q: Tensor) -> Tensor:
     return q * sign
 
 
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    ax, ay, az = a.unbind(-1)
-    bx, by, bz = b.unbind(-1)
-    return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), dim=-1)
-
-
 def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
     """``R(q) v``: body vector ``v (..., 3)`` expressed in NED.
 
@@ -78,8 +72,8 @@ def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
     """
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * _cross(u, v)
-    return v + w * t + _cross(u, t)
+    t = 2.0 * torch.linalg.cross(u, v)  # one op each: the controller's torch rollouts call this 4x per RK4 stage
+    return v + w * t + torch.linalg.cross(u, t)
 
 
 def quat_rotate_inv(q: Tensor, v: Tensor) -> Tensor:

@@ -561,10 +561,23 @@ def _fast_models():
     s = torch.sin(torch.arange(T, dtype=D64) * 0.3)[:, None]
     theta = theta * (1.0 + 0.1 * s * torch.linspace(-1.0, 1.0, theta.shape[-1], dtype=D64))
     theta[:, 14] = 0.5 * s[:, 0]  # D_4 drifts
+    from heli_torch.dynamics.residual import NeuralResidualModel
+
+    res = NeuralResidualModel(hidden=5, learnable=False, seed=2)
+    g = torch.Generator().manual_seed(4)
+    with torch.no_grad():  # a residual that acts: nonzero output layer, scalings off 0 and 1
+        res.l2.weight.copy_(torch.randn(6, 5, generator=g, dtype=D64))
+        res.l2.bias.copy_(0.1 * torch.randn(6, generator=g, dtype=D64))
+        res.mu.copy_(0.2 * torch.randn(13, generator=g, dtype=D64))
+        res.s_in.copy_(0.5 + torch.rand(13, generator=g, dtype=D64))
+        res.s_out.copy_(0.5 + torch.rand(6, generator=g, dtype=D64))
+    for q in res.parameters():
+        q.requires_grad_(False)
     return {
         "crude": (CrudeModel(), None),
         "rotor": (CrudeModel(rotor=True), NOMINAL_ROTOR_SPEED),
         "local": (TimeVaryingCrudeModel(theta), None),
+        "residual": (res, None),
     }
 
 
@@ -575,11 +588,12 @@ def _fast_states(n, gen, omega=None):
     return x
 
 
-@pytest.mark.parametrize("kind", ["crude", "rotor", "local"])
+@pytest.mark.parametrize("kind", ["crude", "rotor", "local", "residual"])
 def test_fast_kernel_step_and_linearization_match_the_model(kind):
     """The crude model's fast kernel (native where a C compiler is, and its torch
     form) computes the model's own step; its native central differences match the
-    torch ones and forward-mode AD."""
+    torch ones and forward-mode AD. ``residual``: the crude model plus a neural
+    residual (``crude.c`` evaluates the MLP inside the acceleration)."""
     from heli_torch.dynamics.fast import fast_kernel, native_available
 
     model, omega = _fast_models()[kind]

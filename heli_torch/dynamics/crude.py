@@ -202,7 +202,8 @@ def crude_accel(
     w = x[..., RATE]
     s = _rotor_scale(x, rotor, omega0)[..., None]
     one = torch.ones_like(s)
-    prods = w[..., [1, 0, 0]] * w[..., [2, 2, 1]]  # qr, pr, pq
+    p_, q_, r_ = w.unbind(-1)
+    prods = torch.stack((q_ * r_, p_ * r_, p_ * q_), -1)  # qr, pr, pq (no advanced indexing: it costs a tensor per call)
     phi = torch.cat((vb, w, u * s, s, one, prods), -1)
     M = (theta[..., : len(PARAM_NAMES)] @ _selection(theta.dtype, theta.device)).unflatten(-1, (len(_DENSE_FEATURES), 6))
     a = (phi[..., None, :] @ M)[..., 0, :]

@@ -48,7 +48,7 @@ from ..state import GRAVITY
 from .base import DynamicsModel
 from .crude import PARAM_NAMES, CrudeModel, TimeVaryingCrudeModel, _selection
 
-__all__ = ["CrudeKernel", "fast_kernel", "native_available"]
+__all__ = ["CrudeKernel", "ResidualKernel", "fast_kernel", "native_available"]
 
 _NP = len(PARAM_NAMES)
 
@@ -136,6 +136,7 @@ class CrudeKernel:
         self.theta_rotor = self.theta[:, _NP:]  # (T, 6) or (T, 0)
         self.dtype, self.device = dtype, device
         self._C, self._Tq, self._I3, self._g, self._i1, self._i2 = _constants(dtype, device)
+        self.flags = int(self.rotor)  # crude.c: bit 0 rotor speed, bit 1 a neural residual (ResidualKernel)
 
     # ---- parameters at time indices ------------------------------------------------
     def params_at(self, t: Tensor | int | None, batch: tuple[int, ...]):
@@ -192,7 +193,7 @@ class CrudeKernel:
             out = torch.empty_like(xc)
             fn = _native().step_f64 if x.dtype == torch.float64 else _native().step_f32
             p = ctypes.c_void_p
-            fn(N, x.shape[-1], self.T, th.shape[-1], int(self.rotor), self.omega0, float(dt), p(th.data_ptr()),
+            fn(N, x.shape[-1], self.T, th.shape[-1], self.flags, self.omega0, float(dt), p(th.data_ptr()),
                None if tc is None else p(tc.data_ptr()), p(xc.data_ptr()), p(uc.data_ptr()), p(out.data_ptr()))  # fmt: skip
             return out.reshape(*batch, x.shape[-1])
         return self.torch_step(x, u, dt, t)
@@ -247,7 +248,7 @@ class CrudeKernel:
         fn = lib.linearize_f64 if x.dtype == torch.float64 else lib.linearize_f32
         p = ctypes.c_void_p
         ptr = lambda a: None if a is None else p(a.data_ptr())  # noqa: E731
-        fn(N, n, m, nb, self.T, th.shape[-1], int(self.rotor), self.omega0, float(dt), h,
+        fn(N, n, m, nb, self.T, th.shape[-1], self.flags, self.omega0, float(dt), h,
            ptr(th), ptr(tc), ptr(xc), ptr(uc), ptr(bc), ptr(xn), ptr(A), ptr(Bm), ptr(G))  # fmt: skip
         return (xn, A, Bm) if G is None else (xn, A, Bm, G)
 
@@ -302,18 +303,70 @@ class CrudeKernel:
         us = x0.new_empty(B, A, H, m)
         fn = lib.rollout_f64 if dt_ == torch.float64 else lib.rollout_f32
         p = ctypes.c_void_p
-        fn(B, A, H, n, m, self.T, self.theta.shape[-1], int(self.rotor), self.omega0, float(dt),
+        fn(B, A, H, n, m, self.T, self.theta.shape[-1], self.flags, self.omega0, float(dt),
            p(c[0].data_ptr()), p(tau_c.data_ptr()), *(p(t.data_ptr()) for t in c[1:]),
            p(xs.data_ptr()), p(us.data_ptr()))  # fmt: skip
         return xs, us
 
 
+class ResidualKernel(CrudeKernel):
+    """:class:`CrudeKernel` of a :class:`~.residual.NeuralResidualModel` (the crude model
+    plus an MLP on its accelerations): the native loops evaluate the MLP inside the
+    acceleration (``crude.c``, flag bit 1: its weights and scalings packed after the 18
+    crude parameters), so the controller's rollouts, its linearisation and the E-step's
+    Jacobians run compiled for it too; the torch fallback is the model's own step."""
+
+    def __init__(self, model, dtype: torch.dtype | None = None, device=None):
+        th = model.theta.detach()
+        dtype = dtype or th.dtype
+        device = device or th.device
+        with torch.no_grad():
+            packed = torch.cat([th.to(dtype), torch.tensor([float(model.hidden)], dtype=dtype, device=th.device)]
+                               + [t.detach().to(dtype).reshape(-1) for t in (model.mu, model.s_in, model.s_out, model.l1.weight,
+                                                                             model.l1.bias, model.l2.weight, model.l2.bias)])  # fmt: skip
+        self.time_varying, self.rotor, self.omega0, self.state_dim = False, False, 1.0, 13  # omega0: unused without rotor speed
+        self.theta = packed[None].to(device=device).contiguous()  # (1, P)
+        self.T = 1
+        self.M = (self.theta[:, :_NP] @ _selection(dtype, device)).unflatten(-1, (15, 6))
+        self.theta_rotor = self.theta[:, :0]
+        self.dtype, self.device = dtype, device
+        self._C, self._Tq, self._I3, self._g, self._i1, self._i2 = _constants(dtype, device)
+        self.flags = 2
+        self._model = weakref.ref(model)
+
+    def torch_step(self, x: Tensor, u: Tensor, dt: float, t: Tensor | int | None = None) -> Tensor:
+        model = self._model()
+        dt_m = model.theta.dtype  # the MLP's layers run in the model's own dtype
+        return model.step(x.to(dt_m), u.to(dt_m), dt, t).to(x.dtype)
+
+    def derivative(self, x, u, M, th_r):
+        return self._model().derivative(x, u)
+
+
+def _residual_kernel(model, dtype, device):
+    from .residual import NeuralResidualModel
+
+    if type(model) is not NeuralResidualModel or model.hidden > 256:  # crude.c: HT_MLP_MAX_HIDDEN
+        return None
+    ps = list(model.parameters()) + list(model.buffers())
+    if torch.is_grad_enabled() and any(p.requires_grad for p in ps):
+        return None
+    key = (dtype or model.theta.dtype, torch.device(device) if device is not None else model.theta.device,
+           tuple((p.data_ptr(), p._version) for p in ps))  # fmt: skip
+    cached = _KERNELS.get(model)
+    if cached is None or cached[0] != key:
+        cached = (key, ResidualKernel(model, dtype, device))
+        _KERNELS[model] = cached
+    return cached[1]
+
+
 def fast_kernel(model, dtype: torch.dtype | None = None, device=None) -> CrudeKernel | None:
     """:class:`CrudeKernel` of ``model`` where it is a crude model (or a subclass that
     overrides none of ``accel``, ``derivative``, ``step``) without a learnable theta
-    needing gradients; else None."""
+    needing gradients, :class:`ResidualKernel` for a neural-residual model whose
+    parameters need no gradient; else None."""
     if not isinstance(model, (CrudeModel, TimeVaryingCrudeModel)):
-        return None
+        return _residual_kernel(model, dtype, device)
     cls, base = type(model), CrudeModel if isinstance(model, CrudeModel) else TimeVaryingCrudeModel
     if cls.accel is not base.accel or cls.derivative is not DynamicsModel.derivative or cls.step is not DynamicsModel.step:
         return None

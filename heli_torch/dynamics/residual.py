@@ -41,6 +41,8 @@ N_FEATURES = 13
 
 def residual_features(x: Tensor, u: Tensor) -> Tensor:
     """``(..., 13)``: body velocity, body rates, controls, gravity's body direction."""
+    batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])  # as the crude model's step broadcasts
+    x, u = x.expand(*batch, x.shape[-1]), u.expand(*batch, u.shape[-1])
     q = x[..., QUAT]
     down = torch.zeros_like(x[..., VEL])
     down[..., 2] = 1.0

@@ -6,7 +6,36 @@
 
 #define GRAV 9.80665
 
+/* ``rotor`` below is a set of flags: bit 0 the rotor-speed extension (14 states, eq. 12),
+   bit 1 a neural residual on the six accelerations (heli_torch.dynamics.residual, 13
+   states), described in th after the 18 crude parameters:
+   [H, mu (13), s_in (13), s_out (6), W1 (H x 13), b1 (H), W2 (6 x H), b2 (6)];
+   a += s_out * (W2 tanh(W1 (phi - mu) / s_in + b1) + b2), phi = (R^T v, w, u, R^T e_z). */
+#define HT_MLP_MAX_HIDDEN 256
+
 #define DEFINE_ROLLOUT(REAL, SUFFIX)                                                        \
+static void mlp_##SUFFIX(const REAL *x, const REAL *u, REAL ub, REAL vb, REAL wb,           \
+                         const REAL *w, REAL *a) {                                          \
+    int H = (int)w[0], i, j, k;                                                             \
+    const REAL *mu = w + 1, *si = mu + 13, *so = si + 13, *W1 = so + 6;                     \
+    const REAL *b1 = W1 + 13 * H, *W2 = b1 + H, *b2 = W2 + 6 * H;                           \
+    REAL qw = x[6], ux = -x[7], uy = -x[8], uz = -x[9];      /* R(q)^T e_z, as R^T v */     \
+    REAL tx = 2 * uy, ty = -2 * ux;                                                         \
+    REAL f[13] = {ub, vb, wb, x[10], x[11], x[12], u[0], u[1], u[2], u[3],                  \
+                  qw * tx - uz * ty, qw * ty + uz * tx, 1 + (ux * ty - uy * tx)};           \
+    REAL z[13], h[HT_MLP_MAX_HIDDEN];                                                       \
+    for (k = 0; k < 13; k++) z[k] = (f[k] - mu[k]) / si[k];                                 \
+    for (j = 0; j < H; j++) {                                                               \
+        REAL s = b1[j];                                                                     \
+        for (k = 0; k < 13; k++) s += W1[j * 13 + k] * z[k];                                \
+        h[j] = (REAL)tanh((double)s);                                                       \
+    }                                                                                       \
+    for (i = 0; i < 6; i++) {                                                               \
+        REAL s = b2[i];                                                                     \
+        for (j = 0; j < H; j++) s += W2[i * H + j] * h[j];                                  \
+        a[i] += so[i] * s;                                                                  \
+    }                                                                                       \
+}                                                                                           \
 static void accel_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int nb,          \
                            const REAL *th, int rotor, REAL omega0, REAL *a) {               \
     REAL qw = x[6], ux = -x[7], uy = -x[8], uz = -x[9];     /* R(q)^T v = rot(conj q) v */  \
@@ -16,14 +45,15 @@ static void accel_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int n
     REAL vb = vy + qw * ty + (uz * tx - ux * tz);                                           \
     REAL wb = vz + qw * tz + (ux * ty - uy * tx);                                           \
     REAL p = x[10], q = x[11], r = x[12], s = 1;                                            \
-    if (rotor) { REAL o = x[13] / omega0; s = o * o; }                                      \
+    if (rotor & 1) { REAL o = x[13] / omega0; s = o * o; }                                  \
     a[0] = th[0] * ub;                                                                      \
     a[1] = th[1] * vb + th[10];                                                             \
     a[2] = th[2] * wb + th[9] * (u[3] * s) + th[14] * s;                                    \
     a[3] = th[3] * p + th[6] * (u[0] * s) + th[11] + th[15] * (q * r);                      \
     a[4] = th[4] * q + th[7] * (u[1] * s) + th[12] + th[16] * (p * r);                      \
     a[5] = th[5] * r + th[8] * (u[2] * s) + th[13] + th[17] * (p * q);                      \
-    if (rotor)                                                                              \
+    if (rotor & 2) mlp_##SUFFIX(x, u, ub, vb, wb, th + 18, a);                              \
+    if (rotor & 1)                                                                          \
         a[6] = th[18] + th[19] * x[13] + th[20] * u[3]                                      \
              + th[21] * (REAL)sqrt(ub * ub + vb * vb + (REAL)1e-12)                         \
              + th[22] * (u[0] * u[0] + u[1] * u[1]) + th[23] * wb;                          \
@@ -44,7 +74,7 @@ static void deriv_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int n
     xd[8] = (REAL)0.5 * (qw * q + (qz * p - qx * r));                                       \
     xd[9] = (REAL)0.5 * (qw * r + (qx * q - qy * p));                                       \
     xd[10] = a[3]; xd[11] = a[4]; xd[12] = a[5];                                            \
-    if (rotor) xd[13] = a[6];                                                               \
+    if (rotor & 1) xd[13] = a[6];                                                           \
 }                                                                                           \
 static void rk4b_##SUFFIX(const REAL *x, const REAL *u, const REAL *bias, int nb,           \
                           const REAL *th, int rotor, REAL omega0, int n, REAL dt, REAL *out) { \
