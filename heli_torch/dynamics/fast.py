@@ -32,8 +32,11 @@ back to the torch code, which gives the same results to rounding (the tests comp
 them).
 
 :func:`fast_kernel` returns the kernel of a :class:`CrudeModel` or
-:class:`TimeVaryingCrudeModel` whose equations are not overridden, else None. The
-kernel reads ``model.theta`` when it is built: build it again after changing theta.
+:class:`TimeVaryingCrudeModel` whose equations are not overridden, a
+:class:`ResidualKernel` for a :class:`~.residual.NeuralResidualModel` (the same loops,
+with the MLP ``a += s_out * (W2 tanh(W1 (phi - mu) / s_in + b1) + b2)`` inside the
+acceleration), else None. The kernel reads the model's parameters when it is built;
+:func:`fast_kernel` rebuilds it when they change (their version counters).
 """
 
 from __future__ import annotations

@@ -15,7 +15,10 @@ model.residual=H``), the same objective as the crude model's learning.
 
 It is a :class:`~.base.DynamicsModel` of 13 states (the same interface: ``accel``,
 ``step``, rollouts, linearisation), so trajectory learning, the controller and
-``eval.py`` take it (torch path: the compiled fast path serves the crude model only).
+``eval.py`` take it. On the CPU its step, central-difference linearisation and the
+controller's closed-loop rollouts run compiled (:class:`~.fast.ResidualKernel`: the MLP is
+evaluated inside ``crude.c``'s acceleration), with this module's torch code as the
+reference and the fallback (GPU, autograd, no compiler).
 Saved as JSON (``kind: heli_torch.residual_model``: the crude parameters, the scalings
 and the MLP's weights), loaded by :func:`load_residual` (``model.params=FILE``).
 """
