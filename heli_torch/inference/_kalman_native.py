@@ -105,8 +105,7 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows):
     T, n = h.shape
     F, c, Q, J, h, m0, P0 = (t.detach().contiguous() for t in ts)
     mean, fmean = h.new_empty(T, n), h.new_empty(T, n)
-    cov, fcov = h.new_empty(T, n, n), h.new_empty(T, n, n)
-    cross = h.new_empty(max(T - 1, 0), n, n)
+    cov, fcov, cross = _outputs(h, T, n)
     ll2, status = ctypes.c_double(), ctypes.c_int()
     fn = lib.info_smoother_f64 if dtype == torch.float64 else lib.info_smoother_f32
     p = ctypes.c_void_p
@@ -120,6 +119,53 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows):
     ll = -0.5 * (yy_t + torch.tensor(ll2.value, dtype=dtype) + rows_t * _LOG_2PI)
     ok = torch.tensor(fails == 0)
     return mean, cov, cross, fmean, fcov, ll, ok
+
+
+_HUGE = 2 << 20  # a transparent huge page on x86-64 / aarch64 Linux
+_madvise = None
+
+
+def _outputs(h: Tensor, T: int, n: int) -> tuple[Tensor, Tensor, Tensor]:
+    """``cov (T, n, n)``, ``fcov (T, n, n)``, ``cross (T-1, n, n)``: views of one fresh
+    buffer which, when large, is marked ``MADV_HUGEPAGE`` before its first touch. Why:
+    the outputs are fresh memory at every call (3 n^2 T values: 0.2 GB at T = 6000), and
+    faulting it in 4 KB pages cost 20-27 us per step of the smoother's ~70-100 (AMD EPYC,
+    x86-64-v2 build, T = 6000: 92-99 us per step with 4 KB pages, 72 with huge pages; what
+    ``THP_MEM_ALLOC_ENABLE=1`` gives torch's whole allocator). Where the kernel refuses it
+    (THP ``never``, not Linux), the pages are the usual ones; the values are the same."""
+    nn_ = n * n
+    sizes = (T * nn_, T * nn_, max(T - 1, 0) * nn_)
+    buf = h.new_empty(sum(sizes))
+    nbytes = buf.numel() * buf.element_size()
+    if nbytes >= 2 * _HUGE:
+        _advise_huge(buf.data_ptr(), nbytes)
+    cov, fcov, cross = torch.split(buf, sizes)
+    return cov.view(T, n, n), fcov.view(T, n, n), cross.view(max(T - 1, 0), n, n)
+
+
+def _advise_huge(addr: int, nbytes: int) -> None:
+    """``madvise(MADV_HUGEPAGE)`` on the whole huge pages inside ``[addr, addr + nbytes)``
+    (Linux; a no-op elsewhere or on failure)."""
+    global _madvise
+    if _madvise is None:
+        import ctypes.util
+        import sys
+
+        _madvise = False
+        if sys.platform.startswith("linux"):
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+                f = libc.madvise
+                f.argtypes, f.restype = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int), ctypes.c_int
+                _madvise = f
+            except (OSError, AttributeError):
+                _madvise = False
+    if not _madvise:
+        return
+    start = (addr + _HUGE - 1) // _HUGE * _HUGE
+    end = (addr + nbytes) // _HUGE * _HUGE
+    if end > start:
+        _madvise(start, end - start, 14)  # MADV_HUGEPAGE
 
 
 native.register_probe("kalman", _probe)

@@ -140,7 +140,7 @@ KERNELS: dict[str, Kernel] = {
         {f"backward_{s}": (None, [_I] * 5 + [_D] + [_P] * 10) for s in ("f64", "f32")},
     ),
     "kalman": Kernel(
-        "kalman", ("kalman.c",), ("kalman_impl.h",), ("-O3", "-fno-math-errno"),
+        "kalman", ("kalman.c",), ("kalman_impl.h",), ("-O3", "-fno-math-errno", "-funroll-loops"),
         {**{f"info_smoother_{s}": (None, [_I] * 3 + [_P] * 14) for s in ("f64", "f32")},
          "kalman_vector_bytes": (_I, [])},
     ),  # fmt: skip
