@@ -164,7 +164,10 @@ def main() -> None:
         yw = torch.linalg.solve_triangular(Lr, (yt - model.e.expand(T, k))[..., None], upper=False)[..., 0]
         info = (model.F, model.c, model.Q.expand(1, n, n) if model.Q.ndim == 2 else model.Q, Hw.mT @ Hw,
                 (Hw.mT @ yw[..., None])[..., 0], model.m0, model.P0, float((yw * yw).sum()), T * k)  # fmt: skip
-        cases["ours E-step"] = lambda: information_smoother(*info)
+        from heli_torch.inference._kalman_native import SmootherWorkspace
+
+        ws = SmootherWorkspace()  # as EM's E-step calls it: two reused output buffers
+        cases["ours E-step"] = lambda: information_smoother(*info, workspace=ws)
 
         def on_target(tgt):
             def run():

@@ -85,7 +85,31 @@ def probe_problem(T: int, n: int, k: int, seed: int = 0, dtype=torch.float64):
     return (*(x.to(dtype) for x in out), float((y * y).sum()), T * k)
 
 
-def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows):
+class SmootherWorkspace:
+    """Output buffers for a loop of smoother calls of one size that keeps only its latest
+    result (EM's E-step): two sets, used in turn, so that a result stays valid until the
+    second call after it. Why: fresh outputs are fresh memory at every call, and after
+    the torch work between E-steps faulting it in cost the airshow's smoother ~30 % of its
+    time (README "Kalman smoother"); reused buffers are already mapped. Sizes that change
+    get new buffers."""
+
+    def __init__(self):
+        self._bufs: list = [None, None]
+        self._next = 0
+
+    def take(self, h: Tensor, T: int, n: int):
+        """``(mean, fmean, cov, fcov, cross)`` for ``T`` steps of ``n`` states, dtype and
+        device of ``h``."""
+        i = self._next
+        self._next ^= 1
+        b = self._bufs[i]
+        if b is None or b[0].shape != (T, n) or b[0].dtype != h.dtype or b[0].device != h.device:
+            b = (h.new_empty(T, n), h.new_empty(T, n), *_outputs(h, T, n))
+            self._bufs[i] = b
+        return b
+
+
+def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace: SmootherWorkspace | None = None):
     """``(mean, cov, cross, filtered_mean, filtered_cov, log_likelihood, ok)`` of
     :func:`~.kalman.information_smoother` (shapes checked by it), or None where the
     native code cannot run (not the CPU, mixed or other dtypes, autograd, no compiler,
@@ -104,8 +128,11 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows):
         return None
     T, n = h.shape
     F, c, Q, J, h, m0, P0 = (t.detach().contiguous() for t in ts)
-    mean, fmean = h.new_empty(T, n), h.new_empty(T, n)
-    cov, fcov, cross = _outputs(h, T, n)
+    if workspace is not None:
+        mean, fmean, cov, fcov, cross = workspace.take(h, T, n)
+    else:
+        mean, fmean = h.new_empty(T, n), h.new_empty(T, n)
+        cov, fcov, cross = _outputs(h, T, n)
     ll2, status = ctypes.c_double(), ctypes.c_int()
     fn = lib.info_smoother_f64 if dtype == torch.float64 else lib.info_smoother_f32
     p = ctypes.c_void_p

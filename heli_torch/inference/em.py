@@ -302,6 +302,10 @@ def learn_trajectory(
     use_info = cfg.smoother == "information" or (cfg.smoother == "auto" and dev.type == "cpu")
     method = "information" if use_info else "parallel"
     f_z = z_dynamics(model, layout, dt_h)
+    # the E-step's smoother outputs in two reused buffers (EM keeps only its latest result)
+    from ._kalman_native import SmootherWorkspace
+
+    workspace = SmootherWorkspace()
     z_jac = z_jacobian(model, layout, dt_h)
     x_init0 = pack(z_init0, layout)[0]
 
@@ -319,7 +323,7 @@ def learn_trajectory(
             r = extended_smoother_information(
                 f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
                 iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
-                jacobian=z_jac, retraction_jacobian=retraction_jacobian,
+                jacobian=z_jac, retraction_jacobian=retraction_jacobian, workspace=workspace,
             )  # fmt: skip
         return r, r.observations.extra
 

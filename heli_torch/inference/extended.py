@@ -474,6 +474,7 @@ def extended_smoother_information(
     timings: dict[str, float] | None = None,
     jacobian: "DynamicsJacobian | None" = None,
     retraction_jacobian: "RetractionJacobian | None" = None,
+    workspace=None,
 ) -> ExtendedSmootherResult:
     """Iterated extended smoother with the observations in information form (module
     docstring): per linearisation, :func:`linearize_dynamics` and :func:`linearize_prior`
@@ -493,6 +494,8 @@ def extended_smoother_information(
             parallel smoother; fewer launches on accelerators).
         timings: when given, seconds spent are added to its ``"linearize"``,
             ``"observations"`` and ``"smoother"`` entries.
+        workspace: passed to :func:`~.kalman.information_smoother` (the result's
+            tensors then live in its buffers until the second smoother call after).
 
     Returns:
         :class:`ExtendedSmootherResult` (no batch dims; ``ok`` False when any
@@ -518,7 +521,7 @@ def extended_smoother_information(
         obs = observe(nominal)
         t2 = clock()
         if method == "information":
-            res = information_smoother(dyn.F, dyn.c, dyn.Q, obs.J, obs.h, m0, P0t, obs.yy, obs.rows)
+            res = information_smoother(dyn.F, dyn.c, dyn.Q, obs.J, obs.h, m0, P0t, obs.yy, obs.rows, workspace)
         else:
             res = _compressed_smoother(dyn, obs, m0, P0t)
         t3 = clock()

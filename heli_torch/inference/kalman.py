@@ -161,7 +161,7 @@ def kalman_smoother(
 
 def information_smoother(
     F: Tensor, c: Tensor, Q: Tensor, J: Tensor, h: Tensor, m0: Tensor, P0: Tensor,
-    yy: Tensor | float = 0.0, rows: Tensor | int = 0,
+    yy: Tensor | float = 0.0, rows: Tensor | int = 0, workspace=None,
 ) -> SmootherResult:
     """Sequential Kalman filter + RTS smoother with the observations in information form.
 
@@ -194,6 +194,9 @@ def information_smoother(
         J: (T, n, n) positive semi-definite; h: (T, n).
         m0: (n,); P0: (n, n) positive definite.
         yy: scalar ``sum |y|^2``; rows: total number of observed rows.
+        workspace: a :class:`~._kalman_native.SmootherWorkspace` whose buffers the
+            native path writes the result into (valid until the second call after
+            it); None: fresh tensors.
 
     Returns:
         :class:`SmootherResult` (no batch dims; ``log_likelihood`` a 0-d tensor).
@@ -211,7 +214,7 @@ def information_smoother(
     # the torch code below is the reference, run wherever that cannot (tests compare).
     from ._kalman_native import native_information_smoother  # (imports the compiler glue lazily)
 
-    out = native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows)
+    out = native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace)
     if out is not None:
         return SmootherResult(*out)
     return _information_smoother_torch(F, c, Q, J, h, m0, P0, yy, rows)
