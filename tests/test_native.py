@@ -318,3 +318,28 @@ def test_load_native_keeps_its_signature_over_the_one_build(fresh, monkeypatch):
     monkeypatch.setenv("HELI_TORCH_NATIVE", "0")
     native._forget()
     assert load_native("probe_twice", src, sig) is None
+
+
+@needs_cc
+def test_the_smoother_workspace_reuses_two_buffers_with_the_same_results():
+    """``SmootherWorkspace`` (EM's E-step): successive calls write into two buffers in
+    turn, each result valid until the second call after it, with the results of fresh
+    outputs; the torch path ignores it."""
+    if not native.enabled():
+        pytest.skip("native code off (HELI_TORCH_NATIVE=0)")
+    from heli_torch.inference._kalman_native import SmootherWorkspace, probe_problem
+    from heli_torch.inference.kalman import information_smoother
+
+    a1, a2 = probe_problem(9, 37, 17, seed=3), probe_problem(9, 37, 17, seed=4)
+    ref1, ref2 = information_smoother(*a1), information_smoother(*a2)
+    ws = SmootherWorkspace()
+    r1 = information_smoother(*a1, workspace=ws)
+    r2 = information_smoother(*a2, workspace=ws)
+    for r, ref in ((r1, ref1), (r2, ref2)):  # both still valid after the second call
+        for a, b in zip(r, ref):
+            assert torch.equal(a, b)
+    assert r1.cov.data_ptr() != r2.cov.data_ptr()
+    r3 = information_smoother(*a2, workspace=ws)
+    assert r3.cov.data_ptr() == r1.cov.data_ptr() and torch.equal(r3.cov, ref2.cov)  # the first buffer, reused
+    r4 = information_smoother(*probe_problem(12, 37, 17, seed=5), workspace=ws)  # another size: new buffers
+    assert r4.cov.shape == (12, 37, 37) and torch.equal(r3.cov, ref2.cov)
