@@ -129,17 +129,21 @@ class CrudeKernel:
         theta = model.theta.detach()
         dtype = dtype or theta.dtype
         device = device or theta.device
-        self.time_varying = isinstance(model, TimeVaryingCrudeModel)
-        self.rotor = bool(model.rotor)
-        self.omega0 = float(model.omega0)
-        self.state_dim = int(model.state_dim)
-        self.theta = (theta if self.time_varying else theta[None]).to(dtype=dtype, device=device).contiguous()  # (T, P)
-        self.T = self.theta.shape[0]
+        tv = isinstance(model, TimeVaryingCrudeModel)
+        self._setup_native(theta if tv else theta[None], tv, bool(model.rotor), float(model.omega0), int(model.state_dim),
+                           int(bool(model.rotor)), dtype, device)  # fmt: skip
         self.M = (self.theta[:, :_NP] @ _selection(dtype, device)).unflatten(-1, (15, 6))  # (T, 15, 6)
         self.theta_rotor = self.theta[:, _NP:]  # (T, 6) or (T, 0)
-        self.dtype, self.device = dtype, device
         self._C, self._Tq, self._I3, self._g, self._i1, self._i2 = _constants(dtype, device)
-        self.flags = int(self.rotor)  # crude.c: bit 0 rotor speed, bit 1 a neural residual (ResidualKernel)
+
+    def _setup_native(self, theta_rows: Tensor, time_varying: bool, rotor: bool, omega0: float, state_dim: int, flags: int,
+                      dtype: torch.dtype, device) -> None:  # fmt: skip
+        """What the native loops read: the parameter table ``(T, P)`` and ``flags``
+        (``crude.c``: bit 0 rotor speed, bit 1 a neural residual, :class:`ResidualKernel`)."""
+        self.time_varying, self.rotor, self.omega0, self.state_dim, self.flags = time_varying, rotor, omega0, state_dim, flags
+        self.theta = theta_rows.to(dtype=dtype, device=device).contiguous()
+        self.T = self.theta.shape[0]
+        self.dtype, self.device = dtype, device
 
     # ---- parameters at time indices ------------------------------------------------
     def params_at(self, t: Tensor | int | None, batch: tuple[int, ...]):
@@ -327,40 +331,47 @@ class ResidualKernel(CrudeKernel):
             packed = torch.cat([th.to(dtype), torch.tensor([float(model.hidden)], dtype=dtype, device=th.device)]
                                + [t.detach().to(dtype).reshape(-1) for t in (model.mu, model.s_in, model.s_out, model.l1.weight,
                                                                              model.l1.bias, model.l2.weight, model.l2.bias)])  # fmt: skip
-        self.time_varying, self.rotor, self.omega0, self.state_dim = False, False, 1.0, 13  # omega0: unused without rotor speed
-        self.theta = packed[None].to(device=device).contiguous()  # (1, P)
-        self.T = 1
-        self.M = (self.theta[:, :_NP] @ _selection(dtype, device)).unflatten(-1, (15, 6))
-        self.theta_rotor = self.theta[:, :0]
-        self.dtype, self.device = dtype, device
-        self._C, self._Tq, self._I3, self._g, self._i1, self._i2 = _constants(dtype, device)
-        self.flags = 2
+        # omega0 unused without rotor speed; the torch form is the model's own (torch_step)
+        self._setup_native(packed[None], False, False, 1.0, 13, 2, dtype, device)
         self._model = weakref.ref(model)
+
+    def params_at(self, t: Tensor | int | None, batch: tuple[int, ...]):
+        return None, None  # the MLP's weights live in the model: derivative() reads them there
+
+    def derivative(self, x: Tensor, u: Tensor, M=None, th_r=None) -> Tensor:
+        return self._model().derivative(x, u)
 
     def torch_step(self, x: Tensor, u: Tensor, dt: float, t: Tensor | int | None = None) -> Tensor:
         model = self._model()
         dt_m = model.theta.dtype  # the MLP's layers run in the model's own dtype
         return model.step(x.to(dt_m), u.to(dt_m), dt, t).to(x.dtype)
 
-    def derivative(self, x, u, M, th_r):
-        return self._model().derivative(x, u)
+
+_MLP_MAX_HIDDEN = 256  # crude.c: HT_MLP_MAX_HIDDEN
+
+
+def _cached_kernel(model, key: tuple, build):
+    """One kernel per model, rebuilt when ``key`` (dtype, device and the parameters'
+    storage and version counters) changes: the controller asks for it at every step, and
+    building one costs ~0.2 ms for a long time-varying model."""
+    cached = _KERNELS.get(model)
+    if cached is None or cached[0] != key:
+        cached = (key, build())
+        _KERNELS[model] = cached
+    return cached[1]
 
 
 def _residual_kernel(model, dtype, device):
     from .residual import NeuralResidualModel
 
-    if type(model) is not NeuralResidualModel or model.hidden > 256:  # crude.c: HT_MLP_MAX_HIDDEN
+    if type(model) is not NeuralResidualModel or model.hidden > _MLP_MAX_HIDDEN:
         return None
     ps = list(model.parameters()) + list(model.buffers())
     if torch.is_grad_enabled() and any(p.requires_grad for p in ps):
         return None
     key = (dtype or model.theta.dtype, torch.device(device) if device is not None else model.theta.device,
            tuple((p.data_ptr(), p._version) for p in ps))  # fmt: skip
-    cached = _KERNELS.get(model)
-    if cached is None or cached[0] != key:
-        cached = (key, ResidualKernel(model, dtype, device))
-        _KERNELS[model] = cached
-    return cached[1]
+    return _cached_kernel(model, key, lambda: ResidualKernel(model, dtype, device))
 
 
 def fast_kernel(model, dtype: torch.dtype | None = None, device=None) -> CrudeKernel | None:
@@ -375,16 +386,9 @@ def fast_kernel(model, dtype: torch.dtype | None = None, device=None) -> CrudeKe
         return None
     if model.theta.requires_grad and torch.is_grad_enabled():
         return None
-    # one kernel per model, dtype and device, rebuilt when theta changes (in place: its
-    # version counter; replaced: its storage): the controller asks for it at every step
-    # and building it costs ~0.2 ms for a long time-varying model
-    th = model.theta
+    th = model.theta  # rebuilt when theta changes (in place: its version counter; replaced: its storage)
     key = (dtype or th.dtype, torch.device(device) if device is not None else th.device, th.data_ptr(), th._version, tuple(th.shape))
-    cached = _KERNELS.get(model)
-    if cached is None or cached[0] != key:
-        cached = (key, CrudeKernel(model, dtype, device))
-        _KERNELS[model] = cached
-    return cached[1]
+    return _cached_kernel(model, key, lambda: CrudeKernel(model, dtype, device))
 
 
 _KERNELS: "weakref.WeakKeyDictionary[DynamicsModel, tuple]" = weakref.WeakKeyDictionary()

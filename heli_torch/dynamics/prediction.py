@@ -16,7 +16,7 @@ from torch import Tensor
 from ..state import ROTOR_STATE_DIM, STATE_DIM, TANGENT_NAMES, boxminus
 from .base import DynamicsModel
 
-__all__ = ["multistep_prediction_error", "one_step_error", "check_episodes"]
+__all__ = ["multistep_prediction_error", "one_step_error", "check_episodes", "log_mean_error"]
 
 _D = torch.float64
 
@@ -150,6 +150,15 @@ def multistep_prediction_error(
     H = max(1, int(round(horizon_s / dt)))
     stride = max(1, H // 4) if stride is None else int(stride)
     return _summarise(_rollout_errors(model, states, actions, dt, H, lengths, stride, time_indexed=time_indexed), H * dt)
+
+
+def log_mean_error(p: dict) -> float:
+    """``mean_q log e_q`` over position, velocity, attitude and rates of a
+    :func:`multistep_prediction_error` result (the log of their geometric mean; each
+    floored at 1e-12): the single number models are compared by (train.py's
+    ``model.params=auto``, ``model.learn``'s guard)."""
+    keys = ("pos_m", "vel_m_s", "att_deg", "rate_rad_s")
+    return sum(math.log(max(p[k], 1e-12)) for k in keys) / len(keys)
 
 
 def one_step_error(

@@ -460,14 +460,12 @@ def _prediction_score(state: Tensor, action: Tensor, lengths: Tensor, dt: float)
     attitude and rates of ``log e_q``, ``e_q`` the RMS open-loop 1 s prediction error on
     the demos (:func:`~heli_torch.dynamics.prediction.multistep_prediction_error`), the
     measure ``model.params=auto`` chooses by; a diverged rollout scores +inf."""
-    from ..dynamics.prediction import multistep_prediction_error
+    from ..dynamics.prediction import log_mean_error, multistep_prediction_error
 
     def score(model) -> float:
         p = multistep_prediction_error(model, state, action, dt, 1.0, lengths)
-        vals = [p[k] for k in ("pos_m", "vel_m_s", "att_deg", "rate_rad_s")]
-        if p["n_nonfinite"] or not all(math.isfinite(v) for v in vals):
-            return math.inf
-        return sum(math.log(max(v, 1e-12)) for v in vals) / len(vals)
+        v = log_mean_error(p)
+        return math.inf if p["n_nonfinite"] or not math.isfinite(v) else v
 
     return score
 

@@ -110,8 +110,9 @@ def _ratio(a: dict, b: dict) -> float:
     """Geometric mean over position, velocity, attitude and rates of ``a / b`` (1 s errors)."""
     import math
 
-    keys = ("pos_m", "vel_m_s", "att_deg", "rate_rad_s")
-    return math.exp(sum(math.log(max(a[k], 1e-12) / max(b[k], 1e-12)) for k in keys) / len(keys))
+    from ..dynamics.prediction import log_mean_error
+
+    return math.exp(log_mean_error(a) - log_mean_error(b))
 
 
 def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Path | None = None, warn_ratio: float = 3.0):
