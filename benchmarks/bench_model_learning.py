@@ -81,8 +81,12 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
     ident = out / "identify.json"
     ident.write_text(json.dumps({"params": res.params}))
     rows = []
-    variants = (("identify", ident, False, 0), ("default", DEFAULT_PARAMS, False, 0), ("learn", DEFAULT_PARAMS, True, 0),
-                ("residual", DEFAULT_PARAMS, True, residual))  # fmt: skip
+    variants = [("identify", ident, False, 0), ("default", DEFAULT_PARAMS, False, 0), ("learn", DEFAULT_PARAMS, True, 0),
+                ("residual", DEFAULT_PARAMS, True, residual)]  # fmt: skip
+    if truth is not None:  # the exact model (the quiet simulator is the crude model at its base parameters)
+        exact = out / "truth.json"
+        exact.write_text(json.dumps({"params": {k: float(truth[k]) for k in PARAM_NAMES}}))
+        variants.insert(0, ("truth", exact, False, 0))
     for label, params, learn, hidden in variants:
         if label not in only:
             continue
@@ -207,7 +211,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sim-full", type=Path, default=None, help="demos of the full simulator (every effect on): no parameter truth; "
                     "adds the flights (eval.py) with every model and the local models")  # fmt: skip
-    ap.add_argument("--only", default="identify,default,learn,residual")
+    ap.add_argument("--only", default="truth,identify,default,learn,residual", help="truth: the exact parameters (--sim only)")
     ap.add_argument("--residual", type=int, default=16, help="hidden units of the learned neural residual (model.residual)")
     ap.add_argument("--from-default", type=int, default=0, help="also learn the model alone from the default, this many EM iterations")
     args = ap.parse_args()

@@ -44,9 +44,9 @@ def _param_error(p: dict, truth: dict) -> float:
 def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_squares(quiet_flights):
     """Margin against least squares, 10 %: two consistent estimators on 600 frames differ
     by their sampling error, and the likelihood is flat along some directions here. With
-    these flights the learned error wanders between 0.012 and 0.018 over EM iterations
-    2-8 while L rises every iteration (least squares: 0.0163; measured once, README);
-    after the 3 iterations run here it is 0.014. Against the default model the gap is 40x."""
+    these flights the learned error is 0.0166, 0.0133, 0.0126 after EM iterations 1-3
+    while L rises every iteration (least squares: 0.0163; measured once, with the
+    preconditioned parameter step). Against the default model the gap is 50x."""
     fl, truth = quiet_flights
     lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
     default = load_dynamics({"params": str(DEFAULT_PARAMS)}, torch.float64).params
@@ -73,6 +73,56 @@ def test_learned_model_recovers_the_simulator_better_than_the_default_and_least_
     lls = [demo_log_likelihood(CrudeModel(p), fl.states, fl.actions, fl.lengths, fl.dt, fit.q_std, fit.r_std, passes=2)
            for p in (learned, default)]  # fmt: skip
     assert lls[0] > lls[1]
+
+
+def test_the_gauss_newton_scale_whitens_the_process_term_in_the_parameters(quiet_flights):
+    """``_gauss_newton_scale``: ``H = sum J^T Q^-1 J / frames`` by forward differences of the
+    step in each parameter, against the same H from autograd's Jacobian of
+    ``th -> f_th(xbar) [-] f_th0(xbar)`` (the truth of the finite differences), on 40
+    frames of one flight; and ``S S^T = H^-1``."""
+    from heli_torch.inference.model_learning import _Demos, _gauss_newton_scale
+    from heli_torch.state import boxminus
+
+    fl, _ = quiet_flights
+    lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
+    model = CrudeModel(lsq, learnable=True)
+    n = torch.tensor([40])
+    d = _Demos(model, fl.states[:1, :40], fl.actions[:1, :40], n, fl.dt)
+    q = torch.linspace(1e-6, 1e-4, 12, dtype=torch.float64)
+    S = _gauss_newton_scale(d, d.y, q, model.theta, 40)
+    theta0 = model.theta.detach().clone()
+    assert torch.equal(model.theta.detach(), theta0)  # the parameters are restored
+    x = d.y[:, :-1]
+    with torch.no_grad():
+        f0 = model.step(x, d.u, d.dt)
+
+    def residual_t(th):  # differentiable in th
+        m = CrudeModel(lsq)
+        m.theta = th
+        return boxminus(m.step(x, d.u, d.dt), f0).reshape(-1, 12)
+
+    J = torch.autograd.functional.jacobian(residual_t, theta0)  # (M, 12, P)
+    H = torch.einsum("mip,i,miq->pq", J, 1.0 / q, J) / 40
+    assert torch.allclose(S @ S.mT @ H, torch.eye(H.shape[0], dtype=H.dtype), atol=1e-4)
+
+
+def test_the_preconditioned_parameter_step_climbs_the_likelihood_faster(quiet_flights):
+    """``precondition=True`` (the default) runs L-BFGS on ``phi``, ``th = th_it + S phi``:
+    the same objective, so the likelihood never decreases either way, and in the same
+    number of steps it climbs higher (measured on these flights after 2 iterations: 39.05
+    against 38.95 nats per frame; on the white-noise flips of the README, parameter errors
+    0.014-0.033 against least squares' 0.093-0.155, where without it the fit stayed at
+    least squares')."""
+    fl, _ = quiet_flights
+    lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
+    L = {}
+    for pre in (True, False):
+        fit = fit_model_to_demos(CrudeModel(lsq, learnable=True), fl.states, fl.actions, fl.lengths, fl.dt, iterations=2,
+                                 model_iters=10, precondition=pre)  # fmt: skip
+        L[pre] = fit.log_likelihood
+        assert all(b >= a for a, b in zip(L[pre], L[pre][1:])), L[pre]
+    assert L[True][0] == pytest.approx(L[False][0], rel=1e-12)  # the same start
+    assert L[True][-1] > L[False][-1] + 0.02, L
 
 
 def test_model_learning_returns_the_start_when_no_iterate_scores_within_tolerance(quiet_flights):

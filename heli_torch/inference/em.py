@@ -44,7 +44,7 @@ from ..state import boxminus, boxplus, retraction_jacobian, step_residual_rows
 from .alignment import estimate_step_probs, soft_alignment_posterior
 from .alignment_step import alignment_cost, alignment_view, hard_alignment_step, monotone_round
 from .extended import InformationObservations, extended_smoother_information
-from .model_learning import demo_log_likelihood, fit_model_to_demos
+from .model_learning import SCORE_TOL, demo_log_likelihood, fit_model_to_demos
 from .mstep import demo_noise_scales, demo_second_moments, noise_blocks, observation_second_moment, process_second_moment, tie_process_noise
 from .observations import build_observations, demo_fit, observed_bias, slots_from_occupancy, slots_from_tau
 from .trajectory import (
@@ -305,7 +305,7 @@ def learn_trajectory(
     # the E-step's smoother outputs in two reused buffers (EM keeps only its latest result)
     from ._kalman_native import SmootherWorkspace
 
-    workspace = SmootherWorkspace()
+    workspace = SmootherWorkspace() if use_info else None
     z_jac = z_jacobian(model, layout, dt_h)
     x_init0 = pack(z_init0, layout)[0]
 
@@ -451,7 +451,8 @@ def _learn_model(model: DynamicsModel, state: Tensor, action: Tensor, lengths: T
     }  # fmt: skip
     if score is not None:
         out["prediction_score"] = fit.scores  # log of the geometric mean 1 s error, start then each iteration
-        out["kept_iteration"] = fit.kept  # 0: every iterate predicted the demos more than 5 % worse than the start
+        out["kept_iteration"] = fit.kept  # 0: every iterate predicted the demos more than score_tol worse than the start
+        out["score_tol"] = SCORE_TOL
     return out
 
 

@@ -86,6 +86,9 @@ __all__ = ["DemoModelFit", "fit_model_to_demos", "demo_log_likelihood"]
 ATTITUDE = slice(6, 9)
 
 
+SCORE_TOL = 0.05  # fit_model_to_demos's default score_tol (its docstring says why)
+
+
 @dataclass
 class DemoModelFit:
     """Result of :func:`fit_model_to_demos` (the model itself is updated in place).
@@ -235,6 +238,36 @@ def _advance(nom_k: Tensor, mean: Tensor, N: int) -> Tensor:
     return torch.cat((x, x[-1:].expand(nom_k.shape[0] - N, -1)), 0)
 
 
+def _gauss_newton_scale(d: _Demos, nominal: Tensor, q: Tensor, theta: Tensor, frames: int) -> Tensor | None:
+    """``S`` with ``S S^T = H^-1``, ``H`` the Gauss-Newton matrix of ``-G / frames`` in th:
+    ``H = sum_{k,t} J_kt^T Q^-1 J_kt / frames``, ``J_kt = d (f_th(xbar^k_t) [-] f_th0(xbar^k_t)) / d th``
+    (12 x P per transition, by forward differences of the step in each parameter). With
+    th = th0 + S phi, L-BFGS sees an objective whose Hessian in phi is about I: the crude
+    model's parameters differ in scale by 10^3 (a rate damping against a control gain), and
+    on a problem that ill-conditioned 10 L-BFGS iterations per M-step moved th by 1e-3
+    where the likelihood's maximum was 0.1 away (README "model learning"). None if H is not
+    positive definite (a parameter the demos do not excite)."""
+    with torch.no_grad():
+        xs = nominal[:, :-1]
+        valid = torch.arange(xs.shape[1], device=xs.device)[None] < torch.tensor(d.lengths, device=xs.device)[:, None] - 1
+        f0 = d.model.step(xs, d.u, d.dt)
+        base = theta.detach().clone()
+        cols = []
+        for i in range(base.numel()):
+            h = 1e-6 * max(abs(float(base[i])), 1.0)
+            theta.copy_(base)
+            theta[i] += h
+            cols.append(boxminus(d.model.step(xs, d.u, d.dt), f0)[valid] / h)  # (M, 12)
+        theta.copy_(base)
+        Jm = torch.stack(cols, -1)  # (M, 12, P)
+        H = torch.einsum("mip,i,miq->pq", Jm, 1.0 / q, Jm) / frames
+        L, info = torch.linalg.cholesky_ex(H)
+        if int(info) != 0:
+            return None
+        eye = torch.eye(H.shape[0], dtype=H.dtype, device=H.device)
+        return torch.linalg.solve_triangular(L.mT, eye, upper=True)  # L^-T: (L^-T)(L^-T)^T = H^-1
+
+
 def _prior_var(r: Tensor) -> Tensor:
     """P0: the first frame's state is known to 10x the sensor's std (weakly informative)."""
     return 100.0 * r
@@ -264,8 +297,9 @@ def fit_model_to_demos(
     joint_noise: bool = True,
     callback=None,
     score=None,
-    score_tol: float = 0.05,
+    score_tol: float = SCORE_TOL,
     patience: int = 3,
+    precondition: bool = True,
 ) -> DemoModelFit:
     """EM on the demos as flights (module docstring): ``model``'s trainable parameters
     (e.g. ``CrudeModel(learnable=True)``) are updated in place, from where they are.
@@ -296,6 +330,10 @@ def fit_model_to_demos(
             simulator's flips, which the crude form cannot fit, they are 8-18 % worse).
         patience: with ``score``, stop after this many iterations in a row that do not
             count (early stopping).
+        precondition: where the trainable parameters are one vector (the crude model's
+            th), L-BFGS runs on ``phi``, ``th = th_it + S phi``, ``S S^T`` the inverse
+            Gauss-Newton matrix of the process term at the iteration's nominal
+            (:func:`_gauss_newton_scale`); the same maximum, reached in fewer steps.
     """
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
@@ -313,6 +351,7 @@ def fit_model_to_demos(
     frames = sum(d.lengths)
     trans = frames - len(d.lengths)
     out = DemoModelFit({}, q, r)
+    one_vector = precondition and len(params) == 1 and params[0].ndim == 1 and params[0].numel() <= 64
     best = None
     if score is not None:
         with torch.no_grad():
@@ -329,21 +368,35 @@ def fit_model_to_demos(
         saved = [p.detach().clone() for p in params]
         before = L
         logq, logr = q.log().requires_grad_(joint_noise), r.log().requires_grad_(joint_noise)
-        opt = torch.optim.LBFGS(params + ([logq, logr] if joint_noise else []), lr=1.0, max_iter=model_iters,
-                                line_search_fn="strong_wolfe")  # fmt: skip
+        S = _gauss_newton_scale(d, nominal, q, params[0], frames) if one_vector else None
+        # th = th_it + S phi (S None: th itself); L-BFGS moves phi, the gradient is S^T dL/dth
+        phi = params[0].new_zeros(params[0].numel(), requires_grad=True) if S is not None else None
+        th0 = saved[0]
+        opt = torch.optim.LBFGS(([phi] if S is not None else params) + ([logq, logr] if joint_noise else []), lr=1.0,
+                                max_iter=model_iters, line_search_fn="strong_wolfe")  # fmt: skip
 
         def closure():
+            if S is not None:
+                with torch.no_grad():
+                    params[0].copy_(th0 + S @ phi)
             q_, r_ = logq.exp(), logr.exp()
             dyn = d.linearize(nominal, q_)  # with grad in th (and q)
             post_c = _estep(d, nominal, q_.detach(), r_.detach(), p0, dyn)  # the posterior at the current values
             opt.zero_grad()
+            for p in params:
+                p.grad = None
             G = _process_term(d, dyn, q_, post_c)[0]
             if joint_noise:
                 G = G - 0.5 * trans * logq.sum() + _observation_term(d, r_, post_c)
             (-G / frames).backward()  # d L_lin / d th = d G / d th at q = p(dx | y; th) (Fisher)
+            if S is not None:
+                phi.grad = S.mT @ params[0].grad
             return torch.tensor(-sum(p[4] for p in post_c) / frames)
 
         opt.step(closure)
+        if S is not None:
+            with torch.no_grad():
+                params[0].copy_(th0 + S @ phi.detach())
         with torch.no_grad():
             q1 = logq.detach().exp().clamp(min=noise_floor)
             r1 = logr.detach().exp().clamp(min=noise_floor)
