@@ -125,6 +125,31 @@ def test_the_preconditioned_parameter_step_climbs_the_likelihood_faster(quiet_fl
     assert L[True][-1] > L[False][-1] + 0.02, L
 
 
+def test_coloured_sensor_errors_are_learned_as_the_simulator_makes_them(quiet_flights):
+    """``sensor_colour=True``: each channel's sensor error an AR(1) under a white part,
+    learned by EM with the model. Ground truth: the simulator's sensors (conf/sim
+    ``sensors``): velocity errors of std 0.05 m/s correlated over 0.3 s, attitude 0.4 deg
+    over 0.5 s, rates white 0.015 rad/s. On these 600 frames, after 5 iterations
+    (measured: velocity 0.036-0.052 m/s over 0.16-0.32 s, attitude 0.0056-0.0065 rad,
+    rates white 0.0143-0.015 with a coloured part under 0.001; parameters 0.012 against
+    least squares' 0.016). Position's 1 s correlation is longer than what 4 s flights
+    resolve, so it is not checked."""
+    fl, truth = quiet_flights
+    lsq = identify(fl.states, fl.actions, fl.dt, fl.lengths).params
+    fit = fit_model_to_demos(CrudeModel(lsq, learnable=True), fl.states, fl.actions, fl.lengths, fl.dt, iterations=5,
+                             model_iters=10, sensor_colour=True)  # fmt: skip
+    L = fit.log_likelihood
+    assert all(b >= a for a, b in zip(L, L[1:])), L
+    c = fit.colour
+    vel, att, rate = slice(3, 6), slice(6, 9), slice(9, 12)
+    assert c.std[vel].mean().item() == pytest.approx(0.05, rel=0.4), c.std
+    assert 0.1 < c.time_s[vel].mean().item() < 0.6, c.time_s
+    assert c.std[att].mean().item() == pytest.approx(math.radians(0.4), rel=0.4), c.std
+    assert fit.r_std[rate].mean().item() == pytest.approx(0.015, rel=0.2), fit.r_std
+    assert (c.std[rate] < 0.1 * fit.r_std[rate]).all(), (c.std, fit.r_std)
+    assert _param_error(fit.params, truth) <= 1.1 * _param_error(lsq, truth)
+
+
 def test_model_learning_returns_the_start_when_no_iterate_scores_within_tolerance(quiet_flights):
     """``score`` (train.py: the 1 s prediction error, ``learning.model_select=prediction``)
     guards the likelihood's ascent: the last iterate whose score is within ``score_tol`` of

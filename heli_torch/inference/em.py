@@ -440,15 +440,17 @@ def _learn_model(model: DynamicsModel, state: Tensor, action: Tensor, lengths: T
     model0 = copy.deepcopy(model)
     score = _prediction_score(state, action, lengths, dt) if cfg.model_select == "prediction" else None
     fit = fit_model_to_demos(model, state, action, lengths, dt, iterations=cfg.model_em_iters, model_iters=cfg.model_iters,
-                             score=score)  # fmt: skip
+                             score=score, sensor_colour=cfg.model_sensor_colour)  # fmt: skip
     with torch.no_grad():
-        vals = [demo_log_likelihood(m, state, action, lengths, dt, fit.q_std, fit.r_std) for m in (model0, model)]
+        vals = [demo_log_likelihood(m, state, action, lengths, dt, fit.q_std, fit.r_std, colour=fit.colour) for m in (model0, model)]
     out = {
         "initial": vals[0], "learned": vals[1], "unit": "nats per demo frame (log-likelihood of the demos as flights)",
         "iterations": fit.iterations, "converged": fit.converged, "log_likelihood": fit.log_likelihood,
         "steps": fit.model_objective, "process_std": fit.q_std.tolist(), "sensor_std": fit.r_std.tolist(),
         "select": cfg.model_select,
     }  # fmt: skip
+    if fit.colour is not None:  # the sensor errors' AR(1) part, per tangent channel
+        out["sensor_colour"] = {"time_s": fit.colour.time_s.tolist(), "std": fit.colour.std.tolist()}
     if score is not None:
         out["prediction_score"] = fit.scores  # log of the geometric mean 1 s error, start then each iteration
         out["kept_iteration"] = fit.kept  # 0: every iterate predicted the demos more than score_tol worse than the start

@@ -81,7 +81,7 @@ from .extended import linearize_dynamics, linearize_prior
 from .kalman import information_smoother
 from .mstep import process_second_moment
 
-__all__ = ["DemoModelFit", "fit_model_to_demos", "demo_log_likelihood"]
+__all__ = ["DemoModelFit", "SensorColour", "fit_model_to_demos", "demo_log_likelihood"]
 
 ATTITUDE = slice(6, 9)
 
@@ -114,6 +114,28 @@ class DemoModelFit:
     converged: bool = False
     scores: list = field(default_factory=list)
     kept: int | None = None
+    colour: "SensorColour | None" = None
+
+
+@dataclass
+class SensorColour:
+    """Coloured sensor errors (``sensor_colour=True``): per tangent channel i an AR(1)
+    ``e_{t+1,i} = phi_i e_{t,i} + eta_i``, ``eta_i ~ N(0, s_i)``, under the white part
+    ``v ~ N(0, R)``: ``y = x [+] (e + v)``. ``time_s``: the correlation time
+    ``-dt / log phi`` per channel; ``std``: the stationary std ``sqrt(s / (1 - phi^2))``."""
+
+    phi: Tensor
+    s: Tensor
+    dt: float
+    e0: Tensor | None = None  # e_0's prior variance (None: the stationary one)
+
+    @property
+    def time_s(self) -> Tensor:
+        return -self.dt / torch.log(self.phi.clamp(min=1e-12, max=1 - 1e-12))
+
+    @property
+    def std(self) -> Tensor:
+        return (self.s / (1 - self.phi**2).clamp(min=1e-12)).sqrt()
 
 
 def _check(state: Tensor, action: Tensor, lengths: Tensor, model: DynamicsModel) -> None:
@@ -175,25 +197,86 @@ class _Demos:
         return fa, r0, E
 
 
-def _estep(d: _Demos, nominal: Tensor, q: Tensor, r: Tensor, p0: Tensor, dyn=None):
+def _estep(d: _Demos, nominal: Tensor, q: Tensor, r: Tensor, p0: Tensor, dyn=None, colour: SensorColour | None = None):
     """Per demo: the smoothed tangent posterior about ``nominal`` and log p(y^k) (nats);
-    ``dyn`` the linearisation about ``nominal`` when already made (used detached)."""
+    ``dyn`` the linearisation about ``nominal`` when already made (used detached).
+    Each entry: ``(mean, cov, cross, res, ll, obs, e_stats)``, the state's moments (n),
+    ``res = y [-] xbar``, ``obs = sum_t E[(res_t - dx_t - e_t)^2]`` per channel (the white
+    sensor part's sufficient statistic) and, with ``colour``, the sensor error's
+    ``(sum_{t<N-1} E[e_t^2], sum_{t>0} E[e_t^2], sum_t E[e_{t+1} e_t], N - 1)``.
+
+    With ``colour`` the smoother runs on ``z = (dx, e)`` (2n tangent entries):
+    ``F_z = [[F, 0], [0, diag(phi)]]``, ``Q_z = diag(Q, s)``, and the observation
+    ``res = [I I] z + v``, in information form ``J_z = [[R^-1, R^-1], [R^-1, R^-1]]``,
+    ``h_z = [R^-1 res; R^-1 res]``; e_0 ~ N(0, colour.e0) (fixed at the start: a prior
+    that does not depend on (phi, s), so that their M-step is exact)."""
+    n = d.n
     with torch.no_grad():
         dyn = d.linearize(nominal, q) if dyn is None else dyn
         F, c, Qt = dyn.F.detach(), dyn.c.detach(), dyn.Q.detach()
         m0, P0 = linearize_prior(d.y[:, 0], torch.diag(p0), nominal[:, 0], boxplus, boxminus, curved=ATTITUDE,
                                  retraction_jacobian=retraction_jacobian)  # fmt: skip
-        J = torch.diag(1.0 / r)
+        Rinv = torch.diag(1.0 / r)
+        if colour is not None:
+            Jz = torch.cat((torch.cat((Rinv, Rinv), 1), torch.cat((Rinv, Rinv), 1)), 0)
+            e0 = torch.diag(colour.std**2 if colour.e0 is None else colour.e0)
         out = []
         for k, N in enumerate(d.lengths):
             res = boxminus(d.y[k, :N], nominal[k, :N])  # (N, n)
-            sm = information_smoother(F[k, : N - 1], c[k, : N - 1], Qt[k, : N - 1], J.expand(N, d.n, d.n), res / r,
-                                      m0[k], P0[k], (res * res / r).sum(), N * d.n)  # fmt: skip
+            if colour is None:
+                sm = information_smoother(F[k, : N - 1], c[k, : N - 1], Qt[k, : N - 1], Rinv.expand(N, n, n), res / r,
+                                          m0[k], P0[k], (res * res / r).sum(), N * n)  # fmt: skip
+                mean, cov, cross = sm.mean, sm.cov, sm.cross_cov
+                obs = ((res - mean) ** 2 + torch.diagonal(cov, dim1=-2, dim2=-1)).sum(0)
+                stats = None
+            else:
+                Fz = F.new_zeros(N - 1, 2 * n, 2 * n)
+                Fz[:, :n, :n] = F[k, : N - 1]
+                Fz[:, n:, n:] = torch.diag(colour.phi)
+                Qz = F.new_zeros(N - 1, 2 * n, 2 * n)
+                Qz[:, :n, :n] = Qt[k, : N - 1]
+                Qz[:, n:, n:] = torch.diag(colour.s)
+                cz = torch.cat((c[k, : N - 1], c.new_zeros(N - 1, n)), -1)
+                m0z = torch.cat((m0[k], m0.new_zeros(n)))
+                P0z = torch.block_diag(P0[k], e0)
+                hz = torch.cat((res / r, res / r), -1)
+                sm = information_smoother(Fz, cz, Qz, Jz.expand(N, 2 * n, 2 * n), hz, m0z, P0z, (res * res / r).sum(), N * n)
+                mean, cov, cross = sm.mean[:, :n], sm.cov[:, :n, :n], sm.cross_cov[:, :n, :n]
+                me = sm.mean[:, n:]
+                ve = torch.diagonal(sm.cov[:, n:, n:], dim1=-2, dim2=-1)
+                cxe = torch.diagonal(sm.cov[:, :n, n:], dim1=-2, dim2=-1)
+                obs = ((res - mean - me) ** 2 + torch.diagonal(cov, dim1=-2, dim2=-1) + ve + 2 * cxe).sum(0)
+                e2 = me**2 + ve
+                ec = me[1:] * me[:-1] + torch.diagonal(sm.cross_cov[:, n:, n:], dim1=-2, dim2=-1)
+                stats = (e2[:-1].sum(0), e2[1:].sum(0), ec.sum(0), N - 1)
             if not bool(sm.ok):
                 raise RuntimeError(f"model learning: the smoother's Cholesky factorisation failed on demo {k}")
             ll = sm.log_likelihood - 0.5 * N * torch.log(r).sum()
-            out.append((sm.mean, sm.cov, sm.cross_cov, res, float(ll)))
+            out.append((mean, cov, cross, res, float(ll), obs, stats))
     return out
+
+
+def _colour_term(post, colour: SensorColour) -> Tensor:
+    """The part of ``E_q[log p(z, y)]`` that depends on (phi, s), differentiable in them:
+    ``sum_i -1/2 [(B_i - 2 phi_i C_i + phi_i^2 A_i) / s_i + M log s_i]`` (the statistics of
+    :func:`_estep`)."""
+    A = sum(p[6][0] for p in post)
+    B = sum(p[6][1] for p in post)
+    C = sum(p[6][2] for p in post)
+    M = sum(p[6][3] for p in post)
+    return -0.5 * (((B - 2 * colour.phi * C + colour.phi**2 * A) / colour.s).sum() + M * colour.s.log().sum())
+
+
+def _colour_step(post, colour: SensorColour, floor: float) -> SensorColour:
+    """The AR(1) sensor errors' M-step in closed form: ``phi = sum E[e_{t+1} e_t] / sum
+    E[e_t^2]`` (in [0, 0.999]), ``s = mean E[(e_{t+1} - phi e_t)^2]``."""
+    A = sum(p[6][0] for p in post)
+    B = sum(p[6][1] for p in post)
+    C = sum(p[6][2] for p in post)
+    M = sum(p[6][3] for p in post)
+    phi = (C / A.clamp(min=1e-300)).clamp(0.0, 0.999)
+    s = ((B - 2 * phi * C + phi**2 * A) / M).clamp(min=floor)
+    return SensorColour(phi, s, colour.dt, colour.e0)
 
 
 def _process_term(d: _Demos, dyn, q: Tensor, post) -> tuple[Tensor, Tensor]:
@@ -212,23 +295,26 @@ def _process_term(d: _Demos, dyn, q: Tensor, post) -> tuple[Tensor, Tensor]:
 def _observation_term(d: _Demos, r: Tensor, post) -> Tensor:
     """The part of ``E_q[log p(dx, y)]`` that depends on R:
     ``sum_k -1/2 [sum_t sum_i E[(y [-] xbar - dx)_i^2] / r_i + N_k sum_i log r_i]``."""
-    S = sum(((p[3] - p[0]) ** 2 + torch.diagonal(p[1], dim1=-2, dim2=-1)).sum(0) for p in post)
+    S = sum(p[5] for p in post)
     return -0.5 * ((S / r).sum() + sum(d.lengths) * torch.log(r).sum())
 
 
 def demo_log_likelihood(model: DynamicsModel, state: Tensor, action: Tensor, lengths: Tensor, dt: float,
-                        q_std: Tensor, r_std: Tensor, passes: int = 3) -> float:
+                        q_std: Tensor, r_std: Tensor, passes: int = 3, colour: SensorColour | None = None) -> float:
     """``L = sum_k log p(y^k; th, Q, R)`` (module docstring) in nats per demo frame, for a
-    given model and noise: ``passes`` linearisations of the extended smoother from the
-    recorded states."""
+    given model and noise (``colour``: with coloured sensor errors, as
+    :func:`fit_model_to_demos` learned them): ``passes`` linearisations of the extended
+    smoother from the recorded states."""
     lengths = torch.as_tensor(lengths).long()
     _check(state, action, lengths, model)
     d = _Demos(model, state, action, lengths, dt)
     q, r = q_std**2, r_std**2
     p0 = _prior_var(r)
     nominal = d.y
+    if colour is not None:
+        p0 = _prior_var(r + colour.std**2)
     for _ in range(passes):
-        post = _estep(d, nominal, q, r, p0)
+        post = _estep(d, nominal, q, r, p0, colour=colour)
         nominal = torch.stack([_advance(nominal[k], post[k][0], d.lengths[k]) for k in range(len(d.lengths))])
     return sum(p[4] for p in post) / sum(d.lengths)
 
@@ -300,6 +386,7 @@ def fit_model_to_demos(
     score_tol: float = SCORE_TOL,
     patience: int = 3,
     precondition: bool = True,
+    sensor_colour: bool = False,
 ) -> DemoModelFit:
     """EM on the demos as flights (module docstring): ``model``'s trainable parameters
     (e.g. ``CrudeModel(learnable=True)``) are updated in place, from where they are.
@@ -334,6 +421,11 @@ def fit_model_to_demos(
             th), L-BFGS runs on ``phi``, ``th = th_it + S phi``, ``S S^T`` the inverse
             Gauss-Newton matrix of the process term at the iteration's nominal
             (:func:`_gauss_newton_scale`); the same maximum, reached in fewer steps.
+        sensor_colour: model each sensor channel's error as an AR(1) process under a
+            white part (:class:`SensorColour`, learned by EM with the rest; the smoother
+            then runs on 2n tangent entries). Why: with white sensor noise in the model,
+            errors correlated over 0.3-1 s (the simulator's, a GPS's) bias th (README
+            "model learning").
     """
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
@@ -347,6 +439,16 @@ def fit_model_to_demos(
     q, r = _initial_noise(d)
     q, r = q.clamp(min=noise_floor), r.clamp(min=noise_floor)
     p0 = _prior_var(r)
+    colour = r_floor = None
+    if sensor_colour:
+        # start: half of the sensor's share of the one-step residual white, half an AR(1)
+        # of 0.5 s, whose increments e_{t+1} - e_t (variance 2 (1 - phi) var e) carry it
+        phi0 = torch.full_like(r, math.exp(-d.dt / 0.5))
+        var_e = 0.5 * r / (2 * (1 - phi0))
+        # e_0's prior variance, fixed (so that the (phi, s) M-step is exact)
+        colour = SensorColour(phi0, var_e * (1 - phi0**2), d.dt, e0=10.0 * var_e)
+        r_floor = 1e-3 * r  # a white part of at least 3 % of the start's sensor std keeps J_z finite
+        r = 0.5 * r
     nominal = d.y
     frames = sum(d.lengths)
     trans = frames - len(d.lengths)
@@ -356,12 +458,12 @@ def fit_model_to_demos(
     if score is not None:
         with torch.no_grad():
             out.scores.append(float(score(model)))
-        best = (0, [p.detach().clone() for p in params], q, r)
+        best = (0, [p.detach().clone() for p in params], q, r, colour)
     for it in range(iterations):
-        post = _estep(d, nominal, q, r, p0)
+        post = _estep(d, nominal, q, r, p0, colour=colour)
         if it == 0:  # relinearise once at the smoothed states before the first M-step
             nominal = torch.stack([_advance(nominal[k], post[k][0], N) for k, N in enumerate(d.lengths)])
-            post = _estep(d, nominal, q, r, p0)
+            post = _estep(d, nominal, q, r, p0, colour=colour)
         L = sum(p[4] for p in post) / frames
         out.log_likelihood.append(L)
         # ---- th (and log q, log r with joint_noise): L-BFGS on L_lin (ECME), Fisher's identity for the gradient
@@ -372,8 +474,20 @@ def fit_model_to_demos(
         # th = th_it + S phi (S None: th itself); L-BFGS moves phi, the gradient is S^T dL/dth
         phi = params[0].new_zeros(params[0].numel(), requires_grad=True) if S is not None else None
         th0 = saved[0]
-        opt = torch.optim.LBFGS(([phi] if S is not None else params) + ([logq, logr] if joint_noise else []), lr=1.0,
-                                max_iter=model_iters, line_search_fn="strong_wolfe")  # fmt: skip
+        noise = [logq, logr] if joint_noise else []
+        if colour is not None and joint_noise:  # the AR(1) sensor errors too, as logit phi and log s
+            lphi = torch.logit(colour.phi.clamp(1e-6, 0.999)).requires_grad_(True)
+            ls = colour.s.log().requires_grad_(True)
+            noise += [lphi, ls]
+
+        def colour_of(detach: bool) -> SensorColour | None:
+            if colour is None or not joint_noise:
+                return colour
+            ph, sv = torch.sigmoid(lphi).clamp(max=0.999), ls.exp()
+            return SensorColour(ph.detach() if detach else ph, sv.detach() if detach else sv, colour.dt, colour.e0)
+
+        opt = torch.optim.LBFGS(([phi] if S is not None else params) + noise, lr=1.0, max_iter=model_iters,
+                                line_search_fn="strong_wolfe")  # fmt: skip
 
         def closure():
             if S is not None:
@@ -381,13 +495,15 @@ def fit_model_to_demos(
                     params[0].copy_(th0 + S @ phi)
             q_, r_ = logq.exp(), logr.exp()
             dyn = d.linearize(nominal, q_)  # with grad in th (and q)
-            post_c = _estep(d, nominal, q_.detach(), r_.detach(), p0, dyn)  # the posterior at the current values
+            post_c = _estep(d, nominal, q_.detach(), r_.detach(), p0, dyn, colour_of(True))  # the posterior at the current values
             opt.zero_grad()
             for p in params:
                 p.grad = None
             G = _process_term(d, dyn, q_, post_c)[0]
             if joint_noise:
                 G = G - 0.5 * trans * logq.sum() + _observation_term(d, r_, post_c)
+                if colour is not None:
+                    G = G + _colour_term(post_c, colour_of(False))
             (-G / frames).backward()  # d L_lin / d th = d G / d th at q = p(dx | y; th) (Fisher)
             if S is not None:
                 phi.grad = S.mT @ params[0].grad
@@ -400,33 +516,42 @@ def fit_model_to_demos(
         with torch.no_grad():
             q1 = logq.detach().exp().clamp(min=noise_floor)
             r1 = logr.detach().exp().clamp(min=noise_floor)
+            if r_floor is not None:
+                r1 = torch.maximum(r1, r_floor)
+            colour1 = colour_of(True)
+            if colour1 is not None:
+                colour1 = SensorColour(colour1.phi, colour1.s.clamp(min=noise_floor), colour1.dt, colour1.e0)
             dyn = d.linearize(nominal, q1)
-            post = _estep(d, nominal, q1, r1, p0, dyn)
+            post = _estep(d, nominal, q1, r1, p0, dyn, colour1)
             after = sum(p[4] for p in post) / frames
             if not (math.isfinite(after) and after >= before):
                 for p, s in zip(params, saved):
                     p.copy_(s)
                 dyn = d.linearize(nominal, q)
-                post = _estep(d, nominal, q, r, p0, dyn)
+                post = _estep(d, nominal, q, r, p0, dyn, colour)
                 after = before
             else:
-                q, r = q1, r1
+                q, r, colour = q1, r1, colour1
             for p in params:
                 p.grad = None
             out.model_objective.append({"before": before, "after": after})
             # ---- Q, R in closed form at the new th
             W = _process_term(d, dyn, q, post)[1]
             q = (torch.diagonal(W) / trans).clamp(min=noise_floor)
-            rs = sum(((p[3] - p[0]) ** 2 + torch.diagonal(p[1], dim1=-2, dim2=-1)).sum(0) for p in post)
+            rs = sum(p[5] for p in post)
             r = (rs / frames).clamp(min=noise_floor)
-            p0 = _prior_var(r)
+            if colour is not None:
+                r = torch.maximum(r, r_floor)
+                colour = _colour_step(post, colour, noise_floor)
+            else:
+                p0 = _prior_var(r)
             nominal = torch.stack([_advance(nominal[k], post[k][0], N) for k, N in enumerate(d.lengths)])
         out.iterations = it + 1
         if score is not None:
             with torch.no_grad():
                 out.scores.append(float(score(model)))
             if out.scores[-1] <= out.scores[0] + score_tol:
-                best = (it + 1, [p.detach().clone() for p in params], q, r)
+                best = (it + 1, [p.detach().clone() for p in params], q, r, colour)
         if callback is not None:
             callback(it, out)
         if score is not None and it + 1 - best[0] >= patience:
@@ -439,7 +564,8 @@ def fit_model_to_demos(
         with torch.no_grad():
             for p, s in zip(params, best[1]):
                 p.copy_(s)
-        q, r = best[2], best[3]
+        q, r, colour = best[2], best[3], best[4]
     out.q_std, out.r_std = q.sqrt(), r.sqrt()
+    out.colour = colour
     out.params = {k: float(v) for k, v in model.params.items()} if hasattr(model, "params") else {}
     return out

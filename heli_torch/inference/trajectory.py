@@ -134,10 +134,13 @@ class TrajectoryLearningConfig:
     # mean over position, velocity, attitude and rates) is within 5 % of the start's
     # (the start if none is; learning stops after 3 iterates in a row that are not),
     # "likelihood" the last (the likelihood's ascent alone; README "model learning").
+    # ``model_sensor_colour``: the demos' sensor errors modelled as AR(1) processes under a
+    # white part, learned with the rest (model_learning.SensorColour).
     learn_model: bool = False
     model_iters: int = 10
     model_em_iters: int = 10
     model_select: str = "prediction"
+    model_sensor_colour: bool = False
 
     _CHOICES = {
         "alignment": ("hard", "soft"),
