@@ -13,8 +13,9 @@ crude models, each then used by train.py on those K-1 demos:
   likelihood, each demo a flight with its recorded controls (EM / ECME through the
   extended smoother, heli_torch.inference.model_learning), started from the
   least-squares fit on them (whatever model.params selects), then the trajectory with it;
-* ``learn_colour``: model.learn=true learning.model_sensor_colour=true: the same, with
-  each sensor channel's error an AR(1) process learned with the rest;
+  with each sensor channel's error an AR(1) process learned with the rest
+  (``learning.model_sensor_colour=true``, the default);
+* ``learn_white``: the same with white sensor noise (``model_sensor_colour=false``);
 * ``truth`` (``--sim`` only): the simulator's own parameters, the exact model;
 * ``residual``: model.learn=true model.residual=H: the same, with a neural residual on
   the crude accelerations learned with the crude parameters (heli_torch.dynamics.residual).
@@ -85,7 +86,7 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
     ident.write_text(json.dumps({"params": res.params}))
     rows = []
     variants = [("identify", ident, False, 0), ("default", DEFAULT_PARAMS, False, 0), ("learn", DEFAULT_PARAMS, True, 0),
-                ("learn_colour", DEFAULT_PARAMS, True, 0), ("residual", DEFAULT_PARAMS, True, residual)]  # fmt: skip
+                ("learn_white", DEFAULT_PARAMS, True, 0), ("residual", DEFAULT_PARAMS, True, residual)]  # fmt: skip
     if truth is not None:  # the exact model (the quiet simulator is the crude model at its base parameters)
         exact = out / "truth.json"
         exact.write_text(json.dumps({"params": {k: float(truth[k]) for k in PARAM_NAMES}}))
@@ -96,7 +97,7 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
         od = out / label
         cfg = {"dataset": {"root": str(root), "episodes": train_eps}, "out_dir": str(od), "overwrite": True,
                "model": {"params": str(params), "learn": learn, "residual": hidden}, "priors": "auto",
-               "learning": {"max_iters": iters, "model_sensor_colour": label == "learn_colour"},
+               "learning": {"max_iters": iters, "model_sensor_colour": label != "learn_white"},
                "local_models": {} if label == "identify" else None, "tensorboard": False, "progress": False}  # fmt: skip
         t0 = time.perf_counter()
         summary = run_train(cfg)
@@ -216,8 +217,8 @@ def main() -> None:
     ap.add_argument("--sim-full", type=Path, default=None, help="demos of the full simulator (every effect on): no parameter truth; "
                     "adds the flights (eval.py) with every model and the local models")  # fmt: skip
     ap.add_argument("--only", default="truth,identify,default,learn,residual",
-                    help="of truth (the exact parameters; --sim only), identify, default, learn, learn_colour "
-                         "(model.learn with learning.model_sensor_colour=true), residual")  # fmt: skip
+                    help="of truth (the exact parameters; --sim only), identify, default, learn, learn_white "
+                         "(model.learn with learning.model_sensor_colour=false), residual")  # fmt: skip
     ap.add_argument("--residual", type=int, default=16, help="hidden units of the learned neural residual (model.residual)")
     ap.add_argument("--from-default", type=int, default=0, help="also learn the model alone from the default, this many EM iterations")
     args = ap.parse_args()

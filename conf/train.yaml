@@ -73,7 +73,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   model_iters: 10     # model.learn=true: L-BFGS iterations of the model's parameters and noise per iteration of the demos' EM
   model_em_iters: 10  # model.learn=true: EM iterations of the model on the demos as flights (before the trajectory)
   model_select: prediction  # model.learn=true: keep the last iterate that predicts the demos over 1 s within 5 % of least squares, else least squares (likelihood: the last)
-  model_sensor_colour: false  # model.learn=true: model each sensor channel's error as an AR(1) process (correlated over time) under a white part
+  model_sensor_colour: true  # model.learn=true: model each sensor channel's error as an AR(1) process (correlated over time) under a white part (false: white sensor noise)
 
 local_models:         # paper section 4; null to skip
   sigma_s: 1.0        # time bandwidth of the weights exp(-(t - t')^2 / sigma^2), s

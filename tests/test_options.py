@@ -91,12 +91,13 @@ RUNS = {
     "model.params=auto": ({"model": {"params": "auto"}}, lambda sm, out: (out / "model.json").exists() and sm["model"]["used"]),
     "model.params=file": ({"model": {"params": "conf/identified/sim_crude.json"}}, None),
     "model.learn=true": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3}},
-                         lambda sm, out: (out / "model.json").exists() and sm["model"]["learned"]["objective"]["iterations"] == 2),
+                         lambda sm, out: (out / "model.json").exists() and sm["model"]["learned"]["objective"]["iterations"] == 2
+                         and len(sm["model"]["learned"]["objective"]["sensor_colour"]["time_s"]) == 12),
     "model_select=likelihood": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3, "model_select": "likelihood"}},
                                 lambda sm, out: sm["model"]["learned"]["objective"]["select"] == "likelihood"
                                 and "kept_iteration" not in sm["model"]["learned"]["objective"]),
-    "model_sensor_colour=true": ({"model": {"learn": True}, "learning": {"model_em_iters": 1, "model_iters": 2, "model_sensor_colour": True}},
-                                 lambda sm, out: len(sm["model"]["learned"]["objective"]["sensor_colour"]["time_s"]) == 12),
+    "model_sensor_colour=false": ({"model": {"learn": True}, "learning": {"model_em_iters": 1, "model_iters": 2, "model_sensor_colour": False}},
+                                  lambda sm, out: "sensor_colour" not in sm["model"]["learned"]["objective"]),
     "model.residual=4": ({"model": {"learn": True, "residual": 4}, "learning": {"model_em_iters": 1, "model_iters": 2}},
                          lambda sm, out: json.loads((out / "model.json").read_text())["kind"] == "heli_torch.residual_model"
                          and sm["model"]["learned"]["residual_hidden_units"] == 4),

@@ -417,8 +417,9 @@ def fit_model_to_demos(
             simulator's flips, which the crude form cannot fit, they are 8-18 % worse).
         patience: with ``score``, stop after this many iterations in a row that do not
             count (early stopping).
-        precondition: where the trainable parameters are one vector (the crude model's
-            th), L-BFGS runs on ``phi``, ``th = th_it + S phi``, ``S S^T`` the inverse
+        precondition: the crude model's parameter vector ``theta`` (alone, or with a
+            residual's weights, which are not preconditioned): L-BFGS runs on ``phi``,
+            ``th = th_it + S phi``, ``S S^T`` the inverse
             Gauss-Newton matrix of the process term at the iteration's nominal
             (:func:`_gauss_newton_scale`); the same maximum, reached in fewer steps.
         sensor_colour: model each sensor channel's error as an AR(1) process under a
@@ -453,7 +454,10 @@ def fit_model_to_demos(
     frames = sum(d.lengths)
     trans = frames - len(d.lengths)
     out = DemoModelFit({}, q, r)
-    one_vector = precondition and len(params) == 1 and params[0].ndim == 1 and params[0].numel() <= 64
+    # the parameter vector preconditioned: the crude model's th (also inside a residual model)
+    names = [n for n, p in model.named_parameters() if p.requires_grad]
+    pi = next((i for i, (n, p) in enumerate(zip(names, params)) if n == "theta" and p.ndim == 1 and p.numel() <= 64), None)
+    pi = pi if precondition else None
     best = None
     if score is not None:
         with torch.no_grad():
@@ -470,10 +474,11 @@ def fit_model_to_demos(
         saved = [p.detach().clone() for p in params]
         before = L
         logq, logr = q.log().requires_grad_(joint_noise), r.log().requires_grad_(joint_noise)
-        S = _gauss_newton_scale(d, nominal, q, params[0], frames) if one_vector else None
+        S = _gauss_newton_scale(d, nominal, q, params[pi], frames) if pi is not None else None
         # th = th_it + S phi (S None: th itself); L-BFGS moves phi, the gradient is S^T dL/dth
-        phi = params[0].new_zeros(params[0].numel(), requires_grad=True) if S is not None else None
-        th0 = saved[0]
+        phi = params[pi].new_zeros(params[pi].numel(), requires_grad=True) if S is not None else None
+        th0 = saved[pi] if pi is not None else None
+        moved = [phi] + [p for j, p in enumerate(params) if j != pi] if S is not None else params
         noise = [logq, logr] if joint_noise else []
         if colour is not None and joint_noise:  # the AR(1) sensor errors too, as logit phi and log s
             lphi = torch.logit(colour.phi.clamp(1e-6, 0.999)).requires_grad_(True)
@@ -486,13 +491,13 @@ def fit_model_to_demos(
             ph, sv = torch.sigmoid(lphi).clamp(max=0.999), ls.exp()
             return SensorColour(ph.detach() if detach else ph, sv.detach() if detach else sv, colour.dt, colour.e0)
 
-        opt = torch.optim.LBFGS(([phi] if S is not None else params) + noise, lr=1.0, max_iter=model_iters,
+        opt = torch.optim.LBFGS(moved + noise, lr=1.0, max_iter=model_iters,
                                 line_search_fn="strong_wolfe")  # fmt: skip
 
         def closure():
             if S is not None:
                 with torch.no_grad():
-                    params[0].copy_(th0 + S @ phi)
+                    params[pi].copy_(th0 + S @ phi)
             q_, r_ = logq.exp(), logr.exp()
             dyn = d.linearize(nominal, q_)  # with grad in th (and q)
             post_c = _estep(d, nominal, q_.detach(), r_.detach(), p0, dyn, colour_of(True))  # the posterior at the current values
@@ -506,13 +511,13 @@ def fit_model_to_demos(
                     G = G + _colour_term(post_c, colour_of(False))
             (-G / frames).backward()  # d L_lin / d th = d G / d th at q = p(dx | y; th) (Fisher)
             if S is not None:
-                phi.grad = S.mT @ params[0].grad
+                phi.grad = S.mT @ params[pi].grad
             return torch.tensor(-sum(p[4] for p in post_c) / frames)
 
         opt.step(closure)
         if S is not None:
             with torch.no_grad():
-                params[0].copy_(th0 + S @ phi.detach())
+                params[pi].copy_(th0 + S @ phi.detach())
         with torch.no_grad():
             q1 = logq.detach().exp().clamp(min=noise_floor)
             r1 = logr.detach().exp().clamp(min=noise_floor)

@@ -140,7 +140,7 @@ class TrajectoryLearningConfig:
     model_iters: int = 10
     model_em_iters: int = 10
     model_select: str = "prediction"
-    model_sensor_colour: bool = False
+    model_sensor_colour: bool = True
 
     _CHOICES = {
         "alignment": ("hard", "soft"),
