@@ -56,6 +56,17 @@ uses the learned model (fixed): the demos' likelihood as flights does not depend
 intended trajectory, so fitting it before EM is the same as taking its M-steps inside
 EM, at a fraction of the cost.
 
+**The th step, preconditioned** (``precondition``): L-BFGS runs on phi, ``th = th_it +
+S phi``, ``S S^T = H^-1``, H the Gauss-Newton matrix of the process term in th,
+``sum_{k,t} J^T Q^-1 J``, ``J = d f_th(xbar_t) / d th`` (forward differences, once per
+iteration): the parameters differ in scale by 10^3, and without it 10 L-BFGS iterations
+per M-step left them where they started (README "model learning").
+
+**Coloured sensor errors** (``sensor_colour``; train.py's default): ``y = x [+] (e + v)``
+with ``e_{t+1} = diag(phi) e_t + eta``, ``eta ~ N(0, diag(s))``, v white; the smoother
+runs on ``z = (dx, e)`` and (phi, s) are learned with (Q, R) (:class:`SensorColour`,
+:func:`_estep`).
+
 **A guard, not a second estimator** (``score``; train.py's ``learning.model_select=
 prediction``): the 1 s open-loop prediction error on the demos is evaluated at the start
 and after every iteration, and the last iterate that scores within ``score_tol`` of the
@@ -63,8 +74,8 @@ start is returned (else the start). Where the crude form lacks physics the data 
 full simulator's flips) the likelihood's maximum predicted 12 % worse than least squares;
 where the form is right it is the better estimate and is kept.
 
-Deviation, measured in the README: the simulator's sensor errors are coloured
-(Ornstein-Uhlenbeck, 0.3-1 s), the model's v_t is white.
+Deviation, measured in the README: with ``sensor_colour=False`` the model's v_t is
+white, and the simulator's sensor errors are coloured (Ornstein-Uhlenbeck, 0.3-1 s).
 """
 
 from __future__ import annotations
