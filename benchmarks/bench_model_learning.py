@@ -26,7 +26,8 @@ turn and with the paper's local models (eval.py; :func:`flight`).
 
 Printed per model: the parameters' error against the truth (``--sim`` demos flown with
 every extra effect off, so the simulator is the crude model with its ``base``
-parameters: RMS over the 18 parameters of ``(th - th*) / max(|th*|, 1)``), the held-out
+parameters: RMS over the 18 parameters of ``(th - th*) / max(|th*|, 1)``, and weighted by
+least squares' covariance, :func:`_weighted_error`), the held-out
 1 s open-loop prediction error on the last demo, the learned trajectory's RMS error
 against the intended one (sidecar / racetrack.truth.npz; after the best time alignment,
 as bench_trajectory.py), and train.py's learning time. One process, models side by side.
@@ -57,6 +58,18 @@ from heli_torch.workflows.train import DEFAULT_PARAMS, _prediction, load_dynamic
 
 def _param_error(p: dict, truth: dict) -> float:
     return math.sqrt(sum(((p[k] - truth[k]) / max(abs(truth[k]), 1.0)) ** 2 for k in PARAM_NAMES) / len(PARAM_NAMES))
+
+
+def _weighted_error(p: dict, truth: dict, ident) -> float:
+    """``sqrt(e^T C^+ e / P)``, ``e = th - th*``, C least squares' own covariance of its
+    estimate on the same demos (``IdentificationResult.cov``): each parameter counted by
+    how well the demos determine it (about 1 for an estimator as accurate as least
+    squares; the RMS of :func:`_param_error` is dominated by parameters the demos hardly
+    excite, e.g. E_y, the p r coefficient, in flips)."""
+    names = list(ident.params)
+    e = torch.tensor([p[k] - truth[k] for k in names], dtype=torch.float64)
+    ci = torch.linalg.pinv(ident.cov.double())
+    return float((e @ ci @ e / len(names)).sqrt())
 
 
 def _case(root: Path, foreign: bool):
@@ -112,6 +125,7 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
 
         e = aligned_error(resample(x, n) if abs(x.shape[0] - n) > 1 else x, intended)
         row = {"case": name, "model": label, "param_err": None if truth is None else _param_error(p, truth),
+               "param_err_weighted": None if truth is None else _weighted_error(p, truth, res),
                "pred_pos_m": pred["pos_m"], "pred_vel_m_s": pred["vel_m_s"], "pred_att_deg": pred["att_deg"],
                "traj_pos_m": e["rms_pos"], "traj_vel_m_s": e["rms_vel"], "traj_att_deg": e["rms_att_deg"],
                "learn_s": summary["timings_s"]["learn"], "model_s": summary["timings_s"].get("model"), "wall_s": wall,
@@ -123,7 +137,7 @@ def run_case(name: str, root: Path, out: Path, foreign: bool, iters: int, only=(
                          "pred_att_deg": lp["att_deg"]})  # fmt: skip
             print(f"{name:10s} local models (along the identify target): 1s pred pos {lp['pos_m']:.2f} m vel {lp['vel_m_s']:.2f} m/s "
                   f"att {lp['att_deg']:.1f} deg ({lp['n_rollouts']} rollouts)", flush=True)
-        pe = "-" if row["param_err"] is None else f"{row['param_err']:.3f}"
+        pe = "-" if row["param_err"] is None else f"{row['param_err']:.3f} (weighted {row['param_err_weighted']:.2f})"
         print(f"{name:10s} {label:9s} param_err {pe:>6s}  1s pred pos {pred['pos_m']:.2f} m vel {pred['vel_m_s']:.2f} m/s att {pred['att_deg']:.1f} deg"
               f"  traj pos {e['rms_pos']:.3f} m vel {e['rms_vel']:.3f} m/s att {e['rms_att_deg']:.2f} deg  learn {row['learn_s']:.0f} s"
               + ("" if row["model_s"] is None else f" (model {row['model_s']:.0f} s, L {row['objective']['initial']:.3f} -> {row['objective']['learned']:.3f})"), flush=True)
