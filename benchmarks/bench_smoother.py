@@ -170,9 +170,13 @@ def main() -> None:
         cases["ours E-step"] = lambda: information_smoother(*info, workspace=ws)
 
         def on_target(tgt):
+            wst = SmootherWorkspace()  # reused outputs, as EM calls it: the rows then time the
+            # build's loops, not the page faults of 3 n^2 T fresh values (which, first after
+            # the torch rows, cost the v2 row 30-70 us per step at T = 6000 in some runs)
+
             def run():
                 with native.override(target=tgt, mode="on"):
-                    return information_smoother(*info)
+                    return information_smoother(*info, workspace=wst)
 
             return run
 
