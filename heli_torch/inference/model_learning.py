@@ -350,8 +350,11 @@ def _gauss_newton_scale(d: _Demos, nominal: Tensor, q: Tensor, theta: Tensor, fr
         f0 = d.model.step(xs, d.u, d.dt)
         base = theta.detach().clone()
         cols = []
+        # the relative step: 1e-6, or sqrt(eps) where that is larger (float32); the step is
+        # near linear in th, so a larger step costs nothing and keeps f's rounding small
+        rel = max(1e-6, torch.finfo(base.dtype).eps ** 0.5)
         for i in range(base.numel()):
-            h = 1e-6 * max(abs(float(base[i])), 1.0)
+            h = rel * max(abs(float(base[i])), 1.0)
             theta.copy_(base)
             theta[i] += h
             cols.append(boxminus(d.model.step(xs, d.u, d.dt), f0)[valid] / h)  # (M, 12)
