@@ -150,6 +150,31 @@ def test_coloured_sensor_errors_are_learned_as_the_simulator_makes_them(quiet_fl
     assert _param_error(fit.params, truth) <= 1.1 * _param_error(lsq, truth)
 
 
+def test_the_sensor_colour_m_step_maximises_its_term():
+    """``_colour_step``'s closed form (phi = C / A, s = (B - 2 phi C + phi^2 A) / M) is the
+    maximum of ``_colour_term`` in (phi, s): its gradient vanishes there, and a step away
+    in either lowers it; the properties give the AR(1)'s correlation time and
+    stationary std."""
+    from heli_torch.inference.model_learning import SensorColour, _colour_step, _colour_term
+
+    g = torch.Generator().manual_seed(0)
+    A = 1.0 + torch.rand(12, generator=g, dtype=torch.float64)
+    B = A * (1.0 + torch.rand(12, generator=g, dtype=torch.float64))  # B >= A > C^2 / A: s > 0
+    C = 0.9 * A * torch.rand(12, generator=g, dtype=torch.float64)  # phi = C / A < 0.9, inside the clamp
+    post = [(None,) * 6 + ((A, B, C, 300),)]
+    c = _colour_step(post, SensorColour(torch.full((12,), 0.5), torch.ones(12), 0.02), 1e-12)
+    assert torch.allclose(c.phi, (C / A).clamp(0, 0.999))
+    phi, s = c.phi.clone().requires_grad_(True), c.s.clone().requires_grad_(True)
+    val = _colour_term(post, SensorColour(phi, s, 0.02))
+    gphi, gs = torch.autograd.grad(val, (phi, s))
+    assert gphi.abs().max() < 1e-9 and gs.abs().max() < 1e-9, (gphi, gs)
+    for dphi, ds in ((0.01, 0.0), (0.0, 0.01)):
+        off = _colour_term(post, SensorColour(c.phi + dphi, c.s * (1 + ds), 0.02))
+        assert off < val
+    one = SensorColour(torch.tensor([math.exp(-0.02 / 0.3)]), torch.tensor([0.05**2 * (1 - math.exp(-0.04 / 0.3))]), 0.02)
+    assert one.time_s.item() == pytest.approx(0.3) and one.std.item() == pytest.approx(0.05)
+
+
 def test_model_learning_returns_the_start_when_no_iterate_scores_within_tolerance(quiet_flights):
     """``score`` (train.py: the 1 s prediction error, ``learning.model_select=prediction``)
     guards the likelihood's ascent: the last iterate whose score is within ``score_tol`` of
