@@ -31,6 +31,11 @@ import time
 import numpy as np
 import torch
 
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+
 from heli_torch import native
 from heli_torch.inference import _align_kernels
 from heli_torch.inference.alignment import _prepare, gaussian_nll_cost, hard_align, soft_align

@@ -41,6 +41,11 @@ import warnings
 
 import torch
 
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+
 from heli_torch import native
 from heli_torch.control import RecedingHorizonController
 from heli_torch.dynamics import NOMINAL_ROTOR_SPEED, CrudeModel, TimeVaryingCrudeModel

@@ -17,6 +17,11 @@ import time
 
 import torch
 
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+
 from heli_torch.sim import SimConfig
 from heli_torch.sim.fly import fly, intended_trajectory, position_rms
 from heli_torch.sim.maneuvers import get_maneuver

@@ -61,6 +61,11 @@ if ARGS.threads == 1:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+
 from heli_torch import native  # noqa: E402
 from heli_torch.inference.extended import extended_smoother, linearize  # noqa: E402
 from heli_torch.inference.kalman import (  # noqa: E402

@@ -50,6 +50,11 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+
 from heli_torch.data import load_demos, read_ground_truth
 from heli_torch.geometry import quat_normalize
 from heli_torch.inference.em import learn_trajectory

@@ -18,6 +18,11 @@ from pathlib import Path
 
 import torch
 
+import sys as _sys  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+
 from heli_torch.dynamics.excitation import SimulatorPlant, excitation_flights
 from heli_torch.dynamics.identify import fit_and_score
 from heli_torch.sim import HeliSim, SimConfig
