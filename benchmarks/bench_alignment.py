@@ -27,14 +27,14 @@ import math
 import os
 import platform
 import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
-import sys as _sys  # noqa: E402
-from pathlib import Path as _Path  # noqa: E402
-
-_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's heli_torch, not another checkout's install
 
 from heli_torch import native
 from heli_torch.inference import _align_kernels

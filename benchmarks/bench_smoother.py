@@ -32,6 +32,7 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 
 def _parse():
@@ -61,10 +62,8 @@ if ARGS.threads == 1:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import sys as _sys  # noqa: E402
-from pathlib import Path as _Path  # noqa: E402
-
-_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's heli_torch, not another checkout's install
 
 from heli_torch import native  # noqa: E402
 from heli_torch.inference.extended import extended_smoother, linearize  # noqa: E402

@@ -44,16 +44,15 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-import sys as _sys  # noqa: E402
-from pathlib import Path as _Path  # noqa: E402
-
-_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's heli_torch, not another checkout's install
 
 from heli_torch.data import load_demos, read_ground_truth
 from heli_torch.geometry import quat_normalize
@@ -62,7 +61,6 @@ from heli_torch.inference.trajectory import initial_alignment, interpolate_demos
 from heli_torch.metrics import aligned_error, resample, timing_disagreement
 from heli_torch.workflows.train import learning_config, load_prior_sets, resolve_priors, select_model
 
-ROOT = Path(__file__).resolve().parents[1]
 FOREIGN = ROOT.parent / "shared" / "foreign" / "racetrack"
 
 

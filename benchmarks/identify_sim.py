@@ -14,14 +14,13 @@ learned from a large corpus of data that is not specific to the trajectory".
 import argparse
 import json
 import time
+import sys
 from pathlib import Path
 
 import torch
 
-import sys as _sys  # noqa: E402
-from pathlib import Path as _Path  # noqa: E402
-
-_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's heli_torch, not another checkout's install
 
 from heli_torch.dynamics.excitation import SimulatorPlant, excitation_flights
 from heli_torch.dynamics.identify import fit_and_score

@@ -26,11 +26,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_trajectory as bt  # noqa: E402
 
-import sys as _sys  # noqa: E402
-from pathlib import Path as _Path  # noqa: E402
-
-_sys.path.insert(0, str(_Path(__file__).resolve().parents[1]))  # this checkout's heli_torch, not another's install
-
 from heli_torch.geometry import quat_normalize  # noqa: E402
 from heli_torch.inference.em import learn_trajectory  # noqa: E402
 from heli_torch.metrics import aligned_error, resample  # noqa: E402
