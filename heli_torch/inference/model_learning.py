@@ -267,27 +267,34 @@ def _estep(d: _Demos, nominal: Tensor, q: Tensor, r: Tensor, p0: Tensor, dyn=Non
     return out
 
 
+def _colour_sums(post) -> tuple[Tensor, Tensor, Tensor, int]:
+    """:func:`_estep`'s sensor-error statistics summed over the demos: ``(A, B, C, M) =
+    (sum E[e_t^2], sum E[e_{t+1}^2], sum E[e_{t+1} e_t], transitions)``."""
+    A, B, C, M = (sum(p[6][j] for p in post) for j in range(4))
+    return A, B, C, M
+
+
+def _ar_residual(sums, phi: Tensor) -> Tensor:
+    """``sum E[(e_{t+1} - phi e_t)^2] = B - 2 phi C + phi^2 A`` per channel."""
+    A, B, C, _ = sums
+    return B - 2 * phi * C + phi**2 * A
+
+
 def _colour_term(post, colour: SensorColour) -> Tensor:
     """The part of ``E_q[log p(z, y)]`` that depends on (phi, s), differentiable in them:
     ``sum_i -1/2 [(B_i - 2 phi_i C_i + phi_i^2 A_i) / s_i + M log s_i]`` (the statistics of
     :func:`_estep`)."""
-    A = sum(p[6][0] for p in post)
-    B = sum(p[6][1] for p in post)
-    C = sum(p[6][2] for p in post)
-    M = sum(p[6][3] for p in post)
-    return -0.5 * (((B - 2 * colour.phi * C + colour.phi**2 * A) / colour.s).sum() + M * colour.s.log().sum())
+    sums = _colour_sums(post)
+    return -0.5 * ((_ar_residual(sums, colour.phi) / colour.s).sum() + sums[3] * colour.s.log().sum())
 
 
 def _colour_step(post, colour: SensorColour, floor: float) -> SensorColour:
     """The AR(1) sensor errors' M-step in closed form: ``phi = sum E[e_{t+1} e_t] / sum
     E[e_t^2]`` (in [0, 0.999]), ``s = mean E[(e_{t+1} - phi e_t)^2]``."""
-    A = sum(p[6][0] for p in post)
-    B = sum(p[6][1] for p in post)
-    C = sum(p[6][2] for p in post)
-    M = sum(p[6][3] for p in post)
+    sums = _colour_sums(post)
+    A, _, C, M = sums
     phi = (C / A.clamp(min=1e-300)).clamp(0.0, 0.999)
-    s = ((B - 2 * phi * C + phi**2 * A) / M).clamp(min=floor)
-    return SensorColour(phi, s, colour.dt, colour.e0)
+    return SensorColour(phi, (_ar_residual(sums, phi) / M).clamp(min=floor), colour.dt, colour.e0)
 
 
 def _process_term(d: _Demos, dyn, q: Tensor, post) -> tuple[Tensor, Tensor]:

@@ -348,8 +348,7 @@ def write_learned_model(out: Path, model, model_report: dict, demos, learned, su
     kept = obj.get("kept_iteration")
     if kept is not None:
         sc = obj["prediction_score"]
-        tol = obj.get("score_tol", 0.05)
-        what = (f"the least-squares start: every iterate of the likelihood's ascent predicted the demos more than {tol:.0%} worse over 1 s"
+        what = (f"the least-squares start: every iterate of the likelihood's ascent predicted the demos more than {obj['score_tol']:.0%} worse over 1 s"
                 if kept == 0 else f"iteration {kept} of {obj['iterations']}")  # fmt: skip
         summary["model"]["learned"]["kept"] = what
         print(f"train: model.learn kept {what} (1 s prediction score {sc[kept]:.3f}, start {sc[0]:.3f}, last {sc[-1]:.3f}; "
