@@ -54,7 +54,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   band_min: 0.01
   bias: true          # the bias terms beta_t
   drift: true         # the per-demo drift delta^k_t
-  covariance: diag    # diag | full (learned noise covariances)
+  covariance: full    # full (the learned noise covariances whole) | diag (their diagonals only)
   learn_noise: true
   learn_drift_noise: false    # the drift's random walk is prior knowledge (drift_rate)
   drift_rate: 0.2     # the demos' drift random walk, m/sqrt(s) (prior knowledge: how fast the pilots wander)

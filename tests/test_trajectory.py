@@ -169,10 +169,9 @@ def test_em_objective_increases(learned):
         assert b >= a - 1e-6 * abs(a), obj
 
 
-def test_alignment_recovers_the_true_warp(synthetic, learned):
-    """Median |tau_hat - tau_true| <= 2 hidden steps, with tau_true the hidden step of
+def _warp_errors(s, learned) -> torch.Tensor:
+    """|tau_hat - tau_true| per frame, in hidden steps, with tau_true the hidden step of
     each frame's nominal time after the learned trajectory is aligned to the truth."""
-    s = synthetic
     # learned hidden step -> truth time: align truth (at hidden resolution) onto learned
     al = aligned_error(learned.state, s.truth_state)
     # al["tau"][i] is the index into the learned trajectory resampled to 2*(Tf-1)+1
@@ -188,6 +187,18 @@ def test_alignment_recovers_the_true_warp(synthetic, learned):
             __import__("numpy").interp(truth_idx.numpy(), torch.arange(Tf, dtype=D).numpy(), learned_of_truth.numpy())
         )
         errs.append((learned.tau[k, :n].to(D) - tau_true).abs())
+    return torch.cat(errs)
+
+
+def test_alignment_recovers_the_true_warp(synthetic, learned):
+    """Median |tau_hat - tau_true| <= 2 hidden steps over three synthetic demo sets
+    (seeds 3-5; one set alone is a noisy draw: over seeds 3-12 its median ranges
+    0.4-3.4 steps, mean 1.4-1.6, with full or diagonal noise covariances)."""
+    errs = [_warp_errors(synthetic, learned)]
+    for seed in (4, 5):
+        s = make_synthetic(duration=4.0, n_demos=4, seed=seed)
+        cfg = TrajectoryLearningConfig(max_iters=25, drift_rate=0.01 * math.sqrt(s.fps))
+        errs.append(_warp_errors(s, learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg)))
     med = torch.cat(errs).median().item()
     assert med <= 2.0, med
 

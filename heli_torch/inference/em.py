@@ -442,7 +442,8 @@ def _learn_model(model: DynamicsModel, state: Tensor, action: Tensor, lengths: T
     fit = fit_model_to_demos(model, state, action, lengths, dt, iterations=cfg.model_em_iters, model_iters=cfg.model_iters,
                              score=score, sensor_colour=cfg.model_sensor_colour)  # fmt: skip
     with torch.no_grad():
-        vals = [demo_log_likelihood(m, state, action, lengths, dt, fit.q_std, fit.r_std, colour=fit.colour) for m in (model0, model)]
+        vals = [demo_log_likelihood(m, state, action, lengths, dt, fit.q_std, fit.r_std, colour=fit.colour, p0_var=fit.p0_var)
+                for m in (model0, model)]
     out = {
         "initial": vals[0], "learned": vals[1], "unit": "nats per demo frame (log-likelihood of the demos as flights)",
         "iterations": fit.iterations, "converged": fit.converged, "log_likelihood": fit.log_likelihood,

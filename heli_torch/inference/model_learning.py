@@ -114,6 +114,10 @@ class DemoModelFit:
         scores: with ``score``: its value at the start (index 0) and after every
             iteration; ``kept``: the index of the parameters returned (0: the start;
             ``fit_model_to_demos``'s ``score``).
+        colour: the learned AR(1) sensor errors (``sensor_colour``), else None.
+        p0_var: (n,) the first frame's prior variance the fit used (``100 r`` at the
+            start's sensor noise); :func:`demo_log_likelihood` takes it to score under
+            the fit's own prior.
     """
 
     params: dict
@@ -126,6 +130,7 @@ class DemoModelFit:
     scores: list = field(default_factory=list)
     kept: int | None = None
     colour: "SensorColour | None" = None
+    p0_var: Tensor | None = None
 
 
 @dataclass
@@ -318,19 +323,20 @@ def _observation_term(d: _Demos, r: Tensor, post) -> Tensor:
 
 
 def demo_log_likelihood(model: DynamicsModel, state: Tensor, action: Tensor, lengths: Tensor, dt: float,
-                        q_std: Tensor, r_std: Tensor, passes: int = 3, colour: SensorColour | None = None) -> float:
+                        q_std: Tensor, r_std: Tensor, passes: int = 3, colour: SensorColour | None = None,
+                        p0_var: Tensor | None = None) -> float:
     """``L = sum_k log p(y^k; th, Q, R)`` (module docstring) in nats per demo frame, for a
     given model and noise (``colour``: with coloured sensor errors, as
     :func:`fit_model_to_demos` learned them): ``passes`` linearisations of the extended
-    smoother from the recorded states."""
+    smoother from the recorded states. ``p0_var``: the first frame's prior variance (a
+    fit's ``DemoModelFit.p0_var``, so that L is the fit's own); None: 100 times the
+    sensor's whole variance (the white part plus the coloured part's stationary one)."""
     lengths = torch.as_tensor(lengths).long()
     _check(state, action, lengths, model)
     d = _Demos(model, state, action, lengths, dt)
     q, r = q_std**2, r_std**2
-    p0 = _prior_var(r)
+    p0 = p0_var if p0_var is not None else _prior_var(r if colour is None else r + colour.std**2)
     nominal = d.y
-    if colour is not None:
-        p0 = _prior_var(r + colour.std**2)
     for _ in range(passes):
         post = _estep(d, nominal, q, r, p0, colour=colour)
         nominal = torch.stack([_advance(nominal[k], post[k][0], d.lengths[k]) for k in range(len(d.lengths))])
@@ -593,5 +599,6 @@ def fit_model_to_demos(
         q, r, colour = best[2], best[3], best[4]
     out.q_std, out.r_std = q.sqrt(), r.sqrt()
     out.colour = colour
+    out.p0_var = p0
     out.params = {k: float(v) for k, v in model.params.items()} if hasattr(model, "params") else {}
     return out

@@ -90,7 +90,7 @@ class TrajectoryLearningConfig:
     band_min: float = 0.01
     bias: bool = True
     drift: bool = True
-    covariance: str = "diag"  # "diag" | "full" (process and observation noise)
+    covariance: str = "full"  # "full" | "diag" (learned process and observation noise covariances, whole or their diagonals)
     learn_noise: bool = True
     # Deviation: the drift variance Sigma^(delta) is prior knowledge (how fast a pilot
     # wanders), not learned by default: learned freely, EM lets the drift random walk
