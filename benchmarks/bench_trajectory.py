@@ -169,8 +169,11 @@ def _dtw_to_truth(case, **weights) -> list[np.ndarray]:
 def _learn(case, overrides: dict, args) -> dict:
     """One learning run as train.py would do it, scored."""
     demos = case["demos"]
-    model, mreport = select_model({"params": "auto"} if args.model == "auto" else {"params": args.model}, demos, torch.float64,
-                                  ROOT / "conf" / "identified" / "sim_crude.json")  # fmt: skip
+    overrides = dict(overrides)
+    choice = overrides.pop("model", args.model)  # a variant's model=...: auto, identified (on the demos, always) or a file
+    default = None if choice == "identified" else ROOT / "conf" / "identified" / "sim_crude.json"
+    model, mreport = select_model({"params": "auto"} if choice in ("auto", "identified") else {"params": choice}, demos, torch.float64,
+                                  default)  # fmt: skip
     priors = resolve_priors("auto", [case["task"]], load_prior_sets(ROOT / "conf" / "prior_sets"))
     cfg = learning_config({"max_iters": args.iters, **overrides}, priors, torch.float64)
     t0 = time.perf_counter()
@@ -306,7 +309,7 @@ def main() -> None:
     ap.add_argument("--no-tslearn", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="learning override for every learned row")
-    ap.add_argument("--variant", action="append", default=[], metavar="LABEL:KEY=VAL,...", help="an extra learned row (ablation)")
+    ap.add_argument("--variant", action="append", default=[], metavar="LABEL:KEY=VAL,...", help="an extra learned row (ablation); model=auto|identified|FILE picks its dynamics model")
     ap.add_argument("--alignment-step", action="store_true", help="time one alignment step: dense vs banded cost")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

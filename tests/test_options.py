@@ -8,6 +8,7 @@ noisy and drift by 0.01 m a frame).
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,6 +71,13 @@ def _pos_error(out, s) -> float:
 # (overrides, check on (summary, out_dir)): every documented value of an enumerated option, every
 # switch flipped, the documented forms of model / priors / local_models / dataset (tensorboard=true,
 # overwrite and resume: tests/test_workflows.py)
+def _auto_model_recorded(m: dict, out) -> bool:
+    """model.params=auto says which models and why, and the files eval.py and a rerun
+    read exist (out/model.json for the identified one, the default's own file else)."""
+    paths = [out / "model.json" if k == "identified" else m["used"] for k in (m["chosen"], m["control"]["chosen"])]
+    return m["chosen"] in ("identified", "default") and "predicts the demos" in m["control"]["rule"] and all(Path(p).exists() for p in paths)
+
+
 RUNS = {
     "default": ({}, None),
     "alignment=soft": ({"learning": {"alignment": "soft", "gamma": 0.5}}, None),
@@ -88,7 +96,7 @@ RUNS = {
     "drift_rate=null": ({"learning": {"drift_rate": None, "sigma_drift": 0.01}}, None),
     "init_step_probs": ({"learning": {"init_step_probs": [0.25, 0.5, 0.25]}}, None),
     "dtype=float32": ({"dtype": "float32"}, lambda sm, out: sm["dtype"] == "torch.float32"),
-    "model.params=auto": ({"model": {"params": "auto"}}, lambda sm, out: (out / "model.json").exists() and sm["model"]["used"]),
+    "model.params=auto": ({"model": {"params": "auto"}}, lambda sm, out: _auto_model_recorded(sm["model"], out)),
     "model.params=file": ({"model": {"params": "conf/identified/sim_crude.json"}}, None),
     "model.learn=true": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3}},
                          lambda sm, out: (out / "model.json").exists() and sm["model"]["learned"]["objective"]["iterations"] == 2

@@ -3,6 +3,7 @@ protection, resume."""
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -153,6 +154,33 @@ def test_auto_model_prefers_the_exact_model_and_rejects_a_wrong_one(tmp_path):
     assert c["identified"]["prediction_1s"]["pos_m"] < c["default"]["prediction_1s"]["pos_m"]
 
 
+def test_auto_flies_a_default_that_closed_loop_demos_only_mildly_beat(dataset, tmp_path):
+    """Identified on the demos: trajectory learning takes the better predictor, while the
+    controller keeps the default model as long as it predicts the demos less than 3x
+    worse than the identified one (least squares on closed-loop demos biases the control
+    gains, and their 1 s prediction cannot show it); 3x worse, it is another helicopter's
+    and the controller takes the identified one too. Identified on identification
+    flights, the better predictor serves both."""
+    from heli_torch.workflows.train import _ratio, control_model, select_model
+
+    root, _ = dataset
+    demos = _demos(dataset)
+    off = _write_params(tmp_path / "off.json", {"C_1": 1.5, "C_2": 1.5, "B_x": 1.5, "B_y": 1.5})
+    model, rep = select_model({"params": "auto"}, demos, torch.float64, off)
+    c = rep["candidates"]
+    r = _ratio(c["default"]["prediction_1s"], c["identified"]["prediction_1s"])
+    assert 1.0 < r < 3.0, r  # the identified model predicts better, but not 3x
+    assert rep["chosen"] == "identified" and rep["control"]["chosen"] == "default" and "closed-loop" in rep["control"]["rule"]
+    ctl = control_model(rep, model, torch.float64)
+    assert ctl is not model and float(ctl.params["C_1"]) == pytest.approx(json.loads(off.read_text())["params"]["C_1"])
+    wrong = _write_params(tmp_path / "wrong.json", WRONG)
+    model, rep = select_model({"params": "auto"}, demos, torch.float64, wrong)
+    assert rep["chosen"] == rep["control"]["chosen"] == "identified" and "another helicopter" in rep["control"]["rule"]
+    assert control_model(rep, model, torch.float64) is model
+    _, rep = select_model({"params": "auto", "ident_root": str(root)}, demos, torch.float64, off)
+    assert rep["chosen"] == rep["control"]["chosen"] == "identified" and rep["control"]["rule"] is None
+
+
 def test_a_given_model_that_predicts_badly_is_named(dataset, tmp_path):
     from heli_torch.workflows.train import select_model
 
@@ -191,6 +219,26 @@ def test_train_auto_model_writes_model_json_and_reports_the_demos(dataset, tmp_p
     assert saved["params"] == summary["model"]["identified_params"]
     assert [d["episode_index"] for d in summary["demos"]] == [0, 1, 2]
     assert all(d["fit_ratio"] > 0 and not d["poor"] for d in summary["demos"])
+
+
+def test_train_records_a_given_model_file_so_that_eval_finds_it(dataset, tmp_path, monkeypatch):
+    """model.params given relative to the working directory: summary.json's ``used`` is
+    its absolute path (eval.py resolves a relative one against the learned directory,
+    where conf/... is not), and eval.py's crude model is that file's."""
+    from heli_torch.workflows.evaluate import load_learned
+
+    root, _ = dataset
+    (tmp_path / "models").mkdir()
+    _write_params(tmp_path / "models" / "mine.json", WRONG)
+    monkeypatch.chdir(tmp_path)
+    summary = run_train(_cfg(root, tmp_path / "out", model={"params": "models/mine.json"}))
+    used = Path(summary["model"]["used"])
+    assert summary["model"]["chosen"] == "given" and used.is_absolute() and used == tmp_path / "models" / "mine.json"
+    monkeypatch.chdir(Path(__file__).parent)  # eval.py run from elsewhere
+    crude = load_learned(tmp_path / "out", 0.05).crude_model(torch.float64)
+    from heli_torch.dynamics import DEFAULT_PARAMS
+
+    assert float(crude.params["A_z"]) == pytest.approx(WRONG["A_z"] * DEFAULT_PARAMS["A_z"])
 
 
 def _noisy_demo_set(seed=4, factor=3.0):

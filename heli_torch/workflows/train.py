@@ -25,7 +25,7 @@ from ..inference.priors import prior_from_dict
 from ..inference.trajectory import TrajectoryLearningConfig
 from .common import CommandError, prepare_out_dir, write_json
 
-__all__ = ["run_train", "load_dynamics", "select_model", "learning_config", "load_prior_sets", "resolve_priors"]
+__all__ = ["run_train", "load_dynamics", "select_model", "control_model", "learning_config", "load_prior_sets", "resolve_priors"]
 
 CHECKPOINT = "checkpoint.pt"
 # the project's default crude model: identified on 20 x 60 s excitation flights of its simulator
@@ -36,8 +36,11 @@ def _print_model(rep: dict) -> None:
     p = rep["prediction_1s"]
     alt = ", ".join(f"{k} {c['prediction_1s']['pos_m']:.2f} m / {c['prediction_1s']['vel_m_s']:.2f} m/s"
                     for k, c in rep["candidates"].items() if k != rep["chosen"])  # fmt: skip
-    print(f"train: model {rep['chosen']} ({rep['source']}): held-out 1 s prediction on {rep['held_out']}: pos {p['pos_m']:.2f} m, "
+    print(f"train: model for learning: {rep['chosen']} ({rep['source']}): held-out 1 s prediction on {rep['held_out']}: pos {p['pos_m']:.2f} m, "
           f"vel {p['vel_m_s']:.2f} m/s, att {p['att_deg']:.1f} deg, rates {p['rate_rad_s']:.2f} rad/s" + (f" (other: {alt})" if alt else ""))
+    rule = (rep.get("control") or {}).get("rule")
+    if rule:
+        print(f"train: model.params=auto: {rule}")
     if rep.get("warning"):
         print(f"train: warning: {rep['warning']}")
 
@@ -125,14 +128,27 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
       (:func:`heli_torch.dynamics.identify.fit_and_score`) on the demos themselves, or on
       identification flights ``spec["ident_root"]`` when given, is compared with the
       project's default model (``default_params``, identified on this project's
-      simulator) by their held-out open-loop 1 s prediction error on the demos (the last
-      ``round(0.2 K)`` demos, or the last 20 % of a single one, held out of the fit); the
-      one that predicts better is used. Why this is the default: a dataset of another
-      helicopter is predicted badly by a model of ours (the independent helicopter of
-      ../shared/foreign: 39 % off in rate damping and control gains), while on our own
-      simulator's demos the default model, fitted on 20 minutes of excitation flights,
-      can beat a fit on a few seconds of closed-loop demos; the held-out error decides
-      without knowing where the data came from.
+      simulator's excitation flights) by their held-out open-loop 1 s prediction error on
+      the demos (the last ``round(0.2 K)`` demos, or the last 20 % of a single one, held
+      out of the fit).
+
+      The one that predicts better is the model trajectory learning uses (it asks of f only
+      how the demos moved under their own controls). The controller's model
+      (``report["control"]``: the local models' prior and eval.py's crude rows) is chosen
+      apart when the model was identified on the demos: the default is kept unless it
+      predicts the demos ``warn_ratio`` times worse than the identified one (the point at
+      which a given model is reported as predicting badly). Demos are closed-loop
+      flights: the pilot's controls answer the disturbances, so least squares on them
+      mixes the control gains with the damping, and the 1 s prediction under the recorded
+      controls cannot tell, as the held-out demos are flown the same way. On our own
+      simulator's demos the identified roll and yaw control gains come out 1.9-6.7x low
+      and the roll and yaw damping 1.6-13x low (the roll gain 7-19 standard errors off), the identified
+      model predicts those demos 1.3-1.9x better than the default, and the controller
+      built on it flies the roll and the tic-toc 2.0x worse with local models (3.7x and
+      2.6x with the crude model alone; README "The model"). A model that predicts 3x worse is another
+      helicopter's (../shared/foreign: 11x, 39 % off in rate damping and control gains):
+      there the controller uses the demos' own model. Identified on identification flights
+      (``ident_root``), the better predictor is used for both.
     * a path (``python -m heli_torch.workflows.identify`` output, or diagnose.py's
       ``augmented_model.json``), or null (the XCell defaults): that model, used as
       given; it is still compared with one identified on the demos, and when it
@@ -140,7 +156,8 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
       velocity, attitude and rate errors) the report says so (``report["warning"]``).
 
     The report: ``{"params", "chosen", "prediction_1s" (of the chosen), "candidates"
-    {name: {"prediction_1s", ...}}, "identified_params", "warning"}``.
+    {name: {"prediction_1s", ...}}, "identified_params", "control" {"chosen", "source",
+    "rule"}, "warning"}``; :func:`control_model` loads the controller's model.
     """
     from ..dynamics import CrudeModel
     from ..dynamics.identify import fit_and_score
@@ -191,10 +208,17 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
         cands["given"] = {"model": load_dynamics(spec, dtype).to(states.device), "source": str(params) if params else "XCell defaults"}
     for c in cands.values():
         c["prediction_1s"] = _prediction(c["model"], *held)
-    if params == "auto":
-        chosen = min(cands, key=lambda k: _ratio(cands[k]["prediction_1s"], cands["identified"]["prediction_1s"]))
-    else:
-        chosen = "given"
+    # the learning model: the better predictor of the demos (trajectory learning asks of f
+    # only how the demos moved under their own controls)
+    chosen = min(cands, key=lambda k: _ratio(cands[k]["prediction_1s"], cands["identified"]["prediction_1s"])) if params == "auto" else "given"
+    # the controller's model: how the helicopter answers controls it has not been given
+    control, rule = chosen, None
+    if params == "auto" and ident_root is None and "default" in cands:  # closed-loop demos: the default unless it is another helicopter's
+        r = _ratio(cands["default"]["prediction_1s"], cands["identified"]["prediction_1s"])
+        control = "identified" if r >= warn_ratio else "default"
+        rule = (f"the default model predicts the demos {r:.2f}x worse than the one identified on them; the controller flies "
+                + ("the identified one (>= " f"{warn_ratio:g}x: another helicopter)" if r >= warn_ratio else
+                   f"the default (< {warn_ratio:g}x: least squares on closed-loop demos biases the control gains)"))  # fmt: skip
     report = {
         "params": params,
         "chosen": chosen,
@@ -204,6 +228,7 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
         "candidates": {k: {"source": c["source"], "prediction_1s": c["prediction_1s"]} for k, c in cands.items()},
         "identified_params": res.params,
         "identified_stderr": res.stderr,
+        "control": {"chosen": control, "source": cands[control]["source"], "rule": rule},
         "warning": None,
     }
     if chosen == "given":
@@ -217,6 +242,22 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
                 f"att {a['att_deg']:.1f} vs {b['att_deg']:.1f} deg): use model.params=auto"
             )
     return cands[chosen]["model"], report
+
+
+def control_model(report: dict, learning_model, dtype: torch.dtype):
+    """The controller's crude model that :func:`select_model`'s report names
+    (``report["control"]``): the learning model itself, or the other candidate (the
+    default model's file, or the crude model with the identified parameters)."""
+    from ..dynamics import CrudeModel
+
+    ctl = report.get("control") or {}
+    which = ctl.get("chosen", report["chosen"])
+    if which == report["chosen"]:
+        return learning_model
+    if which == "identified":
+        return CrudeModel(dict(report["identified_params"]), rotor=bool(getattr(learning_model, "rotor", False)), dtype=dtype).to(
+            learning_model.theta.device)
+    return load_dynamics({"params": ctl["source"]}, dtype).to(learning_model.theta.device)
 
 
 def load_prior_sets(directory: str | Path) -> dict:
@@ -421,6 +462,7 @@ def run_train(cfg: dict) -> dict:
                            "give model.learn=true model.residual=H, or model.residual=0")  # fmt: skip
     model, model_report = select_model(model_spec, demos, dtype, DEFAULT_PARAMS)
     model = model.to(device)
+    ctl_model = control_model(model_report, model, dtype)  # the local models' prior and eval.py's crude rows
     t_model = time.perf_counter() - t0
     _print_model(model_report)
     priors = resolve_priors(c.priors, tasks, c.priors_library)
@@ -487,8 +529,9 @@ def run_train(cfg: dict) -> dict:
     local = None
     from ..dynamics import CrudeModel
 
-    if lm_cfg is not None and not isinstance(model, CrudeModel):
-        print(f"train: local models are fitted in the crude model's form; skipped for {type(model).__name__}")
+    lm_model = model if learn_model else ctl_model  # model.learn=true: the learned model is the controller's too
+    if lm_cfg is not None and not isinstance(lm_model, CrudeModel):
+        print(f"train: local models are fitted in the crude model's form; skipped for {type(lm_model).__name__}")
         lm_cfg = None
     if lm_cfg is not None:
         from ..models.local import fit_local_models, save_local_models
@@ -496,7 +539,7 @@ def run_train(cfg: dict) -> dict:
         t0 = time.perf_counter()
         local = fit_local_models(
             demos.state, demos.action, demos.lengths, learned.tau.clamp(min=0), demos.dt, learned.dt,
-            learned.state.shape[0], model, lm_cfg,
+            learned.state.shape[0], lm_model, lm_cfg,
         )  # fmt: skip
         save_local_models(out / "local_models", local)
         t_local = time.perf_counter() - t0
@@ -518,6 +561,8 @@ def run_train(cfg: dict) -> dict:
         },
     )
     write_json(out / "noise.json", {"std": learned.noise, "d": d, "step_sizes": list(range(1, lcfg.max_step + 1))})
+    files = {"identified": "model.json", "default": str(DEFAULT_PARAMS),
+             "given": str(Path(c.model.params).expanduser().resolve()) if c.model.params else None}
     summary = {
         "dataset": str(root),
         "episodes": demos.episode_index,
@@ -535,14 +580,17 @@ def run_train(cfg: dict) -> dict:
         "timings_s": {"load": t_load, "model_selection": t_model, "learn": t_learn, **learned.timings, **({"local_models": t_local} if local is not None else {})},
         "local_models": None if local is None else {"sigma_s": local.sigma_s, "ridge": local.ridge, "steps": int(local.theta.shape[0])},
         "model": {**model_report, "kind": type(model).__name__, "names": list(getattr(model, "param_names", ())),
-                  # the parameter file of the model used (eval.py flies the crude rows with it); model.json is in out_dir
-                  "used": {"identified": "model.json", "default": str(DEFAULT_PARAMS)}.get(model_report["chosen"], c.model.params)},
+                  # the parameter files of the models used: "used" the controller's (eval.py flies the crude
+                  # rows with it, the local models' prior), "learning_used" trajectory learning's; model.json is
+                  # in out_dir; a given file by its absolute path (eval.py resolves a relative one against out_dir)
+                  "used": files.get(model_report["control"]["chosen"]), "learning_used": files.get(model_report["chosen"])},
         "priors": priors,
         "device": str(device),
         "dtype": str(dtype),
     }
     write_json(out / "summary.json", summary)
-    if model_report["chosen"] == "identified":  # the model learning used, in identify's format (train.py model.params=OUT/model.json)
+    if "identified" in (model_report["chosen"], model_report["control"]["chosen"]):
+        # the identified model, in identify's format (train.py model.params=OUT/model.json)
         write_json(out / "model.json", {"params": model_report["identified_params"], "stderr": model_report["identified_stderr"],
                                         "fit": {"prediction": model_report["prediction_1s"], "held_out": model_report["held_out"]},
                                         "dataset": {"root": str(root), "source": model_report["source"]}})  # fmt: skip
