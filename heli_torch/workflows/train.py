@@ -142,13 +142,14 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
       mixes the control gains with the damping, and the 1 s prediction under the recorded
       controls cannot tell, as the held-out demos are flown the same way. On our own
       simulator's demos the identified roll and yaw control gains come out 1.9-6.7x low
-      and the roll and yaw damping 1.6-13x low (the roll gain 7-19 standard errors off), the identified
-      model predicts those demos 1.3-1.9x better than the default, and the controller
-      built on it flies the roll and the tic-toc 2.0x worse with local models (3.7x and
-      2.6x with the crude model alone; README "The model"). A model that predicts 3x worse is another
-      helicopter's (../shared/foreign: 11x, 39 % off in rate damping and control gains):
-      there the controller uses the demos' own model. Identified on identification flights
-      (``ident_root``), the better predictor is used for both.
+      and the roll and yaw damping 1.6-13x low (the roll gain 7-19 standard errors off);
+      that model predicts those demos 1.3-1.9x better than the default, and the
+      controller built on it flies the roll and the tic-toc 2.0x worse with local models
+      (3.7x and 2.6x with the crude model alone; README "The model"). A model that
+      predicts 3x worse is another helicopter's (../shared/foreign: 11x, 39 % off in rate
+      damping and control gains): there the controller uses the demos' own model.
+      Identified on identification flights (``ident_root``), the better predictor serves
+      both.
     * a path (``python -m heli_torch.workflows.identify`` output, or diagnose.py's
       ``augmented_model.json``), or null (the XCell defaults): that model, used as
       given; it is still compared with one identified on the demos, and when it
@@ -216,9 +217,9 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
     if params == "auto" and ident_root is None and "default" in cands:  # closed-loop demos: the default unless it is another helicopter's
         r = _ratio(cands["default"]["prediction_1s"], cands["identified"]["prediction_1s"])
         control = "identified" if r >= warn_ratio else "default"
-        rule = (f"the default model predicts the demos {r:.2f}x worse than the one identified on them; the controller flies "
-                + ("the identified one (>= " f"{warn_ratio:g}x: another helicopter)" if r >= warn_ratio else
-                   f"the default (< {warn_ratio:g}x: least squares on closed-loop demos biases the control gains)"))  # fmt: skip
+        why = (f"the identified one (>= {warn_ratio:g}x: another helicopter)" if r >= warn_ratio
+               else f"the default (< {warn_ratio:g}x: least squares on closed-loop demos biases the control gains)")
+        rule = f"the default model predicts the demos {r:.2f}x worse than the one identified on them; the controller flies {why}"
     report = {
         "params": params,
         "chosen": chosen,
