@@ -100,6 +100,7 @@ RUNS = {
     "model.params=file": ({"model": {"params": "conf/identified/sim_crude.json"}}, None),
     "model.learn=true": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3}},
                          lambda sm, out: (out / "model.json").exists() and sm["model"]["learned"]["objective"]["iterations"] == 2
+                         and sm["model"]["used"] == "model.json" and sm["model"]["control"]["chosen"] == "learned"
                          and len(sm["model"]["learned"]["objective"]["sensor_colour"]["time_s"]) == 12),
     "model_select=likelihood": ({"model": {"learn": True}, "learning": {"model_em_iters": 2, "model_iters": 3, "model_select": "likelihood"}},
                                 lambda sm, out: sm["model"]["learned"]["objective"]["select"] == "likelihood"

@@ -385,7 +385,8 @@ def write_learned_model(out: Path, model, model_report: dict, demos, learned, su
     params = {k: float(v) for k, v in model.params.items()}
     summary["model"]["learned"] = {"params": params, "started_from": "least squares on the demos", "objective": learned.model_objective,
                                    "prediction_1s_all_demos": pred}  # fmt: skip
-    summary["model"]["used"] = "model.json"
+    summary["model"]["used"] = summary["model"]["learning_used"] = "model.json"
+    summary["model"]["control"] = {"chosen": "learned", "source": "model.json", "rule": "model.learn=true: the learned model is the controller's too"}
     obj = learned.model_objective or {}
     kept = obj.get("kept_iteration")
     if kept is not None:
