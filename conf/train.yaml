@@ -20,7 +20,9 @@ resume: false         # continue an interrupted run in out_dir from its checkpoi
 
 model:
   # auto: a crude model identified on the demos themselves (or on model.ident_root) against the project's
-  #       default (conf/identified/sim_crude.json), whichever predicts held-out demos better over 1 s;
+  #       default (conf/identified/sim_crude.json): trajectory learning takes whichever predicts held-out demos
+  #       better over 1 s; the controller (eval.py, the local models' prior) keeps the default unless it predicts
+  #       the demos 3x worse (closed-loop demos bias the control gains; with ident_root: the better predictor);
   # a path: that parameter JSON (python -m heli_torch.workflows.identify output, or diagnose.py's augmented_model.json),
   #       with a warning when it predicts the demos 3x worse than a model identified on them; null: XCell defaults
   params: auto
