@@ -68,9 +68,6 @@ def _pos_error(out, s) -> float:
     return float(np.sqrt(((xi - gi) ** 2).sum(1).mean()))
 
 
-# (overrides, check on (summary, out_dir)): every documented value of an enumerated option, every
-# switch flipped, the documented forms of model / priors / local_models / dataset (tensorboard=true,
-# overwrite and resume: tests/test_workflows.py)
 def _auto_model_recorded(m: dict, out) -> bool:
     """model.params=auto says which models and why, and the files eval.py and a rerun
     read exist (out/model.json for the identified one, the default's own file else)."""
@@ -78,6 +75,9 @@ def _auto_model_recorded(m: dict, out) -> bool:
     return m["chosen"] in ("identified", "default") and "predicts the demos" in m["control"]["rule"] and all(Path(p).exists() for p in paths)
 
 
+# (overrides, check on (summary, out_dir)): every documented value of an enumerated option, every
+# switch flipped, the documented forms of model / priors / local_models / dataset (tensorboard=true,
+# overwrite and resume: tests/test_workflows.py)
 RUNS = {
     "default": ({}, None),
     "alignment=soft": ({"learning": {"alignment": "soft", "gamma": 0.5}}, None),

@@ -115,9 +115,10 @@ class DemoModelFit:
             iteration; ``kept``: the index of the parameters returned (0: the start;
             ``fit_model_to_demos``'s ``score``).
         colour: the learned AR(1) sensor errors (``sensor_colour``), else None.
-        p0_var: (n,) the first frame's prior variance the fit used (``100 r`` at the
-            start's sensor noise); :func:`demo_log_likelihood` takes it to score under
-            the fit's own prior.
+        p0_var: (n,) the first frame's prior variance the fit ended with (``100 r``:
+            with white sensor noise at the last R, with ``sensor_colour`` at the start's,
+            held fixed); :func:`demo_log_likelihood` takes it to score under the fit's
+            own prior.
     """
 
     params: dict

@@ -247,17 +247,13 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
 
 def control_model(report: dict, learning_model, dtype: torch.dtype):
     """The controller's crude model that :func:`select_model`'s report names
-    (``report["control"]``): the learning model itself, or the other candidate (the
-    default model's file, or the crude model with the identified parameters)."""
-    from ..dynamics import CrudeModel
-
+    (``report["control"]``): the learning model itself, or else the default model. They
+    differ in one case only: the learning model identified on closed-loop demos that
+    the default predicts less than 3x worse (a controller choosing the identified model
+    needs the default 3x worse, and then learning has chosen the identified one too)."""
     ctl = report.get("control") or {}
-    which = ctl.get("chosen", report["chosen"])
-    if which == report["chosen"]:
+    if ctl.get("chosen", report["chosen"]) == report["chosen"]:
         return learning_model
-    if which == "identified":
-        return CrudeModel(dict(report["identified_params"]), rotor=bool(getattr(learning_model, "rotor", False)), dtype=dtype).to(
-            learning_model.theta.device)
     return load_dynamics({"params": ctl["source"]}, dtype).to(learning_model.theta.device)
 
 
@@ -591,7 +587,7 @@ def run_train(cfg: dict) -> dict:
         "dtype": str(dtype),
     }
     write_json(out / "summary.json", summary)
-    if "identified" in (model_report["chosen"], model_report["control"]["chosen"]):
+    if model_report["chosen"] == "identified":  # (and whenever the controller's is: control_model)
         # the identified model, in identify's format (train.py model.params=OUT/model.json)
         write_json(out / "model.json", {"params": model_report["identified_params"], "stderr": model_report["identified_stderr"],
                                         "fit": {"prediction": model_report["prediction_1s"], "held_out": model_report["held_out"]},
