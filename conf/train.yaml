@@ -61,6 +61,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   learn_drift_noise: false    # the drift's random walk is prior knowledge (drift_rate)
   drift_rate: 0.2     # the demos' drift random walk, m/sqrt(s) (prior knowledge: how fast the pilots wander)
   sigma_drift: 0.01   # the same per hidden step (m), used when drift_rate is null
+  drift_tau: null     # the drift's time constant, s (null = the paper's random walk; a drift that reverts spreads drift_rate sqrt(tau/2) at most)
   sigma_state: [0.005, 0.005, 0.005, 0.02, 0.02, 0.02, 0.003, 0.003, 0.003, 0.05, 0.05, 0.05]   # initial process noise stds
   sigma_control: 0.03
   sigma_bias: [0.1, 0.1, 0.2, 0.5, 0.5, 0.5]

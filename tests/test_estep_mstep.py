@@ -69,6 +69,16 @@ def test_structured_process_second_moment_equals_the_dense_one():
         dense = _dense_second_moment(Fk, c, mean, cov, cross, Dd)
         got = process_second_moment(Fk, c, mean, cov, cross, dyn_rows=3, D=Dm, curved=crv, dyn_cols=4)
         torch.testing.assert_close(got, dense, rtol=1e-10, atol=1e-12)
+    # rows after r diagonal but not 1 (a drift that reverts, a_t varying with t)
+    Fa = Fk.clone()
+    Fa[:, 3:, 3:] = torch.diag_embed(0.5 + 0.5 * torch.rand(T - 1, n - 3, generator=g, dtype=D))
+    res = kalman_smoother(LinearGaussianSSM(Fa, c, Q, H, e, R, m0, P0), y)
+    mean, cov, cross = res.mean, res.cov, res.cross_cov
+    for Dm, Dd, crv in ((None, None, None), (Dc, Dfull, cs)):
+        dense = _dense_second_moment(Fa, c, mean, cov, cross, Dd)
+        for cols in (None, 4):
+            got = process_second_moment(Fa, c, mean, cov, cross, dyn_rows=3, D=Dm, curved=crv, dyn_cols=cols)
+            torch.testing.assert_close(got, dense, rtol=1e-10, atol=1e-12)
 
 
 def _posterior_entropy(cov, cross):

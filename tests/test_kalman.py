@@ -674,13 +674,16 @@ def test_linearize_shortcuts_equal_the_plain_jacobians():
     torch.testing.assert_close(P_a, P_b, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("decay", [1.0, 0.9])
 @pytest.mark.parametrize("bias", [True, False])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_trajectory_learning_jacobian_hook_equals_forward_mode(bias, dtype):
+def test_trajectory_learning_jacobian_hook_equals_forward_mode(bias, dtype, decay):
     """em.z_jacobian (the crude model's native central differences, the SO(3)
     Jacobians in closed form) gives the forward-mode code's F, c, Q' and D on
     trajectory learning's own layout (state, controls, bias, drift of 3 demos), at
-    large attitude errors; where native code cannot run it steps aside (None)."""
+    large attitude errors; where native code cannot run it steps aside (None). With a
+    drift that reverts (decay a < 1), the carried diagonal (``carry``) is the one
+    forward mode finds when it differentiates every direction."""
     from heli_torch.dynamics import CrudeModel
     from heli_torch.dynamics.fast import native_available
     from heli_torch.inference.em import ATTITUDE, z_boxminus, z_boxplus, z_dynamics, z_jacobian
@@ -691,7 +694,8 @@ def test_trajectory_learning_jacobian_hook_equals_forward_mode(bias, dtype):
     if not native_available():
         pytest.skip("native code off or unavailable: the hook steps aside (tested below)")
     model = CrudeModel(dtype=dtype)
-    lay = Layout(3, bias=bias)
+    lay = Layout(3, bias=bias, drift_decay=decay)
+    carry = lay.carry(dtype) if decay != 1.0 else None
     g = torch.Generator().manual_seed(7)
     T, dt = 40, 0.025
     s = boxplus(torch.tensor([0, 0, -10, 3, 0, 0, 1, 0, 0, 0, 0, 0, 0], dtype=torch.float64).expand(T, 13),
@@ -700,14 +704,18 @@ def test_trajectory_learning_jacobian_hook_equals_forward_mode(bias, dtype):
     x = torch.cat((s, rest), -1).to(dtype)
     Q = (torch.diag(torch.rand(lay.dim, generator=g, dtype=torch.float64) + 0.1) * 1e-2)[None].to(dtype)
     f = z_dynamics(model, lay, dt)
-    ref = linearize_dynamics(f, x, Q, z_boxplus, z_boxminus, active=lay.base, curved=ATTITUDE)
+    ref = linearize_dynamics(f, x, Q, z_boxplus, z_boxminus, active=lay.base, curved=ATTITUDE, carry=carry)
     hook = z_jacobian(model, lay, dt)
     assert hook(x[:-1], x[1:], torch.arange(T - 1)) is not None
     fast = linearize_dynamics(f, x, Q, z_boxplus, z_boxminus, active=lay.base, curved=ATTITUDE, jacobian=hook,
-                              retraction_jacobian=retraction_jacobian)  # fmt: skip
+                              retraction_jacobian=retraction_jacobian, carry=carry)  # fmt: skip
     tol = dict(rtol=1e-8, atol=1e-8) if dtype == torch.float64 else dict(rtol=2e-3, atol=2e-3)  # central differences
     for name in ("F", "c", "Q", "D"):
         torch.testing.assert_close(getattr(fast, name), getattr(ref, name), **tol)
+    every = linearize_dynamics(f, x, Q, z_boxplus, z_boxminus, curved=ATTITUDE)  # no shortcut: all n directions
+    torch.testing.assert_close(ref.F, every.F, **(dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else {}))
+    drift_diag = ref.F[:, lay.base :, lay.base :].diagonal(dim1=-2, dim2=-1)
+    torch.testing.assert_close(drift_diag, torch.full_like(drift_diag, decay))
     assert (ref.D - torch.eye(3, dtype=dtype)).abs().max() > 0.1  # the attitude block is exercised
     x0 = boxplus(x[0, :13], 0.5 * torch.ones(12, dtype=dtype))
     x0 = torch.cat((x0, x[0, 13:]), -1)

@@ -265,6 +265,53 @@ def test_bad_inputs_raise_clear_errors():
         prior_from_dict({"kind": "plane", "normal": [0, 1, 0], "colour": "red"})
 
 
+def test_centered_drift_spread_matches_monte_carlo():
+    """The position variance the centered alignment adds (``centered_spread``): the
+    mean variance of a drift about its time average, against 4000 simulated drifts,
+    for the random walk (T/6 in closed form) and for drifts that revert (bounded by
+    the stationary spread 1 / (1 - a^2) however long)."""
+    from heli_torch.inference.alignment_step import centered_spread
+
+    g = torch.Generator().manual_seed(3)
+    for a, T in ((1.0, 300), (0.99, 400), (0.9, 60)):
+        eps = torch.randn(4000, T, generator=g, dtype=torch.float64)
+        d = torch.zeros_like(eps)
+        for t in range(1, T):
+            d[:, t] = a * d[:, t - 1] + eps[:, t - 1]
+        mc = float((d - d.mean(1, keepdim=True)).var(0).mean())
+        assert abs(centered_spread(a, T) - mc) < 0.03 * mc, (a, T, centered_spread(a, T), mc)
+    assert centered_spread(1.0, 300) == 50.0
+    assert abs(centered_spread(1 - 1e-9, 300) - 50.0) < 1e-3  # continuous in a
+    assert centered_spread(0.99, 100000) < 1 / (1 - 0.99**2)
+
+
+def test_a_drift_that_reverts_learns_each_demos_offset():
+    """``drift_tau``: the drift reverts, with time constant tau, to each demo's own mean
+    mu^k (an M-step), not to 0. Demos offset by up to 1.5 m (a constant offset each,
+    zero on average) and learned with tau = 1 s, a quarter of the flight: the learned
+    means recover the offsets, and the trajectory is as close to the truth as the
+    paper's random walk gets from the demos without offsets (the demos' own drift is
+    off, so the offsets are the whole truth)."""
+    s = make_synthetic(duration=4.0, n_demos=4, seed=3, drift_step=0.0)
+    off = torch.tensor([[1.5, -1.0, 0.5], [-1.0, 1.0, 0.0], [0.5, 0.5, -1.0], [-1.0, -0.5, 0.5]], dtype=torch.float64)
+    shifted = s.state.clone()
+    for k in range(4):
+        shifted[k, : int(s.lengths[k]), 0:3] += off[k]
+    cfg = TrajectoryLearningConfig(max_iters=8, drift_tau=1.0)
+    means = []
+    res = learn_trajectory(shifted, s.action, s.lengths, 1 / s.fps, CrudeModel(), cfg,
+                           callback=lambda it, rec: means.append(rec["checkpoint"]["drift_mean"]))  # fmt: skip
+    mu = means[-1]
+    assert (mu - off).abs().max() < 0.1, mu
+    assert (res.drift.mean(1) - off).abs().max() < 0.1  # and no common offset ran into the drifts
+    plain = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(max_iters=8))
+    e_off = aligned_error(res.state, s.truth_state)["rms_pos"]
+    e_plain = aligned_error(plain.state, s.truth_state)["rms_pos"]
+    assert e_off < 1.2 * e_plain + 0.02, (e_off, e_plain)
+    drift = res.drift - res.drift.mean(1, keepdim=True)
+    assert drift.abs().max() < 0.5  # the wander about each mean stays small
+
+
 def test_drift_cannot_hold_a_misalignment():
     """Demo 0 runs 2 s behind nominal time in mid-maneuver and is offset 2 m: from the
     linear stretch, the paper's alignment (against z at its mean, drift included) lets

@@ -131,7 +131,8 @@ def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layo
     alignment can move, each demo's mean ``mean_t deltabar^k_t``, and treats the rest as
     unknown under its prior: for the random walk ``delta_{t+1} = delta_t + eps``, eps ~
     N(0, q), the deviation from its time average has variance ``q (t^2/T - t + T/3)``
-    at step t, on average ``q T / 6``, added to the position variance (frames treated as
+    at step t, on average ``q T / 6`` (for a drift that reverts, ``a delta_t + eps``,
+    :func:`centered_spread`), added to the position variance (frames treated as
     independent, as the DP needs). So positions inform the alignment only at the scale
     the drift model allows, and velocities, attitude, rates, controls and observed bias
     (drift-free) are weighed by their learned noise. ``mode="none"`` leaves positions
@@ -146,9 +147,25 @@ def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layo
         raise ValueError(f"alignment_drift must be 'centered', 'estimate' or 'none', got {mode!r}")
     T = z.state.shape[0]
     q = torch.diagonal(Q)[layout.D(0)]  # the drift block, shared by the demos (_tie)
-    var[0:3] = var[0:3] + q * T / 6.0
+    var[0:3] = var[0:3] + q * centered_spread(float(layout.drift_decay), T)
     drift = z.drift.mean(1, keepdim=True).expand_as(z.drift)
     return HiddenTrajectory(z.state, z.action, z.bias, drift), var
+
+
+def centered_spread(a: float, T: int) -> float:
+    """``mean_t Var(delta_t - mean_s delta_s) / q`` for ``delta_{t+1} = a delta_t + eps``,
+    eps ~ N(0, q), from ``delta_0 = 0``, t = 0..T-1: with ``v_i = Var(delta_i) = q (1 -
+    a^2i) / (1 - a^2)`` and ``Cov(delta_i, delta_j) = a^|i-j| v_min(i,j)``, it is
+    ``mean_i v_i - (2 sum_i v_i g_i - sum_i v_i) / T^2``, ``g_i = sum_{j >= i} a^(j-i)``.
+    ``T / 6`` for the random walk (a = 1, closed form); below ``1 / (1 - a^2)``, the
+    stationary spread, however long the trajectory."""
+    if a >= 1.0:
+        return T / 6.0
+    i = torch.arange(T, dtype=torch.float64)
+    la = math.log(a)
+    v = torch.expm1(2 * i * la) / math.expm1(2 * la)  # (1 - a^2i) / (1 - a^2), accurate for a near 1
+    g = torch.expm1((T - i) * la) / math.expm1(la)  # (1 - a^(T-i)) / (1 - a)
+    return float(v.mean() - (2 * (v * g).sum() - v.sum()) / T**2)
 
 
 def hard_alignment_step(z, state, action, gamma, obs_var, layout, tau, log_d, lengths, band, weight=None):

@@ -97,13 +97,34 @@ def z_boxminus(a: Tensor, b: Tensor) -> Tensor:
     return torch.cat((boxminus(a[..., :13], b[..., :13]), a[..., 13:] - b[..., 13:]), -1)
 
 
-def z_dynamics(model: DynamicsModel, layout: Layout, dt: float) -> Callable[[Tensor, Tensor], Tensor]:
+def _carried(layout: Layout, drift_mean: Tensor | None) -> Callable[[Tensor], Tensor]:
+    """The blocks after the state, one step on: controls and bias unchanged, the drift
+    ``a delta_t + (1 - a) mu^k`` (``a = layout.drift_decay``, mu ``(K, 3)`` each demo's
+    mean drift, 0 when None)."""
+    a = float(layout.drift_decay)
+    d0 = 13 + layout.base - 12  # the drift's first entry in the 13 + ... vector
+    if a == 1.0 or not layout.drift:
+        return lambda x: x[..., 13:]
+
+    def rest(x: Tensor) -> Tensor:
+        d = a * x[..., d0:]
+        if drift_mean is not None:
+            d = d + (1.0 - a) * drift_mean.reshape(-1).to(x.dtype)
+        return torch.cat((x[..., 13:d0], d), -1)
+
+    return rest
+
+
+def z_dynamics(model: DynamicsModel, layout: Layout, dt: float, drift_mean: Tensor | None = None) -> Callable[[Tensor, Tensor], Tensor]:
     """``f(x_t, t)`` of the augmented vector: ``s_{t+1} = f(s_t, u_t) (+ beta_t)`` (eqs.
-    5-7), every other block carried unchanged (random walks)."""
+    5-7), controls and bias carried unchanged (random walks), the drift ``a delta^k_t +
+    (1 - a) mu^k`` (``a = layout.drift_decay``; 1, a random walk, is the paper's eq. 9;
+    ``drift_mean`` mu (K, 3), read at every call, so EM may update it in place)."""
+    rest = _carried(layout, drift_mean)
 
     def f(x: Tensor, t: Tensor) -> Tensor:
         b = x[..., 17:23] if layout.bias else None
-        return torch.cat((model.step(x[..., :13], x[..., 13:17], dt, t, b), x[..., 13:]), -1)
+        return torch.cat((model.step(x[..., :13], x[..., 13:17], dt, t, b), rest(x)), -1)
 
     return f
 
@@ -111,7 +132,7 @@ def z_dynamics(model: DynamicsModel, layout: Layout, dt: float) -> Callable[[Ten
 ATTITUDE = slice(6, 9)  # the tangent entries where boxplus is not addition
 
 
-def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
+def z_jacobian(model: DynamicsModel, layout: Layout, dt: float, drift_mean: Tensor | None = None):
     """The ``jacobian`` hook of :func:`~.extended.linearize_dynamics` for
     :func:`z_dynamics`: the same ``(f(x_a), r0, E_a)`` from the block structure of
     z and the crude model's native central differences, or None where those cannot
@@ -125,14 +146,16 @@ def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
 
         state rows:  position, velocity, rates  -[A B G];
                      attitude  M [A B G]_att,  M = d/de log((q_f exp(e))^-1 q_b) at 0
-        control, bias and drift rows: -I on their own columns (random walks; only
-                     the 12 state rows are returned),
+        control and bias rows: -I on their own columns (random walks), drift rows -a I
+                     (``carry``; only the 12 state rows are returned),
 
     with phi = log(q_f^-1 q_b), the SO(3) Jacobian ``M = -J_l^{-1}(phi)``
     (:func:`heli_torch.state.step_residual_rows`; D_c, the inverse right Jacobian,
     comes from :func:`heli_torch.state.retraction_jacobian`). The generic path differentiates the whole
     augmented step in 22 directions by forward mode: ~10x slower on the airshow."""
     from ..dynamics.fast import fast_kernel
+
+    f_rest = _carried(layout, drift_mean)
 
     def jac(x_a: Tensor, x_b: Tensor, t: Tensor):
         if x_a.ndim != 2 or x_a.device.type != "cpu" or model.state_dim != 13:
@@ -147,7 +170,7 @@ def z_jacobian(model: DynamicsModel, layout: Layout, dt: float):
             return None
         fs, A, Bm = lin[:3]
         ABG = torch.cat((A, Bm) if bias is None else (A, Bm, lin[3]), -1)  # (T-1, 12, k)
-        fa = torch.cat((fs, x_a[:, 13:]), -1)
+        fa = torch.cat((fs, f_rest(x_a)), -1)
         r0 = z_boxminus(x_b, fa)
         Es = step_residual_rows(ABG, r0[:, ATTITUDE])  # r0's attitude: log(q_f^-1 q_b)
         if not torch.isfinite(Es).all():  # |phi| = pi exactly
@@ -226,8 +249,11 @@ def learn_trajectory(
     S = cfg.max_step
     if (lengths > T).any():
         raise ValueError(f"learn_trajectory: demos longer than the hidden trajectory T={T}; raise factor")
-    layout = Layout(K, cfg.bias, cfg.drift)
+    # the drift's decay per hidden step (1: the paper's random walk; cfg.drift_tau)
+    decay = 1.0 if cfg.drift_tau is None else math.exp(-dt_h / cfg.drift_tau)
+    layout = Layout(K, cfg.bias, cfg.drift, decay)
     n = layout.dim
+    carry = layout.carry(dtype, dev)
 
     model_objective = None
     if cfg.learn_model:  # the model step: maximum likelihood of the demos as flights (model_learning)
@@ -250,6 +276,8 @@ def learn_trajectory(
         q_diag.append(_diag_var(cfg.sigma_bias, dtype, dev))
     if cfg.drift:
         sigma_drift = cfg.sigma_drift if cfg.drift_rate is None else cfg.drift_rate * math.sqrt(dt_h)
+        if decay < 1.0:  # the exact step of d delta = -delta / tau dt + drift_rate dW: same rate, spread rate sqrt(tau / 2)
+            sigma_drift *= math.sqrt((1.0 - decay**2) * cfg.drift_tau / 2.0 / dt_h)
         q_diag.append(_diag_var([sigma_drift] * 3 * K, dtype, dev))
     Q = torch.diag(torch.cat(q_diag))
     rows = OBS_DIM if cfg.bias else 16
@@ -266,12 +294,18 @@ def learn_trajectory(
     if cfg.drift:
         floors["drift"] = torch.diagonal(Q)[layout.D(0)] * cfg.noise_floor
     y_floor = torch.diagonal(Sigma_y) * cfg.noise_floor
+    # the drift's first value: N(0, prior_drift^2); for a drift that reverts, no wider than
+    # its stationary spread about mu (drift_rate^2 tau / 2), else a start far from mu and
+    # its decay toward mu are free motion that a trend in the demos' positions exploits
+    prior_drift_var = cfg.prior_drift**2
+    if cfg.drift and decay < 1.0:
+        prior_drift_var = min(prior_drift_var, float(torch.diagonal(Q)[layout.D(0)][0]) / (1.0 - decay**2))
     P0 = torch.diag(
         torch.cat(
             [
                 torch.full((16,), cfg.prior_state**2, dtype=dtype, device=dev),
                 torch.full((6 if cfg.bias else 0,), cfg.prior_bias**2, dtype=dtype, device=dev),
-                torch.full((3 * K if cfg.drift else 0,), cfg.prior_drift**2, dtype=dtype, device=dev),
+                torch.full((3 * K if cfg.drift else 0,), prior_drift_var, dtype=dtype, device=dev),
             ]
         )
     )
@@ -301,12 +335,15 @@ def learn_trajectory(
         raise ValueError(f"smoother must be 'auto', 'information' or 'parallel', got {cfg.smoother!r}")
     use_info = cfg.smoother == "information" or (cfg.smoother == "auto" and dev.type == "cpu")
     method = "information" if use_info else "parallel"
-    f_z = z_dynamics(model, layout, dt_h)
+    drift_mean = state.new_zeros(K, 3)  # mu^k of a drift that reverts (M-step below)
+    if resume is not None and "drift_mean" in resume:
+        drift_mean.copy_(resume["drift_mean"])
+    f_z = z_dynamics(model, layout, dt_h, drift_mean)
     # the E-step's smoother outputs in two reused buffers (EM keeps only its latest result)
     from ._kalman_native import SmootherWorkspace
 
     workspace = SmootherWorkspace() if use_info else None
-    z_jac = z_jacobian(model, layout, dt_h)
+    z_jac = z_jacobian(model, layout, dt_h, drift_mean)
     x_init0 = pack(z_init0, layout)[0]
 
     def e_step(z: HiddenTrajectory, slots, passes: int = 1):
@@ -323,7 +360,7 @@ def learn_trajectory(
             r = extended_smoother_information(
                 f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
                 iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
-                jacobian=z_jac, retraction_jacobian=retraction_jacobian, workspace=workspace,
+                jacobian=z_jac, retraction_jacobian=retraction_jacobian, workspace=workspace, carry=carry,
             )  # fmt: skip
         return r, r.observations.extra
 
@@ -362,6 +399,18 @@ def learn_trajectory(
             if per_demo:
                 scale = demo_noise_scales(obs, sm.mean, sm.cov, Sigma_y, scale, rows, moments=Sk)
         z = z_lin.boxplus(sm.mean, layout)
+        if layout.drift and decay < 1.0:
+            # mu^k: the time average of demo k's drift (posterior mean; the drift is linear
+            # in z). Deviation from the M-step's maximiser, sum_t E[delta_{t+1} - a
+            # delta_t] / ((1 - a)(T - 1)) = mean_t delta_t + (delta_T - delta_0) /
+            # ((1 - a)(T - 1)): for tau near the flight's length (1 - a)(T - 1) ~ 1, and
+            # the end-to-end change then moves mu by its own size at every iteration
+            # (airshow, tau 120 s: 3.42 m against 2.75 with the random walk).
+            # Centred over the demos: a common offset of every demo cannot be told from
+            # the trajectory's position, and left in mu it runs away (a decay toward mu is
+            # free motion, so each iteration's drifts start further from it).
+            dbar = z.drift.mean(1)
+            drift_mean.copy_(dbar - dbar.mean(0))
         timings["mstep"] += time.perf_counter() - t0
         # ---------------- alignment step and closed-form d
         t0 = time.perf_counter()
@@ -404,6 +453,7 @@ def learn_trajectory(
                 "z": {"state": z.state, "action": z.action, "bias": z.bias, "drift": z.drift},
                 "tau": tau, "log_d": log_d, "Q": Q, "Sigma_y": Sigma_y, "iteration": it,
                 "objective": objective, "history": history, "T": T, "K": K, "converged": converged, "demo_scale": scale,
+                "drift_mean": drift_mean.clone(),
             }  # fmt: skip
             callback(it, {**rec, "z": z, "tau": tau, "sigma_y": torch.diagonal(Sigma_y).sqrt(), "checkpoint": ckpt})
         if converged:

@@ -244,6 +244,7 @@ def linearize_dynamics(
     curved: slice | None = None,
     jacobian: "DynamicsJacobian | None" = None,
     retraction_jacobian: "RetractionJacobian | None" = None,
+    carry: Tensor | None = None,
 ) -> TangentDynamics:
     """The tangent dynamics ``dx_{t+1} = F_t dx_t + c_t + D_t^{-1} w_t`` about ``nominal
     (*B, T, nx)`` (module docstring), all t at once.
@@ -275,6 +276,11 @@ def linearize_dynamics(
             Jacobian of SO(3), :func:`heli_torch.state.retraction_jacobian`); it gives D_c
             (and D0 in :func:`linearize_prior`) instead of forward mode, which costs
             ~50 ms per call on tiny inputs.
+        carry: (n,) the diagonal of F on the entries the shortcuts take as carried (the
+            columns after ``active``, and the rows after a ``jacobian``'s r): entry i is
+            ``x_{t+1,i} = carry_i x_{t,i} + w``, ``E = -carry_i`` there. None: 1 (random
+            walks). Trajectory learning's mean-reverting drift has ``a < 1``
+            (:meth:`~.trajectory.Layout.carry`).
 
     Returns:
         :class:`TangentDynamics`.
@@ -288,7 +294,11 @@ def linearize_dynamics(
         raise ValueError(f"active: expected 1..{n} tangent entries, got {active!r}")
     x_a, x_b = nominal[..., :-1, :], nominal[..., 1:, :]
     t1 = torch.arange(T - 1, device=nominal.device).expand(*batch, T - 1)
+    if carry is not None and carry.shape != (n,):
+        raise ValueError(f"carry: expected shape ({n},), got {tuple(carry.shape)}")
     eye_p = torch.eye(n - k, dtype=nominal.dtype, device=nominal.device)
+    if carry is not None:
+        eye_p = torch.diag(carry[k:].to(nominal.dtype))
     if boxplus is None:
         if nx != n:
             raise ValueError(f"nominal: plain vectors need nx = n = {n}, got {nx}")
@@ -313,13 +323,16 @@ def linearize_dynamics(
     # (the carried entries k.. of E: -I on their own rows, the promise of ``active``)
     Di = torch.linalg.inv(Dc)
     # (written into fresh tensors from sources that are not modified afterwards: autograd)
-    r = Ea.shape[-2]  # < n: rows r.. of E are -I on their own columns (random walks)
+    r = Ea.shape[-2]  # < n: rows r.. of E are -carry (-I) on their own columns (random walks)
     if not (r == n or cs.stop <= r <= k):
         raise ValueError(f"jacobian: E_a must have all {n} rows, or r rows with {cs.stop} <= r <= active = {k}; got {r}")
     F = Ea.new_zeros(*Ea.shape[:-2], n, n)
     F[..., :r, :k] = -Ea
     if r < n:
-        F[..., r:, r:].diagonal(dim1=-2, dim2=-1).fill_(1.0)
+        if carry is None:
+            F[..., r:, r:].diagonal(dim1=-2, dim2=-1).fill_(1.0)
+        else:
+            F[..., r:, r:].diagonal(dim1=-2, dim2=-1).copy_(carry[r:].to(F.dtype).expand(*F.shape[:-2], n - r))
     elif k < n:
         F[..., k:, k:] = eye_p
     F[..., cs, :k] = -small_matmul(Di, Ea[..., cs, :])
@@ -475,6 +488,7 @@ def extended_smoother_information(
     jacobian: "DynamicsJacobian | None" = None,
     retraction_jacobian: "RetractionJacobian | None" = None,
     workspace=None,
+    carry: Tensor | None = None,
 ) -> ExtendedSmootherResult:
     """Iterated extended smoother with the observations in information form (module
     docstring): per linearisation, :func:`linearize_dynamics` and :func:`linearize_prior`
@@ -486,7 +500,7 @@ def extended_smoother_information(
         observe: ``observe(xbar (T, nx)) -> InformationObservations`` at that nominal.
         x0: (nx,) prior mean; P0: (n, n); Q: (T-1|1, n, n) process noise of w_t.
         nominal: (T, nx) first linearisation point, T >= 2.
-        boxplus, boxminus, active, curved, jacobian, retraction_jacobian: as
+        boxplus, boxminus, active, curved, jacobian, retraction_jacobian, carry: as
             :func:`linearize_dynamics`.
         iterations, tol: as :func:`extended_smoother`.
         method: ``"information"`` (:func:`~.kalman.information_smoother`, native on
@@ -515,7 +529,7 @@ def extended_smoother_information(
     for it in range(1, iterations + 1):
         t0 = clock()
         dyn = linearize_dynamics(f, nominal, Q, boxplus, boxminus, active=active, curved=curved, jacobian=jacobian,
-                                 retraction_jacobian=retraction_jacobian)  # fmt: skip
+                                 retraction_jacobian=retraction_jacobian, carry=carry)  # fmt: skip
         m0, P0t = linearize_prior(x0, P0, nominal[0], boxplus, boxminus, curved=curved, retraction_jacobian=retraction_jacobian)
         t1 = clock()
         obs = observe(nominal)

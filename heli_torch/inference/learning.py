@@ -54,6 +54,7 @@ class EStepInputs:
     x_init0: Tensor
     slots: SlotData
     priors: list
+    drift_mean: Tensor | None = None  # (K, 3) mu^k of a drift that reverts (layout.drift_decay < 1); None: 0
 
 
 def _observe(inp: EStepInputs, Sigma_y: Tensor):
@@ -72,7 +73,7 @@ def _observe(inp: EStepInputs, Sigma_y: Tensor):
 def _ops(model: DynamicsModel, inp: EStepInputs):
     from .em import ATTITUDE, z_boxminus, z_boxplus, z_dynamics
 
-    return z_dynamics(model, inp.layout, inp.dt), z_boxplus, z_boxminus, ATTITUDE
+    return z_dynamics(model, inp.layout, inp.dt, inp.drift_mean), z_boxplus, z_boxminus, ATTITUDE
 
 
 def marginal_log_likelihood(
@@ -91,6 +92,7 @@ def marginal_log_likelihood(
     r = extended_smoother_information(
         f, _observe(inp, Sigma_y), inp.x_init0, P0, Q[None], inp.nominal, boxplus=plus, boxminus=minus,
         iterations=1, tol=0.0, active=inp.layout.base, curved=curved, method=method,
+        carry=inp.layout.carry(inp.nominal.dtype, inp.nominal.device),
     )  # fmt: skip
     return r.log_likelihood
 
@@ -122,7 +124,8 @@ def expected_log_likelihood(
     :func:`marginal_log_likelihood`, with the same gradient when q is the posterior
     at those parameters (Fisher's identity)."""
     f, plus, minus, curved = _ops(model, inp)
-    dyn = linearize_dynamics(f, inp.nominal, Q[None], plus, minus, active=inp.layout.base, curved=curved)
+    dyn = linearize_dynamics(f, inp.nominal, Q[None], plus, minus, active=inp.layout.base, curved=curved,
+                             carry=inp.layout.carry(inp.nominal.dtype, inp.nominal.device))  # fmt: skip
     m0, P0t = linearize_prior(inp.x_init0, P0, inp.nominal[0], plus, minus, curved=curved)
     obs = _observe(inp, Sigma_y)(inp.nominal)
     mean, cov, cross = (x.detach() for x in posterior)

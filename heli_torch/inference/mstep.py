@@ -273,10 +273,10 @@ def process_second_moment(
         E[e_t e_t^T] = (m_{t+1} - F m_t - c)(.)^T + P_{t+1} - F C_t^T - C_t F^T + F P_t F^T,
 
     ``C_t = Cov(dx_{t+1}, dx_t)``. ``dyn_rows = r``: only the first r rows of every F_t
-    differ from the identity's (trajectory learning: the state block; the rest are
-    random walks), so with ``F = [Fs; 0 I]``, ``F X = [Fs X; X_{r:}]`` and ``F P F^T =
-    [[Fs P Fs^T, (Fs P)_{:, r:}], [., P_{r:, r:}]]``: the products cost r/n of the dense
-    ones (same sums to rounding). ``dyn_cols = k`` (with ``dyn_rows``): those rows are
+    are not diagonal (trajectory learning: the state block; the rest are random walks,
+    or the drift's ``a delta_t``), so with ``F = [Fs; 0 A]``, ``A = diag(a_t)`` read off
+    F, ``F X = [Fs X; A X_{r:}]`` and ``F P F^T = [[Fs P Fs^T, (Fs P)_{:, r:} A], [.,
+    A P_{r:, r:} A]]``: the products cost r/n of the dense ones (same sums to rounding). ``dyn_cols = k`` (with ``dyn_rows``): those rows are
     zero after their first k columns (the state does not depend on the drift), so
     ``Fs X = Fs_{:, :k} X_{:k}``. ``D (T-1, kc, kc)`` on ``curved``: the noise map of
     :class:`~.extended.TangentDynamics` (identity elsewhere), applied per t on the rows
@@ -298,21 +298,24 @@ def process_second_moment(
         r = dyn_rows
         k = n if dyn_cols is None else dyn_cols
         Fs = F[:, :r, :k]  # (T-1, r, k): the rest of F's first r rows is 0
+        # the rows after r: diag(a_t) (a = 1: random walks; a < 1: a drift that reverts)
+        a = F[:, r:, r:].diagonal(dim1=-2, dim2=-1)  # (T-1, n-r)
+        walk = bool((a == 1).all())
         m0 = mean[:-1]
-        res = mean[1:] - torch.cat(((Fs @ m0[:, :k, None])[..., 0], m0[:, r:]), 1) - c
+        res = mean[1:] - torch.cat(((Fs @ m0[:, :k, None])[..., 0], m0[:, r:] if walk else a * m0[:, r:]), 1) - c
         P = cov[:-1]
         FsP = Fs @ P[:, :k]  # (T-1, r, n)
-        Psum = P.sum(0)
-        top = FsP.sum(0)  # (F P F^T)[:r, :] before the [:r, :r] block
-        blk = (FsP[..., :k] @ Fs.transpose(-1, -2)).sum(0)
-        FPF = torch.cat((torch.cat((blk, top[:, r:]), 1), torch.cat((top[:, r:].T, Psum[r:, r:]), 1)), 0)
+        top = FsP.sum(0) if walk else torch.cat((FsP[..., :r], FsP[..., r:] * a[:, None, :]), -1).sum(0)
+        blk = (FsP[..., :k] @ Fs.transpose(-1, -2)).sum(0)  # (F P F^T)[:r, :r]
+        Pr = P[:, r:, r:].sum(0) if walk else (P[:, r:, r:] * a[:, :, None] * a[:, None, :]).sum(0)
+        FPF = torch.cat((torch.cat((blk, top[:, r:]), 1), torch.cat((top[:, r:].T, Pr), 1)), 0)
         Ct = cross.transpose(-1, -2)
-        Csum = Ct.sum(0)
-        FC = torch.cat(((Fs @ Ct[:, :k]).sum(0), Csum[r:]), 0)
+        Cr = Ct[:, r:].sum(0) if walk else (a[:, :, None] * Ct[:, r:]).sum(0)
+        FC = torch.cat(((Fs @ Ct[:, :k]).sum(0), Cr), 0)
         S = res.T @ res + cov[1:].sum(0) - FC - FC.T + FPF
 
-        def FT(X):  # X F^T = [X_{:, :k} Fs^T, X_{:, r:}]
-            return torch.cat((X[..., :k] @ Fs.transpose(-1, -2), X[..., r:]), -1)
+        def FT(X):  # X F^T = [X_{:, :k} Fs^T, X_{:, r:} diag(a)]
+            return torch.cat((X[..., :k] @ Fs.transpose(-1, -2), X[..., r:] if walk else X[..., r:] * a[:, None, :]), -1)
     if D is None:
         return S
     cs = curved

@@ -8,7 +8,9 @@ mean demo length, factor 2 by default as in the paper)::
     s_{t+1}       = f(s_t, u_t) + beta_t + eps^(z)     (eq. 5-6; beta adds to the accelerations)
     u_{t+1}       = u_t + eps^(u)                       (footnote 1)
     beta_{t+1}    = beta_t + eps^(beta)                 (eq. 7, slow random walk)
-    delta^k_{t+1} = delta^k_t + eps^(delta)             (eq. 9, drift of demo k, position only)
+    delta^k_{t+1} = a delta^k_t + (1-a) mu^k + eps^(delta)  (eq. 9, drift of demo k, position
+                                                          only; a = exp(-dt_h / drift_tau), a = 1 the
+                                                          paper's walk; mu^k its mean offset)
     rho_t         = kappa(z_t) + omega                  (eq. 8, prior knowledge)
     y^k_j         = z_{tau^k_j} + (delta^k, 0) + eps^(y)  (eq. 10; states, controls)
     gamma^k_j     = beta_{tau^k_j} + eps^(gamma)        (the "observed bias")
@@ -110,6 +112,16 @@ class TrajectoryLearningConfig:
     # such pilots allow (bench_trajectory ablation in the README).
     sigma_drift: float = 0.01
     drift_rate: float | None = 0.2
+    # Deviation: the drift's time constant (s). The paper's drift is a random walk
+    # (null), whose spread grows without bound, sqrt(t) drift_rate: over a long maneuver
+    # it can take up any slow position error, and EM then shrinks the position noise
+    # below the sensor's. A pilot flies relative to the ground, so his wander reverts:
+    # with tau, delta_{t+1} = a delta_t + (1 - a) mu + eps, a = exp(-dt_h / tau): the same
+    # short-term rate, a stationary spread drift_rate sqrt(tau / 2) about mu, each demo's
+    # own mean offset (its drift's time average, centred over the demos, every
+    # iteration). Off by default: on random-walk drifts (the hard family, the foreign
+    # demos) it costs more than it gains (README, "A drift that reverts").
+    drift_tau: float | None = None
     sigma_obs_state: Sequence[float] = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.1, 0.1, 0.1, 0.3, 0.3, 0.3)
     sigma_obs_control: float = 0.1
     sigma_obs_bias: Sequence[float] = (2.0, 2.0, 3.0, 5.0, 5.0, 5.0)
@@ -157,6 +169,8 @@ class TrajectoryLearningConfig:
                 raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.drift_rate is not None and not self.drift_rate > 0:
             raise ValueError(f"drift_rate must be null or > 0 (m/sqrt(s)), got {self.drift_rate}")
+        if self.drift_tau is not None and not self.drift_tau > 0:
+            raise ValueError(f"drift_tau must be null or > 0 (s), got {self.drift_tau}")
         if int(self.factor) < 1 or int(self.max_step) < 1:
             raise ValueError(f"factor and max_step must be integers >= 1, got {self.factor}, {self.max_step}")
         if int(self.model_iters) < 1 or int(self.model_em_iters) < 1:
@@ -170,6 +184,9 @@ class Layout:
     n_demos: int
     bias: bool = True
     drift: bool = True
+    # a of delta_{t+1} = a delta_t + eps: 1 for the paper's random walk, exp(-dt_h /
+    # tau) for a drift that reverts to 0 with time constant tau (TrajectoryLearningConfig.drift_tau)
+    drift_decay: float = 1.0
 
     S = slice(0, 12)
     U = slice(12, 16)
@@ -190,6 +207,15 @@ class Layout:
     @property
     def dim(self) -> int:
         return self.base + (3 * self.n_demos if self.drift else 0)
+
+    def carry(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
+        """``(dim,)``: the diagonal of F_t on the blocks that only carry themselves
+        (controls and bias: 1, random walks; drift: ``drift_decay``), the ``carry`` of
+        :func:`~.extended.linearize_dynamics`. The 12 state entries are 1 (unused: the
+        dynamics fill those rows)."""
+        c = torch.ones(self.dim, dtype=dtype, device=device)
+        c[self.base :] = self.drift_decay
+        return c
 
 
 @dataclass
