@@ -139,10 +139,15 @@ KERNELS: dict[str, Kernel] = {
         "lqr", ("lqr.c",), (), ("-O2", "-ffp-contract=off"),
         {f"backward_{s}": (None, [_I] * 5 + [_D] + [_P] * 10) for s in ("f64", "f32")},
     ),
+    # -mtune=generic on the native target: GCC's Zen 3 tuning (what -march=native implies
+    # there) made the smoother 1.2x slower than the same AVX2 code tuned generically,
+    # the x86-64-v3 build (36.9-37.3 against 30.6-31.0 us per step, AMD EPYC; README
+    # "Kalman smoother")
     "kalman": Kernel(
         "kalman", ("kalman.c",), ("kalman_impl.h",), ("-O3", "-fno-math-errno", "-funroll-loops"),
         {**{f"info_smoother_{s}": (None, [_I] * 3 + [_P] * 14) for s in ("f64", "f32")},
          "kalman_vector_bytes": (_I, [])},
+        native_flags=("-mtune=generic",),
     ),  # fmt: skip
     "align": Kernel(
         "align", ("align.c",), ("align_impl.h",), ("-O3", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"),

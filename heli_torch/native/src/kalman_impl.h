@@ -30,11 +30,22 @@ static inline void SUF(rowsum4)(int ld, int jv0, int je, int k0, int k1, const R
             e0 = LDV(init + j + VL); e1 = LDV(init + ld + j + VL);
             e2 = LDV(init + 2 * ld + j + VL); e3 = LDV(init + 3 * ld + j + VL);
         }
-        for (int k = k0; k < k1; k++) {
-            const VEC b = LDV(M + k * ld + j), g = LDV(M + k * ld + j + VL);
-            const REAL x0 = sign * a0[k * ck], x1 = sign * a1[k * ck], x2 = sign * a2[k * ck], x3 = sign * a3[k * ck];
-            c0 += x0 * b; c1 += x1 * b; c2 += x2 * b; c3 += x3 * b;
-            e0 += x0 * g; e1 += x1 * g; e2 += x2 * g; e3 += x3 * g;
+        /* the sign as two loops, not a multiply per coefficient (c - x b is c + (-x) b
+           exactly): a broadcast straight from memory, one instruction less each */
+        if (sign > 0) {
+            for (int k = k0; k < k1; k++) {
+                const VEC b = LDV(M + k * ld + j), g = LDV(M + k * ld + j + VL);
+                const REAL x0 = a0[k * ck], x1 = a1[k * ck], x2 = a2[k * ck], x3 = a3[k * ck];
+                c0 += x0 * b; c1 += x1 * b; c2 += x2 * b; c3 += x3 * b;
+                e0 += x0 * g; e1 += x1 * g; e2 += x2 * g; e3 += x3 * g;
+            }
+        } else {
+            for (int k = k0; k < k1; k++) {
+                const VEC b = LDV(M + k * ld + j), g = LDV(M + k * ld + j + VL);
+                const REAL x0 = a0[k * ck], x1 = a1[k * ck], x2 = a2[k * ck], x3 = a3[k * ck];
+                c0 -= x0 * b; c1 -= x1 * b; c2 -= x2 * b; c3 -= x3 * b;
+                e0 -= x0 * g; e1 -= x1 * g; e2 -= x2 * g; e3 -= x3 * g;
+            }
         }
         STV(out + j, c0); STV(out + ld + j, c1); STV(out + 2 * ld + j, c2); STV(out + 3 * ld + j, c3);
         STV(out + j + VL, e0); STV(out + ld + j + VL, e1);
@@ -46,10 +57,16 @@ static inline void SUF(rowsum4)(int ld, int jv0, int je, int k0, int k1, const R
             c0 = LDV(init + j); c1 = LDV(init + ld + j);
             c2 = LDV(init + 2 * ld + j); c3 = LDV(init + 3 * ld + j);
         }
-        for (int k = k0; k < k1; k++) {
-            const VEC b = LDV(M + k * ld + j);
-            c0 += (sign * a0[k * ck]) * b; c1 += (sign * a1[k * ck]) * b;
-            c2 += (sign * a2[k * ck]) * b; c3 += (sign * a3[k * ck]) * b;
+        if (sign > 0) {
+            for (int k = k0; k < k1; k++) {
+                const VEC b = LDV(M + k * ld + j);
+                c0 += a0[k * ck] * b; c1 += a1[k * ck] * b; c2 += a2[k * ck] * b; c3 += a3[k * ck] * b;
+            }
+        } else {
+            for (int k = k0; k < k1; k++) {
+                const VEC b = LDV(M + k * ld + j);
+                c0 -= a0[k * ck] * b; c1 -= a1[k * ck] * b; c2 -= a2[k * ck] * b; c3 -= a3[k * ck] * b;
+            }
         }
         STV(out + j, c0); STV(out + ld + j, c1); STV(out + 2 * ld + j, c2); STV(out + 3 * ld + j, c3);
     }
@@ -100,7 +117,8 @@ static int SUF(chol_upper)(int n, int ld, const REAL *restrict A, REAL *restrict
             const REAL d = (REAL)sqrt((double)s);
             for (int j = j0; j < i + r; j++) ur[j] = 0;
             ur[i + r] = d;
-            for (int j = i + r + 1; j < n; j++) ur[j] /= d;
+            const REAL di = 1 / d;
+            for (int j = i + r + 1; j < n; j++) ur[j] *= di;
         }
     }
     for (; i < n; i++) {
@@ -123,17 +141,19 @@ static void SUF(solve_ut)(int n, int ld, const REAL *restrict U, REAL *restrict 
     int i = 0;
     for (; i + 4 <= n; i += 4) {
         const REAL *u = U + i;  /* u[k * ld + r] = U[k, i + r] */
-        const REAL d0 = U[i * ld + i], d1 = U[(i + 1) * ld + i + 1];
-        const REAL d2 = U[(i + 2) * ld + i + 2], d3 = U[(i + 3) * ld + i + 3];
+        /* the pivots' reciprocals: a multiply per element instead of a division (a
+           division costs 4-5 multiplies' issue slots; the result moves by <= 1 ulp) */
+        const REAL d0 = 1 / U[i * ld + i], d1 = 1 / U[(i + 1) * ld + i + 1];
+        const REAL d2 = 1 / U[(i + 2) * ld + i + 2], d3 = 1 / U[(i + 3) * ld + i + 3];
         REAL *x = X + i * ld;
         /* the sums over k < i: two vectors per row at a time (8 sums in registers) */
         SUF(rowsum4)(ld, 0, ld, 0, i, u, ld, 1, -1, X, x, x);
         for (int j = 0; j < ld; j += VL) {  /* then the 4 x 4 triangle */
             VEC a0 = LDV(x + j), a1 = LDV(x + ld + j), a2 = LDV(x + 2 * ld + j), a3 = LDV(x + 3 * ld + j);
-            a0 /= d0;
-            a1 -= u[i * ld + 1] * a0; a1 /= d1;
-            a2 -= u[i * ld + 2] * a0; a2 -= u[(i + 1) * ld + 2] * a1; a2 /= d2;
-            a3 -= u[i * ld + 3] * a0; a3 -= u[(i + 1) * ld + 3] * a1; a3 -= u[(i + 2) * ld + 3] * a2; a3 /= d3;
+            a0 *= d0;
+            a1 -= u[i * ld + 1] * a0; a1 *= d1;
+            a2 -= u[i * ld + 2] * a0; a2 -= u[(i + 1) * ld + 2] * a1; a2 *= d2;
+            a3 -= u[i * ld + 3] * a0; a3 -= u[(i + 1) * ld + 3] * a1; a3 -= u[(i + 2) * ld + 3] * a2; a3 *= d3;
             STV(x + j, a0); STV(x + ld + j, a1); STV(x + 2 * ld + j, a2); STV(x + 3 * ld + j, a3);
         }
     }
@@ -148,15 +168,15 @@ static void SUF(solve_u)(int n, int ld, const REAL *restrict U, REAL *restrict X
     for (; i >= 3; i -= 4) {
         const int i0 = i - 3;
         const REAL *u0 = U + i0 * ld, *u1 = u0 + ld, *u2 = u1 + ld, *u3 = u2 + ld;
-        const REAL d0 = u0[i0], d1 = u1[i0 + 1], d2 = u2[i0 + 2], d3 = u3[i0 + 3];
+        const REAL d0 = 1 / u0[i0], d1 = 1 / u1[i0 + 1], d2 = 1 / u2[i0 + 2], d3 = 1 / u3[i0 + 3];
         REAL *x = X + i0 * ld;
         SUF(rowsum4)(ld, 0, ld, i + 1, n, u0, 1, ld, -1, X, x, x);  /* the sums over k > i */
-        for (int j = 0; j < ld; j += VL) {  /* then the 4 x 4 triangle */
+        for (int j = 0; j < ld; j += VL) {  /* then the 4 x 4 triangle (reciprocals as in solve_ut) */
             VEC a0 = LDV(x + j), a1 = LDV(x + ld + j), a2 = LDV(x + 2 * ld + j), a3 = LDV(x + 3 * ld + j);
-            a3 /= d3;
-            a2 -= u2[i] * a3; a2 /= d2;
-            a1 -= u1[i] * a3; a1 -= u1[i - 1] * a2; a1 /= d1;
-            a0 -= u0[i] * a3; a0 -= u0[i - 1] * a2; a0 -= u0[i - 2] * a1; a0 /= d0;
+            a3 *= d3;
+            a2 -= u2[i] * a3; a2 *= d2;
+            a1 -= u1[i] * a3; a1 -= u1[i - 1] * a2; a1 *= d1;
+            a0 -= u0[i] * a3; a0 -= u0[i - 1] * a2; a0 -= u0[i - 2] * a1; a0 *= d0;
             STV(x + j, a0); STV(x + ld + j, a1); STV(x + 2 * ld + j, a2); STV(x + 3 * ld + j, a3);
         }
     }
