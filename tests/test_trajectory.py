@@ -246,6 +246,44 @@ def test_information_and_parallel_smoothers_learn_the_same_trajectory():
         learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(smoother="magic"))
 
 
+def test_float32_parallel_smoother_is_recovered_not_passed_over():
+    """The GPU's path, float32 through the parallel (covariance-form) smoother: on a 3 s
+    synthetic flight its combined covariances lose positive definiteness from EM
+    iteration 2 or 3 (a Cholesky failure, which used to end learning). Those E-steps are
+    redone by the information smoother and say so in the history; the trajectory is
+    then as good as float64's."""
+    s = make_synthetic(duration=3.0, n_demos=4, seed=5)
+    cfg = dict(max_iters=10)
+    ref = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(**cfg))
+    f32 = torch.float32
+    res = learn_trajectory(s.state.to(f32), s.action.to(f32), s.lengths, 1 / s.fps, CrudeModel(dtype=f32),
+                           TrajectoryLearningConfig(**cfg, dtype=f32, smoother="parallel"))  # fmt: skip
+    redone = [h["iteration"] for h in res.history if h.get("smoother_fallback") == "information"]
+    assert redone, "the scenario no longer exercises the fallback"
+    assert all(h["smoother_ok"] for h in res.history)
+    e_ref = aligned_error(ref.state, s.truth_state)["rms_pos"]
+    e32 = aligned_error(res.state.double(), s.truth_state)["rms_pos"]
+    assert e32 < 1.1 * e_ref + 0.005, (e32, e_ref)
+
+
+def test_rounded_cholesky_recovers_rounding_not_indefiniteness():
+    """``_cholesky_rounded``: a covariance PSD in exact arithmetic whose smallest
+    eigenvalue rounding pushed just below 0 is factorised (``S + delta I``, delta at
+    the rounding level); a truly indefinite matrix is still refused."""
+    from heli_torch.inference.linear_gaussian import _cholesky_rounded
+
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(6, 3, generator=g, dtype=torch.float64)
+    S = (A @ A.T).float()  # rank 3: eigenvalues 0 in exact arithmetic
+    S = S - 1e-6 * torch.eye(6)  # rounding-level negative
+    assert torch.linalg.cholesky_ex(S).info != 0
+    L, ok = _cholesky_rounded(S[None])
+    assert bool(ok.all())
+    assert (L[0] @ L[0].T - S).abs().max() < 1e-3 * S.diagonal().max()
+    bad = torch.diag(torch.tensor([1.0, -0.5, 1.0]))
+    assert not bool(_cholesky_rounded(bad[None])[1].all())
+
+
 def test_float32_path_runs(synthetic):
     s = make_synthetic(duration=2.0, n_demos=2, seed=7)
     cfg = TrajectoryLearningConfig(max_iters=3, dtype=torch.float32)

@@ -343,6 +343,7 @@ def learn_trajectory(
     from ._kalman_native import SmootherWorkspace
 
     workspace = SmootherWorkspace() if use_info else None
+    fallbacks: list[bool] = []  # set by an E-step whose parallel smoother was redone by the information one
     z_jac = z_jacobian(model, layout, dt_h, drift_mean)
     x_init0 = pack(z_init0, layout)[0]
 
@@ -356,12 +357,24 @@ def learn_trajectory(
             o = build_observations(unpack(x, layout, z), slots, layout, L_y, priors)
             return InformationObservations(o.J, o.h, o.yy, o.rows.sum(), o.logdet_R, o)
 
-        with torch.no_grad():  # EM's own passes are not differentiated (learning.py is)
-            r = extended_smoother_information(
-                f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
-                iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=method, timings=timings,
-                jacobian=z_jac, retraction_jacobian=retraction_jacobian, workspace=workspace, carry=carry,
-            )  # fmt: skip
+        def run(how: str):
+            with torch.no_grad():  # EM's own passes are not differentiated (learning.py is)
+                return extended_smoother_information(
+                    f_z, observe, x_init0, P0, Q[None], pack(z, layout), boxplus=z_boxplus, boxminus=z_boxminus,
+                    iterations=passes, tol=0.0, active=layout.base, curved=ATTITUDE, method=how, timings=timings,
+                    jacobian=z_jac, retraction_jacobian=retraction_jacobian, workspace=workspace, carry=carry,
+                )  # fmt: skip
+
+        r = run(method)
+        if method == "parallel" and not bool(r.ok):
+            # The parallel scan works in covariance form, and in float32 its combined
+            # covariances can lose positive definiteness (filtered covariances with
+            # eigenvalues of -4 against +5 on a 3 s synthetic flight, iteration 2); the
+            # information form factorises I + U J U^T, positive definite by construction.
+            # So the E-step is recovered by the sequential information smoother, and the
+            # iteration's record says so (``smoother_fallback``).
+            r = run("information")
+            fallbacks.append(True)
         return r, r.observations.extra
 
     for it in range(start_it, cfg.max_iters):
@@ -374,7 +387,9 @@ def learn_trajectory(
         if per_demo:
             slots.w = slots.w / scale[None, :]
         passes = 1 + (cfg.relinearize_first if it == 0 else 0)
+        fallbacks.clear()
         er, obs = e_step(z, slots, passes)
+        fell_back = bool(fallbacks)
         _check_smoother(er, it)
         sm, dyn = er.linear, er.dynamics
         z_lin = unpack(er.nominal, layout, z)  # the last linearisation point
@@ -443,6 +458,8 @@ def learn_trajectory(
             "iteration": it, "objective": obj, "loglik": loglik, "tau_changed": changed,
             "smoother_ok": bool(er.ok), "linearizations": int(er.iterations), "elapsed": time.perf_counter() - t_start,
         }  # fmt: skip
+        if fell_back:
+            rec["smoother_fallback"] = "information"
         history.append(rec)
         converged = False
         if it + 1 >= cfg.min_iters and len(objective) >= 2:

@@ -193,3 +193,32 @@ def _cholesky(S: Tensor) -> tuple[Tensor, Tensor]:
     symmetrisation is needed) and a bool ``ok`` per matrix."""
     L, info = torch.linalg.cholesky_ex(S)
     return L, info == 0
+
+
+def _cholesky_rounded(S: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`_cholesky` of a covariance that is positive semi-definite in exact
+    arithmetic but may not be after rounding (a predicted covariance ``F P F^T + Q``
+    whose P came from the covariance-form update ``P - W^T W``: in float32 its
+    smallest eigenvalues come out at -1e-6 against a largest of 2, six roundings of
+    the largest). Where the plain factorisation fails, ``S + delta I`` is factorised,
+    ``delta = 8 n eps max_i S_ii``, at most 3 times with delta 100x larger each time: a
+    change at the rounding level of S, which the factor is used to solve against (the
+    RTS gain). ``ok`` is False only where even the largest delta failed."""
+    L, info = torch.linalg.cholesky_ex(S)
+    ok = info == 0
+    if bool(ok.all()):
+        return L, ok
+    n = S.shape[-1]
+    scale = torch.diagonal(S, dim1=-2, dim2=-1).abs().amax(-1, keepdim=True)[..., None]
+    eye = torch.eye(n, dtype=S.dtype, device=S.device)
+    delta = 8 * n * torch.finfo(S.dtype).eps
+    for _ in range(3):
+        bad = ~ok
+        L2, info2 = torch.linalg.cholesky_ex(S + (delta * scale) * eye)
+        fix = bad & (info2 == 0)
+        L = torch.where(fix[..., None, None], L2, L)
+        ok = ok | fix
+        if bool(ok.all()):
+            break
+        delta *= 100
+    return L, ok

@@ -58,6 +58,7 @@ from .linear_gaussian import (
     LinearGaussianSSM,
     SmootherResult,
     _cholesky,
+    _cholesky_rounded,
     _gaussian_loglik,
     _prepare,
     _sym,
@@ -357,7 +358,7 @@ def _blocked_smoother(p, L: int):
         Pp = _mm_add(FP, F_.mT, Q_)
         mp = _mm_add(F_, m, c_)
         # smoother element of t-1 (fixed below at t = 0, t = T and past T)
-        Lp, okp = _cholesky(Pp)
+        Lp, okp = _cholesky_rounded(Pp)  # for the RTS gain only
         G = torch.linalg.solve_triangular(Lp.mT, torch.linalg.solve_triangular(Lp, FP, upper=False), upper=True).mT
         for lst, x in zip(sm, (G, m - G @ mp, P - G @ FP)):
             lst.append(x)
@@ -483,7 +484,7 @@ def parallel_smoother(
         Pf = _sym(Pf)  # the combines keep symmetry only up to rounding
         if T > 1:
             # smoother elements with the RTS gains G_t = P_t F_t^T P_{t+1|t}^{-1}
-            Lp, okg = _cholesky(P_pred[..., 1:, :, :])
+            Lp, okg = _cholesky_rounded(P_pred[..., 1:, :, :])
             FPn = FP[..., 1:, :, :]
             G = torch.linalg.solve_triangular(Lp.mT, torch.linalg.solve_triangular(Lp, FPn, upper=False), upper=True).mT
             ok = ok & okg.reshape(*okg.shape[:-1], -1).all(-1)

@@ -507,6 +507,10 @@ def run_train(cfg: dict) -> dict:
         fits = _demo_report(demos, learned)
     t_learn = time.perf_counter() - t0
     bar.close()
+    redone = [h["iteration"] for h in learned.history if "smoother_fallback" in h]
+    if redone:
+        print(f"train: the parallel smoother lost positive definiteness in EM iterations {redone} ({lcfg.dtype}); "
+              "those E-steps were redone by the information smoother (summary.json history: smoother_fallback)")
     K = len(demos)
 
     fps = demos.fps * lcfg.factor
