@@ -154,22 +154,43 @@ def test_em_records_the_smoother_status_every_iteration():
     assert res.history[0]["linearizations"] == 4 and res.history[1]["linearizations"] == 1
 
 
-@pytest.mark.parametrize("smoother", ["information", "parallel"])
-def test_em_raises_when_the_smoother_fails(monkeypatch, smoother):
+@pytest.mark.parametrize("smoother,failing", [("information", ("information_smoother",)),
+                                              ("parallel", ("kalman_smoother", "information_smoother"))])
+def test_em_raises_when_the_smoother_fails(monkeypatch, smoother, failing):
     """A failed factorisation is a clear error, never passed over: the smoother is made
-    to report failure (ok=False) exactly as a lost positive definiteness does."""
+    to report failure (ok=False) exactly as a lost positive definiteness does (the
+    parallel one, and the information smoother that would redo its E-step)."""
     from heli_torch.dynamics import CrudeModel
     from heli_torch.inference import extended
     from heli_torch.inference.em import learn_trajectory
     from heli_torch.inference.trajectory import TrajectoryLearningConfig
 
-    name = "information_smoother" if smoother == "information" else "kalman_smoother"
-    real = getattr(extended, name)
-    monkeypatch.setattr(extended, name, lambda *a, **k: real(*a, **k)._replace(ok=torch.tensor(False)))
+    for name in failing:
+        real = getattr(extended, name)
+        monkeypatch.setattr(extended, name, lambda *a, _real=real, **k: _real(*a, **k)._replace(ok=torch.tensor(False)))
     s = _small_demos()
     with pytest.raises(RuntimeError, match="factorisation failed at iteration 0"):
         learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(),
                          TrajectoryLearningConfig(max_iters=2, smoother=smoother))  # fmt: skip
+
+
+def test_em_redoes_a_failed_parallel_e_step_with_the_information_smoother(monkeypatch):
+    """A parallel E-step that reports failure is redone by the information smoother
+    (which factorises I + U J U^T, positive definite by construction), and the
+    iteration's record says so; the result is the information smoother's."""
+    from heli_torch.dynamics import CrudeModel
+    from heli_torch.inference import extended
+    from heli_torch.inference.em import learn_trajectory
+    from heli_torch.inference.trajectory import TrajectoryLearningConfig
+
+    s = _small_demos()
+    args = (s.state, s.action, s.lengths, 1 / s.fps, CrudeModel())
+    ref = learn_trajectory(*args, TrajectoryLearningConfig(max_iters=2, smoother="information"))
+    real = extended.kalman_smoother
+    monkeypatch.setattr(extended, "kalman_smoother", lambda *a, **k: real(*a, **k)._replace(ok=torch.tensor(False)))
+    res = learn_trajectory(*args, TrajectoryLearningConfig(max_iters=2, smoother="parallel"))
+    assert [h.get("smoother_fallback") for h in res.history] == ["information"] * len(res.history)
+    torch.testing.assert_close(res.state, ref.state, rtol=1e-8, atol=1e-8)
 
 
 @pytest.mark.parametrize("bias,drift,soft", [(True, True, False), (False, True, True), (True, False, False)])
