@@ -9,6 +9,7 @@ import json
 import os
 import stat
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -237,6 +238,33 @@ def test_native_is_picked_where_it_is_faster():
             pytest.skip(f"{name}: {c['why']}")
         assert c["use"] in ("native", "torch") and c["native_s"] > 0 and c["torch_s"] > 0
         assert (c["use"] == "native") == (c["native_s"] <= c["torch_s"])
+
+
+def test_every_kernels_probe_module_registers_its_probe():
+    for name, kernel in native.KERNELS.items():
+        if name == "tiny":
+            continue
+        assert kernel.probe_module, f"{name}: no probe_module"
+        __import__(kernel.probe_module)
+        assert name in native._probes, f"{kernel.probe_module} does not register a probe for {name!r}"
+
+
+@needs_cc
+def test_a_choice_asked_before_the_glue_is_imported_is_measured(tmp_path):
+    """A fresh process that asks the dispatcher first, before any smoother call imported
+    the smoother's glue (bench_smoother.py did): the choice is measured, not "native, no
+    probe registered" kept for the process."""
+    code = (
+        "import sys\nfrom heli_torch import native\n"
+        "assert 'heli_torch.inference._kalman_native' not in sys.modules\n"
+        "c = native.choice('kalman')\nprint(c['why'])\nassert 'native_s' in c and 'torch_s' in c, c\n"
+    )
+    env = {**os.environ, "HELI_TORCH_CACHE": str(tmp_path / "cache")}
+    for k in ("HELI_TORCH_NATIVE", "HELI_TORCH_NO_KERNELS", "HELI_TORCH_NATIVE_TARGET"):
+        env.pop(k, None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.startswith("measured"), r.stdout
 
 
 # ----------------------------------------------------------------------------- the targets

@@ -65,6 +65,7 @@ import atexit
 import contextlib
 import ctypes
 import hashlib
+import importlib
 import json
 import os
 import shutil
@@ -105,7 +106,10 @@ class Kernel:
     """One native library: its C sources (and the headers they include) in ``src/``,
     optimisation flags, link libraries, ctypes signatures ``{name: (restype, argtypes)}``.
     ``variants``: extra (flags, libs) tried in order until one builds (e.g. with glibc's
-    vector math library first, without it second)."""
+    vector math library first, without it second). ``probe_module``: the module that
+    registers the kernel's dispatcher probe (:func:`register_probe`), imported by
+    :func:`choice` if the probe is not registered yet (the kernels' Python glue is
+    imported lazily, so the first ``choice`` may come before it)."""
 
     name: str
     sources: tuple[str, ...]
@@ -115,6 +119,7 @@ class Kernel:
     variants: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (((), ("-lm",)),)
     native_flags: tuple[str, ...] = ()  # added for the native target only
     text: str | None = None  # the C source itself instead of ``sources`` (see :func:`load_source`)
+    probe_module: str | None = None
 
 
 def _align_signatures():
@@ -134,10 +139,12 @@ KERNELS: dict[str, Kernel] = {
         {**{f"rollout_{s}": (None, [_I] * 8 + [_D] * 2 + [_P] * 13) for s in ("f64", "f32")},
          **{f"linearize_{s}": (None, [_I] * 7 + [_D] * 3 + [_P] * 9) for s in ("f64", "f32")},
          **{f"step_{s}": (None, [_I] * 5 + [_D] * 2 + [_P] * 5) for s in ("f64", "f32")}},
+        probe_module="heli_torch.dynamics.fast",
     ),  # fmt: skip
     "lqr": Kernel(
         "lqr", ("lqr.c",), (), ("-O2", "-ffp-contract=off"),
         {f"backward_{s}": (None, [_I] * 5 + [_D] + [_P] * 10) for s in ("f64", "f32")},
+        probe_module="heli_torch.control._native",
     ),
     # -mtune=generic on the native target: GCC's Zen 3 tuning (what -march=native implies
     # there) made the smoother 1.2x slower than the same AVX2 code tuned generically,
@@ -148,12 +155,14 @@ KERNELS: dict[str, Kernel] = {
         {**{f"info_smoother_{s}": (None, [_I] * 3 + [_P] * 14) for s in ("f64", "f32")},
          "kalman_vector_bytes": (_I, [])},
         native_flags=("-mtune=generic",),
+        probe_module="heli_torch.inference._kalman_native",
     ),  # fmt: skip
     "align": Kernel(
         "align", ("align.c",), ("align_impl.h",), ("-O3", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"),
         _align_signatures(),
         variants=((("-DHT_MVEC",), ("-lm", "-lmvec")), ((), ("-lm",))),
         native_flags=("-mprefer-vector-width=512",),
+        probe_module="heli_torch.inference._align_kernels",
     ),
 }
 
@@ -628,6 +637,11 @@ def choice(name: str, target: str | None = None) -> dict:
         path, ckey = _choices_file(), _choice_key(name, tgt)
         entry = _read_choices(path).get(ckey) if path is not None else None
         if not (isinstance(entry, dict) and entry.get("use") in ("native", "torch")):
+            if name not in _probes and KERNELS[name].probe_module:
+                # its glue registers the probe on import: without this, a choice asked
+                # before that import (bench_smoother.py asked before the first smoother
+                # call) was "native, no probe registered", kept for the process
+                importlib.import_module(KERNELS[name].probe_module)
             probe = _probes.get(name)
             if probe is None:
                 entry = {"use": "native", "why": "no probe registered"}
