@@ -40,20 +40,20 @@ def run_diagnose(cfg: dict) -> dict:
     from heli_torch.discrepancy import SelectionOptions, discover, write_report
     from heli_torch.discrepancy.replay import EnvError
     from heli_torch.discrepancy.report import summary_lines
-    model = cfg.get("model") or {}
+    model = cfg["model"]
     src = model["source"]  # one of identify, file, sim, env (DiagnoseModel checks it)
-    sel = cfg.get("selection") or {}
+    sel = cfg["selection"] or {}
     known = set(vars(SelectionOptions()))
     if set(sel) - known:
         raise CommandError(f"selection: unknown option(s) {sorted(set(sel) - known)}; valid: {sorted(known)}")
     env_spec = None
     if src == "env":
-        env_spec = dict(cfg.get("env") or {})
+        env_spec = dict(cfg["env"])
         if not env_spec.get("id"):
             raise CommandError("model.source=env needs env.id=ID (a gymnasium env of the project's conventions)")
     if src == "file" and not model.get("params"):
         raise CommandError("model.source=file needs model.params=PATH (a crude-parameter JSON)")
-    out = prepare_out_dir(cfg["out_dir"], overwrite=bool(cfg.get("overwrite", False)))
+    out = prepare_out_dir(cfg["out_dir"], overwrite=bool(cfg["overwrite"]))
     root = cfg["data"]["root"]
     truth = None
     if root is None:
@@ -90,7 +90,7 @@ def run_diagnose(cfg: dict) -> dict:
     refit = model.get("refit")
     try:
         d = discover(states, actions, dt, lengths, baseline_params=params, holdout=float(cfg["holdout"]),
-                     horizon_s=float(cfg["horizon_s"]), candidates=cfg.get("candidates"),
+                     horizon_s=float(cfg["horizon_s"]), candidates=cfg["candidates"],
                      options=SelectionOptions(**sel), refit=None if refit is None else bool(refit), env=env_spec)  # fmt: skip
     except EnvError as e:
         raise CommandError(str(e)) from None
@@ -98,7 +98,7 @@ def run_diagnose(cfg: dict) -> dict:
         raise CommandError(str(e)) from None
     d.extra["data"] = {"root": None if root is None else str(root), "demo_effects": truth,
                        "frames": int(torch.as_tensor(lengths).sum())}
-    report = write_report(d, out, figures=bool(cfg.get("figures", True)))
+    report = write_report(d, out, figures=bool(cfg["figures"]))
     print("\n".join(summary_lines(report)))
     if truth is not None:
         found = [f["effect"] for f in report["findings"]]
@@ -107,7 +107,7 @@ def run_diagnose(cfg: dict) -> dict:
         from heli_torch.discrepancy.augmented_env import register_augmented_env, write_augmented_env
 
         p = write_augmented_env(out / "augmented_env.json", env_spec, d.augmented)
-        aug_id = str(cfg.get("augmented_env_id") or f"{env_spec['id'].rsplit('-v', 1)[0]}-Augmented-v0")
+        aug_id = str(cfg["augmented_env_id"] or f"{env_spec['id'].rsplit('-v', 1)[0]}-Augmented-v0")
         register_augmented_env(aug_id)
         report["augmented_env"] = {"path": str(p), "id": aug_id}
         if d.extra.get("env_deterministic") is False:

@@ -377,29 +377,29 @@ def run_eval(cfg: dict) -> dict:
     from ..models.local import LocalModelConfig, fit_local_models, load_local_models, save_local_models
     from .config import EvalConfig, typed
 
-    cfg = asdict(typed(EvalConfig, cfg, "eval"))
+    cfg = asdict(typed(EvalConfig, cfg, "eval"))  # every key present, at the schema's defaults: no fallbacks below
     dtype = torch.float64
-    torch.set_num_threads(int(cfg.get("threads") or 1))
+    torch.set_num_threads(int(cfg["threads"] or 1))
     rows = _rows(cfg)
-    refits = int(cfg.get("refits", 1) or 0)
-    out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
-    learned_dir = cfg.get("learned")
+    refits = int(cfg["refits"] or 0)
+    out = prepare_out_dir(cfg["out_dir"], bool(cfg["overwrite"]))
+    learned_dir = cfg["learned"]
     if learned_dir is None:
         from .train import run_train
 
         learned_dir = out / "learned"
         if not (learned_dir / "trajectory" / "meta" / "info.json").exists():
             print(f"eval: no learned= given: learning a flip first into {learned_dir}")
-            tcfg = dict(cfg.get("train") or {})
+            tcfg = dict(cfg["train"] or {})
             tcfg.update(out_dir=str(learned_dir), resume=True)
             run_train(tcfg)
     learned_dir = Path(learned_dir).expanduser().resolve()
-    dt_c = float((cfg.get("control") or {}).get("dt", ControlOptions.dt))
+    dt_c = float(cfg["control"]["dt"])
     L = load_learned(learned_dir, dt_c, dtype)
-    env = make_env(dict(cfg.get("env") or {}))
-    seed = int(cfg.get("seed", 0))
+    env = make_env(dict(cfg["env"]))
+    seed = int(cfg["seed"])
     crude = L.crude_model(dtype)
-    if (cfg.get("model") or {}).get("params"):  # e.g. diagnose.py's augmented model, against the learned dir's crude one
+    if cfg["model"]["params"]:  # e.g. diagnose.py's augmented model, against the learned dir's crude one
         from .train import load_dynamics
 
         crude = load_dynamics({"params": cfg["model"]["params"]}, dtype, hidden_states=True)
@@ -484,10 +484,10 @@ def run_eval(cfg: dict) -> dict:
     metrics = {
         "learned": str(learned_dir),
         "task": L.task,
-        "env": dict(cfg.get("env") or {"id": "HeliTorch-v0"}),
+        "env": dict(cfg["env"]),
         "env_dt_s": flights[final].dt,
         "control_dt_s": dt_c,
-        "horizon_steps": int((cfg.get("control") or {}).get("horizon", ControlOptions.horizon)),
+        "horizon_steps": int(cfg["control"]["horizon"]),
         "seed": seed,
         "rows": results,
         "final": final,
