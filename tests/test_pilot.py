@@ -18,7 +18,8 @@ from heli_torch.dynamics.crude import DEFAULT_PARAMS
 from heli_torch.geometry import quat_exp, quat_mul, quat_angle_between, quat_rotate
 from heli_torch.sim import HeliSim, SimConfig
 from heli_torch.sim.fly import FlightResult, fly, intended_trajectory, position_rms, quiet_config
-from heli_torch.sim.maneuvers import MANEUVERS, K_INV, K_UP, get_maneuver
+from heli_torch.sim.maneuvers import MANEUVERS, get_maneuver
+from heli_torch.sim.reference import K_INV, K_UP
 from heli_torch.sim.pilot import HumanPilot, LawState, PerfectPilot, PilotGains, pilot_action
 from heli_torch.state import GRAVITY
 
