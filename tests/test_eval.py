@@ -190,4 +190,8 @@ def test_autorotation_names_an_unknown_row_or_option_before_touching_anything(tm
         run_autorotation({"learned": str(tmp_path / "none"), "out_dir": str(out), "rows": ["rotor_local", "bogus"]})
     with pytest.raises(CommandError, match=r"local_models: unknown \['sigma'\]"):
         run_autorotation({"learned": str(tmp_path / "none"), "out_dir": str(out), "local_models": {"sigma": 1.0}})
+    with pytest.raises(CommandError, match=r"autorotation: .*rotor_wieght"):  # a misspelled option: the schema refuses it
+        run_autorotation({"learned": str(tmp_path / "none"), "out_dir": str(out), "rotor_wieght": 0.1})
+    with pytest.raises(CommandError, match=r"learned=DIR is required"):
+        run_autorotation({"out_dir": str(out)})
     assert not out.exists()

@@ -255,43 +255,49 @@ def run_autorotation(cfg: dict) -> dict:
     from ..data import load_demos, read_ground_truth, truth_paths
     from ..models.local import LocalModelConfig
     from .common import CommandError, prepare_out_dir, write_json
-    from .config import ControlOptions
+    from dataclasses import asdict
+
+    from .config import AutorotationConfig, typed
     from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
 
-    want = list(cfg.get("rows") or ROWS)
+    cfg = asdict(typed(AutorotationConfig, cfg, "autorotation"))  # every key present: no fallbacks below
+    for key in ("learned", "out_dir"):
+        if cfg[key] is None:
+            raise CommandError(f"autorotation: {key}=DIR is required")
+    want = list(cfg["rows"] or ROWS)
     bad = [r for r in want if r not in ROWS]
     if bad:
         raise CommandError(f"rows: unknown {bad}; expected some of {list(ROWS)}")
-    lm_cfg = dict(cfg.get("local_models") or {})
+    lm_cfg = dict(cfg["local_models"])
     fields = sorted(LocalModelConfig.__dataclass_fields__)
     if set(lm_cfg) - set(fields):
         raise CommandError(f"local_models: unknown {sorted(set(lm_cfg) - set(fields))}; expected some of {fields}")
     dtype = torch.float64
-    torch.set_num_threads(int(cfg.get("threads") or 1))
-    out = prepare_out_dir(cfg["out_dir"], bool(cfg.get("overwrite", False)))
-    dt_c = float((cfg.get("control") or {}).get("dt", ControlOptions.dt))
+    torch.set_num_threads(int(cfg["threads"] or 1))
+    out = prepare_out_dir(cfg["out_dir"], bool(cfg["overwrite"]))
+    dt_c = float(cfg["control"]["dt"])
     L = load_learned(Path(cfg["learned"]).expanduser().resolve(), dt_c, dtype)
     demos, tau = L.aligned_demos(dtype)
     root = L.demos_root()
     if demos.rotor_speed is None:
         raise CommandError(f"{root}: the demos record no observation.rotor_speed; the rotor-speed model needs it")
     crude = L.crude_model(dtype)
-    ident_root = cfg.get("identification")
+    ident_root = cfg["identification"]
     sysid = demos if ident_root is None else load_demos(Path(ident_root).expanduser(), dtype=dtype)
     if sysid.rotor_speed is None:
         raise CommandError(f"identification={ident_root}: the recordings hold no observation.rotor_speed")
     model14, ident, _ = identify_rotor_model(sysid.state, sysid.action, sysid.rotor_speed.double(), sysid.lengths, sysid.fps, crude,
-                                             scale=str(cfg.get("rotor_scale", "all")), fit_rows=str(cfg.get("rotor_fit_rows", "rotor+thrust")))  # fmt: skip
+                                             scale=str(cfg["rotor_scale"]), fit_rows=str(cfg["rotor_fit_rows"]))  # fmt: skip
     cut = engine_cut_frames(demos.rotor_speed.double(), demos.lengths, demos.fps)
     T = L.x.shape[0]
     om_ref = rotor_speed_reference(demos.rotor_speed.double(), demos.lengths, tau, T,
-                                   smooth_steps=float(cfg.get("rotor_reference_smooth_s", 0.5)) / L.dt_hidden)  # fmt: skip
+                                   smooth_steps=float(cfg["rotor_reference_smooth_s"]) / L.dt_hidden)  # fmt: skip
     cut_steps = torch.stack([tau[k, int(c)] for k, c in enumerate(cut) if c >= 0])
     t_cut = int(math.ceil(float(cut_steps.median()) / L.stride))  # control step of the cut
     x14 = torch.cat((L.x, om_ref[:, None]), -1)[:: L.stride][t_cut:]
     xr13, ur = L.xr[t_cut:], L.ur[t_cut:]
-    env = make_env(dict(cfg.get("env") or {}))
-    seed = int(cfg.get("seed", 0))
+    env = make_env(dict(cfg["env"]))
+    seed = int(cfg["seed"])
     intended = None
     if truth_paths(root)[0].exists():
         truth, meta = read_ground_truth(root)
@@ -301,7 +307,7 @@ def run_autorotation(cfg: dict) -> dict:
         intended = intended[max(0, int(ci)) :]
     rows = {}
     w = _weights(cfg, dtype)
-    rw = float(cfg.get("rotor_weight", 0.0))
+    rw = float(cfg["rotor_weight"])
     Q14 = torch.block_diag(w["Q"], torch.tensor([[rw]], dtype=dtype))
     w14 = {**w, "Q": Q14, "Q_terminal": 10 * Q14}
     dur = (x14.shape[0] - 1) * dt_c
@@ -336,8 +342,8 @@ def run_autorotation(cfg: dict) -> dict:
         "rotor_params": {n: float(ident.params[n]) for n in ROTOR_PARAM_NAMES},
         "rotor_stderr": {n: float(ident.stderr[n]) for n in ROTOR_PARAM_NAMES},
         "rotor_weight": rw,
-        "rotor_scale": str(cfg.get("rotor_scale", "all")),
-        "rotor_fit_rows": str(cfg.get("rotor_fit_rows", "rotor+thrust")),
+        "rotor_scale": str(cfg["rotor_scale"]),
+        "rotor_fit_rows": str(cfg["rotor_fit_rows"]),
         "rows": rows,
     }
     if 14 in local:  # the local models' collective coefficient, by phase of the reference

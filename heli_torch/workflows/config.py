@@ -22,7 +22,7 @@ from typing import Any, Dict, List, Optional
 
 from .common import CommandError
 
-__all__ = ["TrainConfig", "DatasetOptions", "ModelOptions", "EvalConfig", "DiagnoseConfig", "typed", "register", "SCHEMAS"]
+__all__ = ["TrainConfig", "DatasetOptions", "ModelOptions", "EvalConfig", "AutorotationConfig", "DiagnoseConfig", "typed", "register", "SCHEMAS"]
 
 
 @dataclass
@@ -125,6 +125,27 @@ class EvalConfig:
     model: EvalModelOptions = field(default_factory=EvalModelOptions)
     control: ControlOptions = field(default_factory=ControlOptions)
     train: Optional[Dict[str, Any]] = None  # train.py options when learned is null (checked by TrainConfig then)
+
+
+@dataclass
+class AutorotationConfig:
+    """The options of :func:`heli_torch.workflows.autorotation.run_autorotation` (called by
+    ``benchmarks/bench_autorotation.py``; see its docstring)."""
+
+    learned: Optional[str] = None  # a train.py output dir learned from autorotation demos (required)
+    out_dir: Optional[str] = None  # required
+    overwrite: bool = False
+    seed: int = 0
+    threads: Optional[int] = 1
+    control: ControlOptions = field(default_factory=ControlOptions)
+    rows: Optional[List[str]] = None  # null = every row of autorotation.ROWS
+    rotor_weight: float = 0.0  # cost per (rad/s)^2 of rotor-speed error
+    rotor_scale: str = "all"  # all | thrust
+    rotor_fit_rows: str = "rotor+thrust"
+    rotor_reference_smooth_s: float = 0.5
+    local_models: Dict[str, Any] = field(default_factory=dict)  # LocalModelConfig fields
+    env: EnvOptions = field(default_factory=EnvOptions)
+    identification: Optional[str] = None  # recordings with rotor speed for the rotor model; null = the demos
 
 
 @dataclass
