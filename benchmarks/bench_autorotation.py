@@ -3,7 +3,7 @@
 
     .venv/bin/python benchmarks/bench_autorotation.py [--data outputs/bench_demos]
         [--out outputs/bench_autorotation] [--n-demos 10] [--seed 1] [--flight-seed 0]
-        [--rotor-weight 0] [--fit-rows rotor+thrust] [--rotor-scale all]
+        [--rotor-weight 0] [--fit-rows rotor+thrust] [--rotor-scale all] [--alignment-drift estimate]
 
 Steps (every input is a recording; the ground-truth sidecar scores only):
 
@@ -13,7 +13,8 @@ Steps (every input is a recording; the ground-truth sidecar scores only):
    present;
 2. the demos that end in a hard ground contact are left out, detected from the
    recordings (:func:`heli_torch.workflows.autorotation.crash_free_episodes`);
-3. ``train.py`` on the others (``dataset.episodes=[...]``);
+3. ``train.py`` on the others (``dataset.episodes=[...]``, ``learning.alignment_drift=estimate``:
+   see ``--alignment-drift``);
 4. :func:`heli_torch.workflows.autorotation.run_autorotation`: the 14-D model's rotor
    row and heave row identified on the identification flights' engine-off frames, the
    rotor-speed reference from the aligned demos, and four flights from the engine cut:
@@ -91,6 +92,11 @@ def main() -> None:
                     help="the single 14-D model: s scales every control term (survey eq. 12) or the thrust only")
     ap.add_argument("--fit-rows", default="rotor+thrust", choices=("rotor", "rotor+thrust"),
                     help="rows of the 14-D model from the engine-off identification flights")
+    ap.add_argument("--alignment-drift", default="estimate", choices=("centered", "estimate", "none"),
+                    help="train.py's learning.alignment_drift. The default here is the paper's view (estimate), not "
+                         "train.py's default (centered). In the steady glide only the altitude tells time, and with the "
+                         "centered view the pilots' altitude errors read as timing: the 14-D local controller then "
+                         "crashes in 3 of 3 flight seeds (README \"Autorotation\")")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     demos, sysid = a.data / "autorotation", a.data / "autorotation_sysid"
@@ -103,10 +109,11 @@ def main() -> None:
     d = load_demos(demos)
     keep = crash_free_episodes(d.state.double(), d.lengths)
     print(f"demos: {len(d)}, crash-free by their recordings: {keep}")
-    learned = a.out / "learned"
+    learned = a.out / f"learned_{a.alignment_drift}"
     if not (learned / "summary.json").exists():
         _sh(["train.py", f"dataset.root={demos}", "dataset.episodes=[" + ",".join(str(d.episode_index[k]) for k in keep) + "]",
-             f"out_dir={learned}", "progress=false", "resume=true"], a.out / "train.log")  # fmt: skip
+             f"out_dir={learned}", "progress=false", "resume=true", f"learning.alignment_drift={a.alignment_drift}"],
+            a.out / f"train_{a.alignment_drift}.log")  # fmt: skip
     r = run_autorotation({"learned": str(learned), "out_dir": str(a.out / "fly"), "overwrite": True, "seed": a.flight_seed,
                           "control": {"dt": 0.05, "horizon": 40}, "identification": str(sysid), "rotor_scale": a.rotor_scale,
                           "rotor_fit_rows": a.fit_rows, "rotor_weight": a.rotor_weight})  # fmt: skip
@@ -134,6 +141,7 @@ def main() -> None:
     print(f"rotor model (identification flights): {r['rotor_params']}")
     sens = collective_sensitivity(demos)
     r["true_collective_sensitivity"] = sens
+    r["alignment_drift"] = a.alignment_drift
     (a.out / f"autorotation_seed{a.flight_seed}.json").write_text(json.dumps(r, indent=1, default=str) + "\n")
     print(f"true dOmegadot/du4 along the demos (simulator, ground truth): glide {sens['glide']:+.1f}, flare {sens['flare']:+.1f} "
           f"(rad/s^2 per unit collective; medians of {sens['n_glide']} / {sens['n_flare']} points); "

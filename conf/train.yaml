@@ -27,7 +27,7 @@ model:
   #       with a warning when it predicts the demos 3x worse than a model identified on them; null: XCell defaults
   params: auto
   ident_root: null    # identification flights (a dataset) for params=auto, instead of the demos
-  rotor: false        # the rotor-speed extension (needs observation.rotor_speed)
+  rotor: false        # true is refused: trajectory learning is 13-state; the rotor-speed model is heli_torch.workflows.autorotation's
   learn: false        # true: learn the crude model's parameters from the demos (maximum likelihood of each demo as a flight with its recorded
                       #       controls, EM through the extended smoother, from least squares on the demos; README "model learning"),
                       #       then the trajectory with it; written to out_dir/model.json (identify's format)

@@ -163,7 +163,7 @@ REFUSED = {
     "learning.drift_tau=0": ({"learning": {"drift_tau": 0.0}}, "drift_tau"),
     "learning.init_step_probs": ({"learning": {"init_step_probs": [1.0, 0.0]}}, "init_step_probs"),
     "dtype=float16": ({"dtype": "float16"}, "dtype"),
-    "model.rotor=true without rotor speed": ({"model": {"rotor": True}}, "rotor"),
+    "model.rotor=true": ({"model": {"rotor": True}}, "13-state crude model"),  # refused before the data is read, rotor speed or not
     "model.params=missing": ({"model": {"params": "no/such/model.json"}}, "model.json"),
     "model.residual without model.learn": ({"model": {"residual": 8}}, "model.learn=true"),
     "priors=unknown set": ({"priors": "no_such_set"}, "no_such_set"),

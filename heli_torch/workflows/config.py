@@ -44,7 +44,7 @@ class ModelOptions:
 
     params: Optional[str] = "auto"  # auto | a parameter JSON | null (XCell defaults)
     ident_root: Optional[str] = None  # identification flights for params=auto
-    rotor: bool = False  # the rotor-speed extension (needs observation.rotor_speed)
+    rotor: bool = False  # true is refused (trajectory learning is 13-state); the rotor-speed model: heli_torch.workflows.autorotation
     learn: bool = False  # learn the crude model's parameters from the demos as flights, then the trajectory (README "Model learning")
     residual: int = 0  # with learn: H > 0 adds a neural residual (13 -> H -> 6) learned with them (heli_torch.dynamics.residual)
 

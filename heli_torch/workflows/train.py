@@ -435,6 +435,12 @@ def run_train(cfg: dict) -> dict:
         raise CommandError(f"dataset.keep_best must be null or a positive number of demos, got {ds.keep_best!r}")
     if ds.keep_best is not None and c.resume:
         raise CommandError("dataset.keep_best and resume=true do not go together (the checkpoint holds the second run's demos)")
+    if c.model.rotor:
+        # (it used to go on, and with rotor-speed demos end in an IndexError in the first
+        # bias prediction: the 14-state model was handed 13-state hidden states)
+        raise CommandError("model.rotor=true: trajectory learning's hidden state is the 13-state crude model's and carries no "
+                           "rotor speed; the 14-state rotor-speed model is identified and flown from a learned trajectory by "
+                           "heli_torch.workflows.autorotation (benchmarks/bench_autorotation.py). Leave model.rotor=false")
     learning_config(c.learning, None, dtype)  # reject bad options before creating anything
     lm_cfg = _local_model_config(c.local_models)
     out = prepare_out_dir(c.out_dir, c.overwrite, c.resume, CHECKPOINT)
