@@ -631,17 +631,18 @@ def choice(name: str, target: str | None = None) -> dict:
     key = (name, tgt)
     if key in _choices:
         return _choices[key]
+    if name not in _probes and KERNELS[name].probe_module:
+        # its glue registers the probe on import: without this, a choice asked before that
+        # import (bench_smoother.py asked before the first smoother call) was "native, no
+        # probe registered", kept for the process. Imported outside the lock, so that an
+        # import running in another thread cannot wait on it.
+        importlib.import_module(KERNELS[name].probe_module)
     with _lock:
         if key in _choices:
             return _choices[key]
         path, ckey = _choices_file(), _choice_key(name, tgt)
         entry = _read_choices(path).get(ckey) if path is not None else None
         if not (isinstance(entry, dict) and entry.get("use") in ("native", "torch")):
-            if name not in _probes and KERNELS[name].probe_module:
-                # its glue registers the probe on import: without this, a choice asked
-                # before that import (bench_smoother.py asked before the first smoother
-                # call) was "native, no probe registered", kept for the process
-                importlib.import_module(KERNELS[name].probe_module)
             probe = _probes.get(name)
             if probe is None:
                 entry = {"use": "native", "why": "no probe registered"}
