@@ -297,6 +297,10 @@ def test_bad_inputs_raise_clear_errors():
         learn_trajectory(s.state[..., :12], s.action, s.lengths, 0.02)
     with pytest.raises(ValueError, match="fewer than 2 frames"):
         learn_trajectory(s.state, s.action, torch.tensor([1, 5]), 0.02)
+    from heli_torch.dynamics import CrudeModel
+
+    with pytest.raises(ValueError, match="13-state one, got state_dim 14"):  # used to end in an IndexError
+        learn_trajectory(s.state, s.action, s.lengths, 0.02, model=CrudeModel(rotor=True, dtype=torch.float64))
     with pytest.raises(ValueError, match="prior kind"):
         Prior("hover_here")
     with pytest.raises(ValueError, match="unknown field"):

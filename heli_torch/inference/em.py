@@ -239,6 +239,9 @@ def learn_trajectory(
     lengths = torch.as_tensor(lengths, device=dev).long()
     _check_inputs(state, action, lengths)
     model = model if model is not None else CrudeModel(dtype=dtype).to(dev)
+    if getattr(model, "state_dim", 13) != 13:  # the hidden state is the 13-state layout (Layout.base)
+        raise ValueError(f"learn_trajectory: the model must be a 13-state one, got state_dim {model.state_dim} "
+                         f"({type(model).__name__}; a rotor-speed model cannot carry a hidden trajectory here)")
     timings = {"linearize": 0.0, "observations": 0.0, "smoother": 0.0, "mstep": 0.0, "alignment": 0.0}
     t_start = time.perf_counter()
 

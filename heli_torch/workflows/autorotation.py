@@ -251,12 +251,11 @@ def run_autorotation(cfg: dict) -> dict:
     default the demos: engine-off flights with an excited collective identify it far
     better than demos, whose pilot moves the collective *because of* the rotor speed)."""
     import math
+    from dataclasses import asdict
 
     from ..data import load_demos, read_ground_truth, truth_paths
     from ..models.local import LocalModelConfig
     from .common import CommandError, prepare_out_dir, write_json
-    from dataclasses import asdict
-
     from .config import AutorotationConfig, typed
     from .evaluate import _weights, fly, load_learned, make_env, make_controller, score_flight
 

@@ -357,8 +357,6 @@ def learnable_model(model, lcfg: TrajectoryLearningConfig, demos, residual: int 
 
     if type(model) is not CrudeModel:
         raise CommandError(f"model.learn=true learns the crude model's parameters; the selected model is a {type(model).__name__}")
-    if model.rotor:
-        raise CommandError("model.learn=true learns the 13-state crude model; model.rotor=true is not supported")
     if int(demos.lengths.min()) < 3:
         raise CommandError(f"model.learn=true needs demos of at least 3 frames, got lengths {demos.lengths.tolist()}")
     start = identify(demos.state, demos.action, demos.dt, demos.lengths).params
