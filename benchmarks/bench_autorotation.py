@@ -92,11 +92,12 @@ def main() -> None:
                     help="the single 14-D model: s scales every control term (survey eq. 12) or the thrust only")
     ap.add_argument("--fit-rows", default="rotor+thrust", choices=("rotor", "rotor+thrust"),
                     help="rows of the 14-D model from the engine-off identification flights")
-    ap.add_argument("--alignment-drift", default="estimate", choices=("centered", "estimate", "none"),
+    ap.add_argument("--alignment-drift", default="estimate", choices=("centered", "tracking", "estimate", "none"),
                     help="train.py's learning.alignment_drift. The default here is the paper's view (estimate), not "
-                         "train.py's default (centered). In the steady glide only the altitude tells time, and with the "
-                         "centered view the pilots' altitude errors read as timing: the 14-D local controller then "
-                         "crashes in 3 of 3 flight seeds (README \"Autorotation\")")
+                         "train.py's default (tracking). In the steady glide only the altitude tells time: with the "
+                         "centered view the pilots' altitude errors read as timing and the 14-D local controller "
+                         "crashes in 3 of 3 flight seeds; at train.py's default it lands (0.40-0.77 m/s), with estimate "
+                         "softer (0.26-0.41 m/s; README \"Autorotation\")")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     demos, sysid = a.data / "autorotation", a.data / "autorotation_sysid"

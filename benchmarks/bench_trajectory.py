@@ -25,7 +25,10 @@ For each case, against the intended trajectory after the best time alignment
 * ``time-normalised mean`` (each demo stretched linearly to one length), tslearn's ``DBA``
   on positions and on the full state (standardised per channel), and tslearn's soft-DTW
   barycenter (full state, initialised at that DBA);
-* the demos (mean, best, worst).
+* the demos (mean, best, worst);
+* with ``--true-alignment``, ``learned at the true alignment (oracle)``: the same learning
+  with every demo's alignment held at its true timing, which separates the error that
+  better alignment could remove from what the smoother and model leave.
 
 And the timing: frames flown at the same true time should land at one point of the
 estimated time axis (:func:`heli_torch.metrics.timing_disagreement`: median and worst
@@ -187,6 +190,47 @@ def _learn(case, overrides: dict, args) -> dict:
     return row
 
 
+def _true_tau(case, T: int, max_step: int) -> torch.Tensor:
+    """Every frame's hidden step from its true nominal time (the truth; an oracle): the true
+    times mapped linearly onto the hidden axis, rounded to a path the DP could take (first
+    frame at 0, last at T - 1, steps 1..max_step)."""
+    demos = case["demos"]
+    K, N = demos.state.shape[:2]
+    lo = min(float(s[0]) for s in case["true_s"])
+    hi = max(float(s[-1]) for s in case["true_s"])
+    tau = torch.full((K, N), -1, dtype=torch.long)
+    for k in range(K):
+        n = int(demos.lengths[k])
+        t = np.rint((np.asarray(case["true_s"][k], dtype=np.float64) - lo) / (hi - lo) * (T - 1)).astype(np.int64)
+        t[0], t[-1] = 0, T - 1
+        for j in range(1, n):  # forward: steps of 1..max_step
+            t[j] = min(max(t[j], t[j - 1] + 1), t[j - 1] + max_step)
+        t[-1] = T - 1
+        for j in range(n - 2, -1, -1):  # backward: the end reached, steps still 1..max_step
+            t[j] = max(min(t[j], t[j + 1] - 1), t[j + 1] - max_step)
+        tau[k, :n] = torch.as_tensor(t)
+    return tau
+
+
+def _learn_at_true_alignment(case, overrides: dict, args) -> dict:
+    """``learn_trajectory`` with every demo's alignment held at the truth (the alignment step
+    returns it unchanged): the error left when the timing is perfect, i.e. what the smoother,
+    the model, the bias and the drift make of perfectly aligned demos. A bound on what
+    better alignment alone could bring; it reads the truth, so it is a diagnostic only."""
+    import heli_torch.inference.em as em
+
+    demos = case["demos"]
+    T = int(round(2 * (demos.lengths.double().mean().item() - 1))) + 1
+    fixed = _true_tau(case, T, 3)
+    saved = em.initial_alignment, em.hard_alignment_step
+    em.initial_alignment = lambda lengths, T_, N_: fixed.clone()
+    em.hard_alignment_step = lambda *a, **k: type("Fixed", (), {"tau": fixed.clone()})()
+    try:
+        return _learn(case, {**overrides, "alignment": "hard", "factor": 2, "max_step": 3}, args)
+    finally:
+        em.initial_alignment, em.hard_alignment_step = saved
+
+
 def run_case(case, args) -> dict:
     demos, intended = case["demos"], case["intended"]
     rows: dict[str, dict] = {}
@@ -195,6 +239,10 @@ def run_case(case, args) -> dict:
         rows[label] = _learn(case, {**args.overrides, **ov}, args)
         r = rows[label]
         print(f"  {label}: {r['rms_pos']:.3f} m, {r['time_s']:.1f} s, timing {r['align_med_s']:.3f} / {r['align_worst_s']:.2f} s", flush=True)
+    if args.true_alignment:
+        label = "learned at the true alignment (oracle)"
+        rows[label] = r = _learn_at_true_alignment(case, args.overrides, args)
+        print(f"  {label}: {r['rms_pos']:.3f} m, timing {r['align_med_s']:.3f} / {r['align_worst_s']:.2f} s", flush=True)
     rows["oracle: mean at true timing"] = _errors(_oracle_mean(case), intended)
     K, N = demos.state.shape[:2]
     T = int(round(2 * (demos.lengths.double().mean().item() - 1))) + 1
@@ -311,6 +359,9 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="learning override for every learned row")
     ap.add_argument("--variant", action="append", default=[], metavar="LABEL:KEY=VAL,...", help="an extra learned row (ablation); model=auto|identified|FILE picks its dynamics model")
     ap.add_argument("--alignment-step", action="store_true", help="time one alignment step: dense vs banded cost")
+    ap.add_argument("--true-alignment", action="store_true",
+                    help="an extra row: learning with every demo's alignment held at the truth (an oracle: what is left "
+                         "when the timing is perfect)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     args.overrides = _parse_kv(",".join(args.set))

@@ -48,7 +48,7 @@ learning:             # heli_torch.inference.trajectory.TrajectoryLearningConfig
   tol: 1.0e-05        # relative change of the objective that ends EM (with no tau change)
   relinearize_first: 3    # extra smoother passes on the first iteration (iterated EKS)
   alignment: hard     # hard (the paper's DP) | soft (soft-DTW posteriors)
-  alignment_drift: centered   # centered (default: the drift estimate cannot hold a misalignment) | estimate (the paper's) | none
+  alignment_drift: tracking   # tracking (default: centered, and a demo's positions weigh no more than its own tracking error allows) | centered (the drift estimate cannot hold a misalignment) | estimate (the paper's) | none
   demo_noise: shared  # shared | per_demo (a learned noise scale per demo: badly flown demos count less)
   gamma: 1.0          # soft-DTW temperature
   band: 0.15          # DP band on the first alignment step, fraction of T (null = full DP)

@@ -81,6 +81,7 @@ def _auto_model_recorded(m: dict, out) -> bool:
 RUNS = {
     "default": ({}, None),
     "alignment=soft": ({"learning": {"alignment": "soft", "gamma": 0.5}}, None),
+    "alignment_drift=centered": ({"learning": {"alignment_drift": "centered"}}, None),
     "alignment_drift=estimate": ({"learning": {"alignment_drift": "estimate"}}, None),
     "alignment_drift=none": ({"learning": {"alignment_drift": "none"}}, None),
     "demo_noise=per_demo": ({"learning": {"demo_noise": "per_demo"}}, None),

@@ -367,13 +367,70 @@ def test_drift_cannot_hold_a_misalignment():
     s = make_lagging_demo_set(lag_s=2.0)
     true = [s.warp[k, : int(s.lengths[k])].numpy() for k in range(len(s.lengths))]
     out = {}
-    for mode in ("centered", "estimate"):
+    for mode in ("centered", "tracking", "estimate"):
         res = learn_trajectory(s.state, s.action, s.lengths, 1 / s.fps, CrudeModel(), TrajectoryLearningConfig(alignment_drift=mode))
         times = [res.tau[k, : int(s.lengths[k])].double().numpy() * res.dt for k in range(len(s.lengths))]
         north = res.drift[0, :, 0]
         out[mode] = timing_disagreement(times, true) + (float(north.max() - north.min()),)
-    med, worst, _ = out["centered"]
-    assert med < 0.1 and worst < 0.4, out
+    for mode in ("centered", "tracking"):
+        med, worst, _ = out[mode]
+        assert med < 0.1 and worst < 0.4, (mode, out)
     # the scenario is a real trap: with the drift estimate in the alignment cost the
     # drift absorbs metres of position error and the alignment stays wrong
     assert out["estimate"][1] > 0.6 and out["estimate"][2] > 3.0, out
+
+
+def test_cross_track_variance_is_blind_to_timing_and_sees_tracking_error():
+    """``alignment_step.cross_track_variance``, against ground truth: a hidden path flown
+    at 8 m/s round a circle of radius 40 m, and demos that fly it dt late (dt = 0, 0.5,
+    1 s: an along-track error of up to 8 m) with a tracking error of known std sigma per
+    axis (0.3 or 2 m) across the path. The estimate is sigma^2 plus only the curvature's
+    second-order share of the lag (the chord's sagitta, 0.8 m at 1 s), while the whole
+    residual's variance grows with (v dt)^2; the tracking view then gives each
+    demo's positions the larger of the drift prior's spread and that variance."""
+    from heli_torch.inference.alignment_step import alignment_view, cross_track_variance
+    from heli_torch.inference.trajectory import HiddenTrajectory, Layout
+
+    g = torch.Generator().manual_seed(0)
+    T, dt, R, v = 800, 0.05, 40.0, 8.0
+    t = torch.arange(T, dtype=torch.float64) * dt
+    w = v / R
+
+    def path(tt):
+        p = torch.stack([R * torch.cos(w * tt), R * torch.sin(w * tt), -10.0 + 0 * tt], -1)
+        vel = torch.stack([-v * torch.sin(w * tt), v * torch.cos(w * tt), 0 * tt], -1)
+        return p, vel
+
+    p, vel = path(t)
+    state = torch.zeros(T, 13, dtype=torch.float64)
+    state[:, 0:3], state[:, 3:6], state[:, 6] = p, vel, 1.0
+    cases = [(0.0, 0.3), (0.5, 0.3), (1.0, 0.3), (0.0, 2.0), (1.0, 2.0)]
+    K = len(cases)
+    demo = state[None].repeat(K, 1, 1)
+    for k, (lag, sig) in enumerate(cases):
+        pk, vk = path(t - lag)
+        vh = vk / vk.norm(dim=-1, keepdim=True)
+        e = sig * torch.randn(T, 3, generator=g, dtype=torch.float64)
+        e = e - (e * vh).sum(-1, keepdim=True) * vh  # across the path: 2 axes of std sigma
+        demo[k, :, 0:3] = pk + e
+    tau = torch.arange(T)[None].repeat(K, 1)
+    z = HiddenTrajectory(state, torch.zeros(T, 4, dtype=torch.float64), torch.zeros(T, 6, dtype=torch.float64),
+                         torch.zeros(K, T, 3, dtype=torch.float64))  # fmt: skip
+    est = cross_track_variance(z, demo, tau, z.drift)
+    whole = ((demo[..., 0:3] - state[None, :, 0:3]) ** 2).sum(-1).mean(1) / 3
+    for k, (lag, sig) in enumerate(cases):
+        # across the path a lag shows only as the chord's sagitta R (1 - cos(w dt)), on one axis
+        expect = sig**2 + (R * (1 - math.cos(w * lag))) ** 2 / 2
+        assert abs(float(est[k]) / expect - 1) < 0.1, (k, est.sqrt(), whole.sqrt())
+    assert whole[2] > 20 * est[2]  # 1 s late at 8 m/s: the whole residual is mostly timing
+    layout = Layout(K, True, True, 1.0)
+    Q = torch.eye(layout.dim, dtype=torch.float64) * 1e-4
+    obs_var = torch.full((22,), 0.01, dtype=torch.float64)
+    _, var = alignment_view(z, obs_var, Q, layout, "tracking", demo, tau)
+    _, var_c = alignment_view(z, obs_var, Q, layout, "centered")
+    assert var.shape == (K, 22) and torch.equal(var[:, 3:], var_c[None, 3:].expand(K, -1))
+    floor = float(var_c[0])  # sensor + the drift prior's spread about its mean: 0.01 + 1e-4 T / 6
+    assert torch.allclose(var[:, 0], torch.clamp(est, min=floor))
+    assert var[3, 0] > 10 * var[0, 0]  # the demo flown 2 m off the path weighs its positions less
+    with pytest.raises(ValueError, match="tracking"):
+        alignment_view(z, obs_var, Q, layout, "tracking")

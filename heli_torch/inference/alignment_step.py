@@ -117,7 +117,8 @@ def alignment_cost_banded(
     return BandedCost(out, start, T)
 
 
-def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layout, mode: str):
+def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layout, mode: str,
+                   demo_state: Tensor | None = None, tau: Tensor | None = None):
     """The trajectory and observation variances the alignment step scores the demos
     against: ``(z', var')`` for :func:`alignment_cost`.
 
@@ -127,7 +128,7 @@ def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layo
     alignment left: a demo flown 1 s late at 8 m/s is 8 m off, the drift walks there,
     and against ``zbar + deltabar`` the wrong alignment then looks right (and the learned
     position noise collapses to the sensor's, so positions outweigh every drift-free
-    quantity). ``mode="centered"`` (default) keeps only the part of the drift that no
+    quantity). ``mode="centered"`` keeps only the part of the drift that no
     alignment can move, each demo's mean ``mean_t deltabar^k_t``, and treats the rest as
     unknown under its prior: for the random walk ``delta_{t+1} = delta_t + eps``, eps ~
     N(0, q), the deviation from its time average has variance ``q (t^2/T - t + T/3)``
@@ -135,21 +136,65 @@ def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layo
     :func:`centered_spread`), added to the position variance (frames treated as
     independent, as the DP needs). So positions inform the alignment only at the scale
     the drift model allows, and velocities, attitude, rates, controls and observed bias
-    (drift-free) are weighed by their learned noise. ``mode="none"`` leaves positions
-    out of the alignment cost (an ablation)."""
+    (drift-free) are weighed by their learned noise.
+
+    ``mode="tracking"`` (default) is the centered view with one more term the paper's
+    model lacks: the pilot's tracking error. Demo k's position variance is the larger
+    of the centered one and its own tracking error per axis, measured across the path
+    where a timing error does not show (:func:`cross_track_variance`; ``demo_state
+    (K, N, 13)`` and ``tau (K, N)`` needed), so ``var`` is ``(K, 22)``. Frames are
+    treated as independent, so a demo flown 5 m off the path, its error slow and
+    correlated over seconds, would otherwise count 5 m of it at every frame against
+    a prior spread of ~1 m and read it as timing (the default airshow, 4.6 m off on
+    average: 2.745 m with the centered view, 2.517 with this one; the autorotation's
+    steady glide, where only the altitude tells time: timing 0.98 s apart against
+    0.51; README "Trajectory learning"). Where the demos track the path to within the
+    drift prior (the foreign racetrack: 0.28-0.55 m across the path against a prior
+    spread of 0.38 m), it is the centered view. ``mode="none"`` leaves positions out
+    of the alignment cost (an ablation)."""
     if mode == "estimate" or not layout.drift:
         return z, obs_var
     var = obs_var.clone()
     if mode == "none":
         var[0:3] = math.inf
         return z, var
-    if mode != "centered":
-        raise ValueError(f"alignment_drift must be 'centered', 'estimate' or 'none', got {mode!r}")
+    if mode not in ("centered", "tracking"):
+        raise ValueError(f"alignment_drift must be 'centered', 'tracking', 'estimate' or 'none', got {mode!r}")
+    if mode == "tracking" and (demo_state is None or tau is None):
+        raise ValueError("alignment_view: mode 'tracking' needs the demos' states and their alignment tau")
     T = z.state.shape[0]
     q = torch.diagonal(Q)[layout.D(0)]  # the drift block, shared by the demos (_tie)
     var[0:3] = var[0:3] + q * centered_spread(float(layout.drift_decay), T)
     drift = z.drift.mean(1, keepdim=True).expand_as(z.drift)
+    if mode == "tracking":
+        var = var.expand(z.drift.shape[0], -1).clone()
+        var[:, 0:3] = torch.maximum(var[:, 0:3], cross_track_variance(z, demo_state, tau, drift)[:, None])
     return HiddenTrajectory(z.state, z.action, z.bias, drift), var
+
+
+def cross_track_variance(z: HiddenTrajectory, demo_state: Tensor, tau: Tensor, drift: Tensor) -> Tensor:
+    """Each demo's position tracking error, per axis, measured across the path, ``(K,)``.
+
+    The residual ``r_j = p^k_j - p_{tau_j} - drift_k`` of frame j against the step it is
+    aligned to holds the pilot's tracking error and, if the alignment is off by dt, the
+    along-track error ``v dt``. Its part across the path, ``r - (r . v_hat) v_hat``
+    (``v_hat`` the hidden velocity's direction at ``tau_j``), is blind to the timing to
+    first order, so ``sum_j |r_perp,j|^2 / (2 N_k)`` (two axes across the path; frames
+    slower than 1 m/s, where the path has no direction, use the whole residual over 3)
+    estimates the variance of demo k's tracking error per axis whatever the alignment:
+    a demo flown 5 m off the intended path is 5 m off in the alignment's view too, and
+    its positions should not be able to pull its timing harder than that allows."""
+    valid = tau >= 0
+    ti = tau.clamp(min=0)
+    r = demo_state[..., 0:3] - z.state[:, 0:3][ti] - torch.gather(drift, 1, ti[..., None].expand(-1, -1, 3))
+    v = z.state[:, 3:6][ti]
+    speed = v.norm(dim=-1, keepdim=True)
+    moving = speed[..., 0] > 1.0
+    vh = v / speed.clamp(min=1e-9)
+    perp = r - (r * vh).sum(-1, keepdim=True) * vh
+    e2 = torch.where(moving, (perp * perp).sum(-1) / 2.0, (r * r).sum(-1) / 3.0)
+    w = valid.to(r.dtype)
+    return (e2 * w).sum(1) / w.sum(1).clamp(min=1)
 
 
 def centered_spread(a: float, T: int) -> float:

@@ -255,7 +255,6 @@ def learn_trajectory(
     # the drift's decay per hidden step (1: the paper's random walk; cfg.drift_tau)
     decay = 1.0 if cfg.drift_tau is None else math.exp(-dt_h / cfg.drift_tau)
     layout = Layout(K, cfg.bias, cfg.drift, decay)
-    n = layout.dim
     carry = layout.carry(dtype, dev)
 
     model_objective = None
@@ -433,7 +432,7 @@ def learn_trajectory(
         # ---------------- alignment step and closed-form d
         t0 = time.perf_counter()
         log_d_term = _log_d_term(tau, lengths, log_d) if occupancy is None else float("nan")
-        z_al, var_al = alignment_view(z, torch.diagonal(Sigma_y), Q, layout, cfg.alignment_drift)
+        z_al, var_al = alignment_view(z, torch.diagonal(Sigma_y), Q, layout, cfg.alignment_drift, state, tau)
         if cfg.alignment == "hard":
             res = hard_alignment_step(z_al, state, action, gamma, var_al, layout, tau, log_d, lengths, band_now, 1.0 / scale)
             changed = int((res.tau != tau).sum())

@@ -75,10 +75,13 @@ class TrajectoryLearningConfig:
     alignment: str = "hard"  # "hard" | "soft"
     # What the alignment step compares the demos' positions with (alignment_step.alignment_view):
     # "centered" = the hidden positions plus each demo's mean drift, with the drift's
-    # prior spread about its mean added to the position variance (default: the drift
-    # estimate of the last E-step cannot hold a misalignment in place); "estimate" = the
-    # paper's, z at its posterior mean including the drift; "none" = no positions.
-    alignment_drift: str = "centered"
+    # prior spread about its mean added to the position variance (the drift estimate of
+    # the last E-step cannot hold a misalignment in place); "tracking" (default) = the
+    # same, with each demo's position variance no smaller than its own tracking error
+    # measured across the path (blind to timing): a demo flown metres off the path
+    # cannot pull its timing by its positions; "estimate" = the paper's, z at its
+    # posterior mean including the drift; "none" = no positions.
+    alignment_drift: str = "tracking"
     # Observation noise of the demos: "shared" (the paper's one Sigma^(y)) or "per_demo"
     # (Sigma^(y)_k = s_k Sigma^(y), s_k learned: a demo flown worse than the others,
     # crashed or aborted, is trusted less; trajectory.demo_noise_scales).
@@ -156,7 +159,7 @@ class TrajectoryLearningConfig:
 
     _CHOICES = {
         "alignment": ("hard", "soft"),
-        "alignment_drift": ("centered", "estimate", "none"),
+        "alignment_drift": ("centered", "tracking", "estimate", "none"),
         "demo_noise": ("shared", "per_demo"),
         "covariance": ("diag", "full"),
         "smoother": ("auto", "information", "parallel"),
