@@ -93,8 +93,6 @@ def _truth(effect: str) -> list[str]:
 
 def _recordings(cfg: dict):
     """``(states, actions, lengths, dt, truth, seconds)`` of the case."""
-    import torch
-
     t0 = time.time()
     if cfg.get("foreign"):
         from heli_torch.data import load_demos

@@ -280,7 +280,7 @@ def _print(r) -> None:
     print(f"  {'':44s} {'pos (m)':>8s} {'vel (m/s)':>9s} {'att (deg)':>9s} {'time (s)':>8s}")
     for name, row in r["rows"].items():
         print(f"  {name:44s} {row['rms_pos']:8.3f} {row['rms_vel']:9.3f} {row['rms_att_deg']:9.2f} {row.get('time_s', float('nan')):8.1f}")
-    print(f"  timing: frames of equal true time, seconds apart on the estimated axis (median / worst)")
+    print("  timing: frames of equal true time, seconds apart on the estimated axis (median / worst)")
     for name, (m, w) in r["timing"].items():
         print(f"    {name:52s} {m:6.3f} / {w:5.2f}")
     L, o = r["rows"]["learned"], r["rows"]["oracle: mean at true timing"]

@@ -5,13 +5,11 @@ terms) steps like the world, and an env that breaks the conventions is named in 
 line."""
 
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from heli_torch.discrepancy import discover
 from heli_torch.discrepancy.replay import EnvError, EnvReplay

@@ -4,7 +4,6 @@ what the user gives; eval.py flies an env that knows nothing of ``dt`` or
 named in one line."""
 
 import json
-import os
 from pathlib import Path
 
 import pytest

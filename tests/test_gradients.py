@@ -19,7 +19,6 @@ import pytest
 import torch
 
 from heli_torch.dynamics import CrudeModel
-from heli_torch.dynamics.crude import PARAM_NAMES
 from heli_torch.inference.em import pack
 from heli_torch.inference.learning import EStepInputs, em_objective, expected_log_likelihood, marginal_log_likelihood
 from heli_torch.inference.observations import observed_bias, slots_from_tau

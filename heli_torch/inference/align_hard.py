@@ -136,7 +136,6 @@ def _hard_torch_banded(prob: _Problem) -> tuple[Tensor, Tensor]:
     Memory O(K N W) (the int8 choices) instead of O(K N T)."""
     V = prob.C.detach()
     K, N, W = V.shape
-    T = prob.T
     nl = -prob.log_step.detach()
     S = nl.shape[1]
     lengths, coff = prob.lengths, prob.coff

@@ -155,7 +155,6 @@ def fit_local_models(
             ent[3].append(t_s[valid])
             ent[4].append(who[valid])
     idx = {n: i for i, n in enumerate(names)}
-    th = torch.arange(T, dtype=dtype, device=state.device) * dt_hidden
     theta = theta0.expand(T, -1).clone()
     n_eff = None
     chosen: dict[str, float] = {}

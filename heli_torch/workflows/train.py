@@ -160,7 +160,6 @@ def select_model(spec: dict, demos, dtype: torch.dtype, default_params: str | Pa
     {name: {"prediction_1s", ...}}, "identified_params", "control" {"chosen", "source",
     "rule"}, "warning"}``; :func:`control_model` loads the controller's model.
     """
-    from ..dynamics import CrudeModel
     from ..dynamics.identify import fit_and_score
 
     spec = dict(spec)
