@@ -384,9 +384,9 @@ def test_cross_track_variance_is_blind_to_timing_and_sees_tracking_error():
     """``alignment_step.cross_track_variance``, against ground truth: a hidden path flown
     at 8 m/s round a circle of radius 40 m, and demos that fly it dt late (dt = 0, 0.5,
     1 s: an along-track error of up to 8 m) with a tracking error of known std sigma per
-    axis (0.3 or 2 m) across the path. The estimate is sigma^2 plus only the curvature's
-    second-order share of the lag (the chord's sagitta, 0.8 m at 1 s), while the whole
-    residual's variance grows with (v dt)^2; the tracking view then gives each
+    axis (0.3 or 2 m) across the path. The estimate is sigma^2 whatever dt (to the arc's third
+    order; the chord's sagitta alone would be 0.8 m at 1 s), while the whole residual's
+    variance grows with (v dt)^2; the tracking view then gives each
     demo's positions the larger of the drift prior's spread and that variance."""
     from heli_torch.inference.alignment_step import alignment_view, cross_track_variance
     from heli_torch.inference.trajectory import HiddenTrajectory, Layout
@@ -419,9 +419,8 @@ def test_cross_track_variance_is_blind_to_timing_and_sees_tracking_error():
     est = cross_track_variance(z, demo, tau, z.drift)
     whole = ((demo[..., 0:3] - state[None, :, 0:3]) ** 2).sum(-1).mean(1) / 3
     for k, (lag, sig) in enumerate(cases):
-        # across the path a lag shows only as the chord's sagitta R (1 - cos(w dt)), on one axis
-        expect = sig**2 + (R * (1 - math.cos(w * lag))) ** 2 / 2
-        assert abs(float(est[k]) / expect - 1) < 0.1, (k, est.sqrt(), whole.sqrt())
+        # a lag leaves only the third-order part of the arc, R (w dt)^3 / 6 ~ 5 cm at 1 s
+        assert abs(float(est[k]) / sig**2 - 1) < 0.1, (k, est.sqrt(), whole.sqrt())
     assert whole[2] > 20 * est[2]  # 1 s late at 8 m/s: the whole residual is mostly timing
     layout = Layout(K, True, True, 1.0)
     Q = torch.eye(layout.dim, dtype=torch.float64) * 1e-4

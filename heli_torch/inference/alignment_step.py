@@ -176,22 +176,30 @@ def cross_track_variance(z: HiddenTrajectory, demo_state: Tensor, tau: Tensor, d
     """Each demo's position tracking error, per axis, measured across the path, ``(K,)``.
 
     The residual ``r_j = p^k_j - p_{tau_j} - drift_k`` of frame j against the step it is
-    aligned to holds the pilot's tracking error and, if the alignment is off by dt, the
-    along-track error ``v dt``. Its part across the path, ``r - (r . v_hat) v_hat``
-    (``v_hat`` the hidden velocity's direction at ``tau_j``), is blind to the timing to
-    first order, so ``sum_j |r_perp,j|^2 / (2 N_k)`` (two axes across the path; frames
-    slower than 1 m/s, where the path has no direction, use the whole residual over 3)
-    estimates the variance of demo k's tracking error per axis whatever the alignment:
-    a demo flown 5 m off the intended path is 5 m off in the alignment's view too, and
-    its positions should not be able to pull its timing harder than that allows."""
+    aligned to holds the pilot's tracking error and, if the alignment is off by ds
+    steps, the path's own displacement ``p_{tau_j + ds} - p_{tau_j} ~ v ds + a ds^2 / 2``
+    (``v``, ``a`` the hidden path's first and second differences at ``tau_j``). With ``ds =
+    r . v / |v|^2`` (the along-track part of r read as timing), what is left, ``r - v ds -
+    a ds^2 / 2``, is the frame's distance from the path's local parabola: blind to the
+    timing to second order (a timing error on a curve leaves only its third-order
+    part), so ``sum_j |r - v ds - a ds^2 / 2|^2 / (2 N_k)`` (two axes across the path;
+    frames slower than 1 m/s, where the path has no direction, use the whole residual
+    over 3) estimates the variance of demo k's tracking error per axis whatever the
+    alignment: a demo flown 5 m off the intended path is 5 m off in the alignment's
+    view too, and its positions should not be able to pull its timing harder than that
+    allows."""
     valid = tau >= 0
+    T = z.state.shape[0]
     ti = tau.clamp(min=0)
-    r = demo_state[..., 0:3] - z.state[:, 0:3][ti] - torch.gather(drift, 1, ti[..., None].expand(-1, -1, 3))
-    v = z.state[:, 3:6][ti]
-    speed = v.norm(dim=-1, keepdim=True)
-    moving = speed[..., 0] > 1.0
-    vh = v / speed.clamp(min=1e-9)
-    perp = r - (r * vh).sum(-1, keepdim=True) * vh
+    p = z.state[:, 0:3]
+    r = demo_state[..., 0:3] - p[ti] - torch.gather(drift, 1, ti[..., None].expand(-1, -1, 3))
+    i0, i1 = (ti - 1).clamp(min=0), (ti + 1).clamp(max=T - 1)
+    span = (i1 - i0).clamp(min=1).to(r.dtype)[..., None]
+    v = (p[i1] - p[i0]) / span  # per hidden step
+    acc = torch.where(span > 1, p[i1] - 2 * p[ti] + p[i0], torch.zeros_like(r))
+    ds = (r * v).sum(-1, keepdim=True) / (v * v).sum(-1, keepdim=True).clamp(min=1e-30)
+    perp = r - v * ds - 0.5 * acc * ds * ds
+    moving = z.state[:, 3:6][ti].norm(dim=-1) > 1.0
     e2 = torch.where(moving, (perp * perp).sum(-1) / 2.0, (r * r).sum(-1) / 3.0)
     w = valid.to(r.dtype)
     return (e2 * w).sum(1) / w.sum(1).clamp(min=1)
