@@ -96,7 +96,7 @@ def main() -> None:
                     help="train.py's learning.alignment_drift. The default here is the paper's view (estimate), not "
                          "train.py's default (tracking). In the steady glide only the altitude tells time: with the "
                          "centered view the pilots' altitude errors read as timing and the 14-D local controller "
-                         "crashes in 3 of 3 flight seeds; at train.py's default it lands (0.40-0.77 m/s), with estimate "
+                         "crashes in 3 of 3 flight seeds; at train.py's default it lands (0.71-0.96 m/s), with estimate "
                          "softer (0.26-0.41 m/s; README \"Autorotation\")")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)

@@ -146,12 +146,11 @@ def alignment_view(z: HiddenTrajectory, obs_var: Tensor, Q: Tensor, layout: Layo
     treated as independent, so a demo flown 5 m off the path, its error slow and
     correlated over seconds, would otherwise count 5 m of it at every frame against
     a prior spread of ~1 m and read it as timing (the default airshow, 4.6 m off on
-    average: 2.745 m with the centered view, 2.517 with this one; the autorotation's
+    average: 2.745 m with the centered view, 2.493 with this one; the autorotation's
     steady glide, where only the altitude tells time: timing 0.98 s apart against
-    0.51; README "Trajectory learning"). Where the demos track the path to within the
-    drift prior (the foreign racetrack: 0.28-0.55 m across the path against a prior
-    spread of 0.38 m), it is the centered view. ``mode="none"`` leaves positions out
-    of the alignment cost (an ablation)."""
+    0.43; README "Each demo's tracking error in the alignment"). Where the demos track
+    the path to within the drift prior, it is the centered view. ``mode="none"``
+    leaves positions out of the alignment cost (an ablation)."""
     if mode == "estimate" or not layout.drift:
         return z, obs_var
     var = obs_var.clone()
