@@ -60,7 +60,7 @@ sys.path.insert(0, str(ROOT))  # this checkout's heli_torch, not another checkou
 from heli_torch.data import load_demos, read_ground_truth
 from heli_torch.geometry import quat_normalize
 from heli_torch.inference.em import learn_trajectory
-from heli_torch.inference.trajectory import initial_alignment, interpolate_demos_on_grid
+from heli_torch.inference.trajectory import TrajectoryLearningConfig, hidden_steps, initial_alignment, interpolate_demos_on_grid
 from heli_torch.metrics import aligned_error, resample, timing_disagreement
 from heli_torch.workflows.train import learning_config, load_prior_sets, resolve_priors, select_model
 
@@ -220,13 +220,13 @@ def _learn_at_true_alignment(case, overrides: dict, args) -> dict:
     import heli_torch.inference.em as em
 
     demos = case["demos"]
-    T = int(round(2 * (demos.lengths.double().mean().item() - 1))) + 1
-    fixed = _true_tau(case, T, 3)
+    d = TrajectoryLearningConfig()  # the learned rows' factor and max_step (the tau must fit em's grid)
+    fixed = _true_tau(case, hidden_steps(demos.lengths, d.factor), d.max_step)
     saved = em.initial_alignment, em.hard_alignment_step
     em.initial_alignment = lambda lengths, T_, N_: fixed.clone()
     em.hard_alignment_step = lambda *a, **k: type("Fixed", (), {"tau": fixed.clone()})()
     try:
-        return _learn(case, {**overrides, "alignment": "hard", "factor": 2, "max_step": 3}, args)
+        return _learn(case, {**overrides, "alignment": "hard", "factor": d.factor, "max_step": d.max_step}, args)
     finally:
         em.initial_alignment, em.hard_alignment_step = saved
 
@@ -245,7 +245,7 @@ def run_case(case, args) -> dict:
         print(f"  {label}: {r['rms_pos']:.3f} m, timing {r['align_med_s']:.3f} / {r['align_worst_s']:.2f} s", flush=True)
     rows["oracle: mean at true timing"] = _errors(_oracle_mean(case), intended)
     K, N = demos.state.shape[:2]
-    T = int(round(2 * (demos.lengths.double().mean().item() - 1))) + 1
+    T = hidden_steps(demos.lengths, TrajectoryLearningConfig().factor)
     tau0 = initial_alignment(demos.lengths, T, N)
     xs, inside = interpolate_demos_on_grid(demos.state.double(), tau0, demos.lengths, T)
     naive = xs.mean(0)
@@ -311,7 +311,7 @@ def alignment_step(maneuver: str, args) -> None:
     model = CrudeModel(load_params(ROOT / "conf" / "identified" / "sim_crude.json"))
     K, N, _ = demos.state.shape
     cfg = TrajectoryLearningConfig()
-    T = int(round(cfg.factor * (demos.lengths.double().mean().item() - 1))) + 1
+    T = hidden_steps(demos.lengths, cfg.factor)
     layout = Layout(K)
     mask = torch.arange(N)[None] < demos.lengths[:, None]
     gam = observed_bias(model, demos.state, demos.action, demos.dt, mask)

@@ -53,6 +53,7 @@ from .trajectory import (
     Layout,
     LearnedTrajectory,
     TrajectoryLearningConfig,
+    hidden_steps,
     initial_alignment,
     initial_hidden,
 )
@@ -247,7 +248,7 @@ def learn_trajectory(
 
     K, N, _ = state.shape
     mask = torch.arange(N, device=dev)[None] < lengths[:, None]
-    T = int(round(cfg.factor * (lengths.to(torch.float64).mean().item() - 1))) + 1
+    T = hidden_steps(lengths, cfg.factor)
     dt_h = dt / cfg.factor
     S = cfg.max_step
     if (lengths > T).any():

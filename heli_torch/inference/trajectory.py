@@ -54,6 +54,7 @@ __all__ = [
     "Layout",
     "observed_bias",
     "initial_alignment",
+    "hidden_steps",
 ]
 
 
@@ -272,6 +273,12 @@ class LearnedTrajectory:
 
 
 # --------------------------------------------------------------------------- initial values
+
+
+def hidden_steps(lengths, factor: int) -> int:
+    """T, the hidden trajectory's length: ``factor`` hidden steps per demo frame over the
+    demos' mean length, ``round(factor (mean N_k - 1)) + 1``."""
+    return int(round(factor * (torch.as_tensor(lengths).to(torch.float64).mean().item() - 1))) + 1
 
 
 def initial_alignment(lengths: Tensor, T: int, n_max: int) -> Tensor:
