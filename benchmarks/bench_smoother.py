@@ -21,8 +21,13 @@ Prints CPU microseconds per time step (the fastest of ``--repeats``; wall-clock 
 it) and the ratio to dynamax's extended smoother, and checks that the linear smoothers
 agree.
 
+The model (``--model``) is by default the E-step's: its transition has the zero pattern
+of trajectory learning's augmented state (12 dense vehicle-state rows over 22 columns;
+the bias and drift random walks diagonal), which the native smoother skips and the
+peers, dense, do not; ``--model dense`` times a dense transition.
+
 Usage: python benchmarks/bench_smoother.py [--T 1000 6000] [--threads 1] [--repeats 3]
-       [--targets x86-64-v2 x86-64-v3 native]
+       [--model estep|dense] [--targets x86-64-v2 x86-64-v3 native]
 """
 
 from __future__ import annotations
@@ -40,6 +45,9 @@ def _parse():
     ap.add_argument("--T", type=int, nargs="+", default=[1000, 6000])
     ap.add_argument("--n", type=int, default=37)
     ap.add_argument("--k", type=int, default=17)
+    ap.add_argument("--model", choices=("estep", "dense"), default="estep",
+                    help="the transition's zero pattern: the E-step's (12 dense rows over 22 columns, the rest "
+                         "diagonal: what trajectory learning runs) or dense")  # fmt: skip
     ap.add_argument("--threads", type=int, default=1, help="intra-op threads for torch, XLA and BLAS")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ekf-max-T", type=int, default=1000, help="skip our per-step EKF-RTS above this T")
@@ -77,10 +85,25 @@ torch.set_num_threads(ARGS.threads)
 D = torch.float64
 
 
-def problem(T: int, n: int, k: int, seed: int = 0):
-    """A stable mildly nonlinear model f(x) = A x + 0.05 sin(x), h(x) = H x."""
+# the E-step's transition pattern (trajectory learning's augmented state, n = 37 on the
+# flip's 5 demos): 12 vehicle-state rows, each over at most the 12 states and 10 bias
+# terms; the bias terms and the per-demo drifts (the other 25 rows) are random walks, so
+# their rows are diagonal
+ESTEP_DENSE_ROWS, ESTEP_DENSE_COLS = 12, 22
+
+
+def problem(T: int, n: int, k: int, seed: int = 0, model: str = "estep"):
+    """A stable mildly nonlinear model f(x) = A x + 0.05 sin(x), h(x) = H x; ``model``
+    ``"estep"``: A with the E-step's zero pattern (above; its Jacobian keeps it),
+    ``"dense"``: A dense."""
     g = np.random.default_rng(seed)
     A = np.eye(n) + 0.05 * g.standard_normal((n, n)) / np.sqrt(n)
+    if model == "estep":
+        if n < ESTEP_DENSE_COLS:
+            raise SystemExit(f"--model estep needs --n >= {ESTEP_DENSE_COLS} (got {n}); use --model dense")
+        mask = np.eye(n, dtype=bool)
+        mask[:ESTEP_DENSE_ROWS, :ESTEP_DENSE_COLS] = True
+        A = np.where(mask, A, 0.0)
     A /= max(1.0, np.abs(np.linalg.eigvals(A)).max() / 0.995)
     H = g.standard_normal((k, n)) / np.sqrt(n)
     Q = 0.01 * np.eye(n)
@@ -110,7 +133,7 @@ def timed(fn, sync=lambda r: r):
 
 
 def main() -> None:
-    print(f"# smoother benchmark: n={ARGS.n} states, k={ARGS.k} observations, float64, "
+    print(f"# smoother benchmark: n={ARGS.n} states, k={ARGS.k} observations, model {ARGS.model}, float64, "
           f"threads={ARGS.threads}, torch {torch.__version__}, best of {ARGS.repeats}")  # fmt: skip
     peers = {}
     if not ARGS.no_peers:
@@ -147,7 +170,7 @@ def main() -> None:
     rows = []
     for T in ARGS.T:
         n, k = ARGS.n, ARGS.k
-        A, H, Q, R, y = problem(T, n, k)
+        A, H, Q, R, y = problem(T, n, k, model=ARGS.model)
         f, h = torch_fns(A, H)
         yt = torch.tensor(y, dtype=D)
         Qt, Rt = torch.tensor(Q, dtype=D), torch.tensor(R, dtype=D)

@@ -193,11 +193,22 @@ def test_information_smoother_equals_dense_posterior(T, path, request):
         information_smoother(F, c, Q, J, h[:, :-1], model.m0[0], model.P0[0])
 
 
-def _information_problem(T, n, seed, shared_q=False, dtype=D):
+def _information_problem(T, n, seed, shared_q=False, dtype=D, sparse=False):
     """A random information-form problem: J_t = H_t^T H_t of rank n // 2 (singular), one
-    step with no observation (J = 0, h = 0), time-varying or shared Q."""
+    step with no observation (J = 0, h = 0), time-varying or shared Q. sparse: F's rows
+    zero outside random column ranges (as the E-step's random-walk rows, which are
+    diagonal), a different pattern per step, one row all zero."""
     g = torch.Generator().manual_seed(seed)
     F = torch.eye(n, dtype=D) + 0.4 * torch.randn(T - 1, n, n, generator=g, dtype=D) / math.sqrt(n)
+    if sparse:
+        cols = torch.arange(n)
+        for t in range(T - 1):
+            kind = torch.randint(0, 3, (n,), generator=g)  # 0 dense, 1 diagonal, 2 a column range
+            a, b = torch.randint(0, n, (2, n), generator=g).sort(0).values
+            keep = torch.where((kind == 0)[:, None], True, torch.where((kind == 1)[:, None], cols == cols[:, None],
+                               (cols >= a[:, None]) & (cols <= b[:, None])))  # fmt: skip
+            keep[(t * 5) % n] = False
+            F[t] = torch.where(keep, F[t], 0.0)
     c = 0.3 * torch.randn(T - 1, n, generator=g, dtype=D)
     Q = _spd((1 if shared_q else T - 1,), n, g, 0.3)
     H = torch.randn(T, max(n // 2, 1), n, generator=g, dtype=D)
@@ -220,15 +231,17 @@ def _assert_results_close(a, b, rtol):
         torch.testing.assert_close(x, z, rtol=rtol, atol=rtol * scale, msg=lambda m: f"{name}: {m}")
 
 
-@pytest.mark.parametrize("T, n, shared_q", [(1, 5, False), (2, 3, True), (2, 9, False), (7, 8, True),
-                                            (13, 37, False), (6, 17, True)])  # fmt: skip
-def test_native_information_smoother_equals_torch(T, n, shared_q):
+@pytest.mark.parametrize("T, n, shared_q, sparse", [(1, 5, False, False), (2, 3, True, False), (2, 9, False, False),
+                                                    (7, 8, True, False), (13, 37, False, False), (6, 17, True, False),
+                                                    (13, 37, False, True), (9, 10, True, True)])  # fmt: skip
+def test_native_information_smoother_equals_torch(T, n, shared_q, sparse):
     """The native loops (n around and across the SIMD width, shared and per-step Q,
-    T = 1 and 2 included) give the torch reference's outputs to 1e-10 relative."""
+    T = 1 and 2 included, F with zero rows and column ranges, whose zeros the native
+    prediction skips) give the torch reference's outputs to 1e-10 relative."""
     kn = _native_kalman_or_skip()
     from heli_torch.inference.kalman import _information_smoother_torch
 
-    args = _information_problem(T, n, seed=T * 100 + n, shared_q=shared_q)
+    args = _information_problem(T, n, seed=T * 100 + n, shared_q=shared_q, sparse=sparse)
     ref = _information_smoother_torch(*args)
     assert ref.ok
     nat = information_smoother(*args)  # dispatches to the native code

@@ -14,20 +14,35 @@ register width (VL = 8 doubles with AVX-512, 4 with AVX2, 2 with SSE; rows padde
 multiple of VL), four rows of C at a time (the triangular solves: four rows, then their
 4 x 4 triangle), the sums held in registers. The compiler fuses multiply-adds (FMA), so
 the rounding differs from the torch code's (~1e-15 relative at n = 37; the tests hold
-them to 1e-10). Per step, with ``U_p^T U_p = P_{t|t-1}``, ``U_s^T U_s = S_t``:
+them to 1e-10). Per step, with ``U_p^T U_p = P_{t|t-1}``:
 
-    forward  W = F_{t-1} P_{t-1},   P_{t|t-1} = W F_{t-1}^T + Q (upper triangle)
-             G_{t-1}^T = P_{t|t-1}^{-1} W              (two triangular solves with U_p)
-             S_t = I + U_p J_t U_p^T,   X = U_s^{-T} U_p   (= Ls^-1 Lp^T of the torch code)
-             P_t = X^T X (lower triangle),   v = h_t - J_t m_{t|t-1},  m_t = m_{t|t-1} + P_t v
-             quad_t = -2 h_t^T m_{t|t-1} + m_{t|t-1}^T J_t m_{t|t-1} - v^T P_t v  (= |X v|^2),
-             logdet_t = 2 sum_i log U_s[i, i]
+    forward  W = F_{t-1} P_{t-1},   P_{t|t-1} = Q + F_{t-1} W^T (upper triangle), both over
+             each row's nonzero columns of F only (exact: a skipped term is 0 b)
+    float64  V = U_p^{-T},  P_{t|t-1}^{-1} = V^T V,  G_{t-1}^T = P_{t|t-1}^{-1} W
+             Lambda_t = P_{t|t-1}^{-1} + J_t = U_l^T U_l,  Y = U_l^{-T},  P_t = Y^T Y
+             logdet_t = 2 sum_i (log U_p[i, i] + log U_l[i, i])
+    float32  G_{t-1}^T = P_{t|t-1}^{-1} W              (two triangular solves with U_p)
+             S_t = I + U_p J_t U_p^T = U_s^T U_s,  X = U_s^{-T} U_p (= Ls^-1 Lp^T of the torch
+             code),  P_t = X^T X,  logdet_t = 2 sum_i log U_s[i, i]
+    both     v = h_t - J_t m_{t|t-1},  m_t = m_{t|t-1} + P_t v
+             quad_t = -2 h_t^T m_{t|t-1} + m_{t|t-1}^T J_t m_{t|t-1} - v^T P_t v  (= |X v|^2)
     backward m^s_t = m_t + G_t (m^s_{t+1} - m_{t+1|t})
              Cov(dx_{t+1}, dx_t | y) = Y = P^s_{t+1} G_t^T
              P^s_t = P_t + G_t (P^s_{t+1} - P_{t+1|t}) G_t^T = P_t + G_t (Y - F_t P_t)  (lower)
 
-(the last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3`` product less
-than the first, which the torch code uses). No workspace in time beyond the outputs:
+The float64 update is the information form with explicit inverses (``log det S_t = log
+det P_{t|t-1} + log det Lambda_t``, as ``S_t = U_p Lambda_t U_p^T``): its four
+triangular steps cost ``n^3 / 6`` each (a triangular inverse of I, a product of two
+triangles), so the gain and the update take ``2 n^3`` multiply-adds against ``3.2 n^3``
+for the S form. Its rounding grows with ``cond(P_{t|t-1})`` (~1e4 in the E-step: results
+within 1e-12 of the torch code's), so float32 keeps the S form, whose ``S_t >= I``.
+With the E-step's transition (12 dense rows over 22 columns, 25 diagonal: the bias and
+drift random walks) the prediction costs ``0.3 n^3`` instead of ``1.5 n^3``. Per step at
+n = 37 on the E-step's pattern, ~3.8 n^3 in all against 6.2 n^3 before these two
+(README "Kalman smoother").
+
+The backward pass's last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3``
+product less than the first, which the torch code uses. No workspace in time beyond the outputs:
 the forward pass keeps ``m_{t+1|t}`` in ``mean[t]``, ``F_t P_t`` in ``cov[t]`` and
 ``G_t^T`` in ``cross[t]``, which the backward pass reads just before it overwrites them. A Cholesky factorisation fails where a pivot
 is not > 0 (NaN included), like LAPACK's ``potrf``; its count is returned and the loop

@@ -135,30 +135,32 @@ def _align_signatures():
 KERNELS: dict[str, Kernel] = {
     # -ffp-contract=off: no fused multiply-adds, the rounding of the torch code
     "crude": Kernel(
-        "crude", ("crude.c",), (), ("-O2", "-ffp-contract=off"),
+        "crude", ("crude.c",), ("ht_simd.h",), ("-O2", "-ffp-contract=off"),
         {**{f"rollout_{s}": (None, [_I] * 8 + [_D] * 2 + [_P] * 13) for s in ("f64", "f32")},
          **{f"linearize_{s}": (None, [_I] * 7 + [_D] * 3 + [_P] * 9) for s in ("f64", "f32")},
          **{f"step_{s}": (None, [_I] * 5 + [_D] * 2 + [_P] * 5) for s in ("f64", "f32")}},
         probe_module="heli_torch.dynamics.fast",
     ),  # fmt: skip
     "lqr": Kernel(
-        "lqr", ("lqr.c",), (), ("-O2", "-ffp-contract=off"),
+        "lqr", ("lqr.c",), ("ht_simd.h",), ("-O2", "-ffp-contract=off"),
         {f"backward_{s}": (None, [_I] * 5 + [_D] + [_P] * 10) for s in ("f64", "f32")},
         probe_module="heli_torch.control._native",
     ),
     # -mtune=generic on the native target: GCC's Zen 3 tuning (what -march=native implies
     # there) made the smoother 1.2x slower than the same AVX2 code tuned generically,
     # the x86-64-v3 build (36.9-37.3 against 30.6-31.0 us per step, AMD EPYC; README
-    # "Kalman smoother")
+    # "Kalman smoother"); -fno-tree-loop-distribute-patterns: GCC otherwise turns the
+    # row copies (~300 of 37 elements per step) into memcpy calls, 15 % of the x86-64-v2
+    # build's time in a profile (E-step problem: 41.5 -> 40.2 us per step, v3 27.9 -> 25.1)
     "kalman": Kernel(
-        "kalman", ("kalman.c",), ("kalman_impl.h",), ("-O3", "-fno-math-errno", "-funroll-loops"),
+        "kalman", ("kalman.c",), ("kalman_impl.h", "ht_simd.h"), ("-O3", "-fno-math-errno", "-funroll-loops", "-fno-tree-loop-distribute-patterns"),
         {**{f"info_smoother_{s}": (None, [_I] * 3 + [_P] * 14) for s in ("f64", "f32")},
          "kalman_vector_bytes": (_I, [])},
         native_flags=("-mtune=generic",),
         probe_module="heli_torch.inference._kalman_native",
     ),  # fmt: skip
     "align": Kernel(
-        "align", ("align.c",), ("align_impl.h",), ("-O3", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"),
+        "align", ("align.c",), ("align_impl.h", "ht_simd.h"), ("-O3", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"),
         _align_signatures(),
         variants=((("-DHT_MVEC",), ("-lm", "-lmvec")), ((), ("-lm",))),
         native_flags=("-mprefer-vector-width=512",),

@@ -23,6 +23,7 @@
 #  include <math.h>
 #endif
 #include <stdint.h>
+#include "ht_simd.h"
 
 #define real double
 #define SUF(name) name##_f64

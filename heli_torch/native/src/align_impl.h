@@ -9,6 +9,7 @@ real SUF(hard_dp)(const real* C, int64_t ldc, const int64_t* coff, int64_t n, in
                  const int64_t* lo, const int64_t* hi,
                  real* buf, int8_t* choice, int64_t ldch, int64_t* tau)
 {
+    ht_clear_upper();
     const real inf = (real)INFINITY;
     for (int64_t i = 0; i < 2 * (S + T); i++) buf[i] = inf;
     real* prev = buf + S;             /* left pad of S infs: R[j-1, t-s] for t-s < 0 */
@@ -65,6 +66,7 @@ void SUF(soft_forward)(const real* C, int64_t ldc, int64_t n, int64_t T, int64_t
                       const int64_t* lo, const int64_t* hi, real* R, int64_t ldr,
                       real* delta, real* work)
 {
+    ht_clear_upper();
     const real inf = (real)INFINITY;
     const real ig = (real)1 / gamma;
     const real cap_off = -(real)XMIN * gamma;
@@ -115,6 +117,7 @@ void SUF(soft_backward)(const real* C, int64_t ldc, int64_t n, int64_t T, int64_
                        const real* nl, real gamma, const int64_t* lo, const int64_t* hi,
                        const real* R, const real* delta, real* E, int64_t ldr, real* cnt, real* work)
 {
+    ht_clear_upper();
     const real inf = (real)INFINITY;
     const real ig = (real)1 / gamma;
     const real cap_off = -(real)XMIN * gamma;

@@ -2,6 +2,7 @@
    .base (RK4, zero-order hold, quaternion renormalised) and heli_torch.state.boxminus,
    written out in the same order of operations as the torch code. */
 #include <math.h>
+#include "ht_simd.h"
 #include <stdint.h>
 
 #define GRAV 9.80665
@@ -116,7 +117,7 @@ void rollout_##SUFFIX(int B, int A, int H, int n, int m, int T, int P, int rotor
                       double omega0, double dt, const REAL *theta, const int64_t *tau,      \
                       const REAL *x0, const REAL *up0, const REAL *xbar, const REAL *ubar,  \
                       const REAL *K, const REAL *kff, const REAL *alphas, const REAL *lo,   \
-                      const REAL *hi, REAL *xs, REAL *us) {                                 \
+                      const REAL *hi, REAL *xs, REAL *us) { ht_clear_upper();               \
     int d = n - 1, D = d + m, b, a, k, i, j;                                                \
     REAL dz[32], up[8];                                                                     \
     for (b = 0; b < B; b++)                                                                 \
@@ -174,7 +175,7 @@ static void boxplus_##SUFFIX(const REAL *x, const REAL *dx, int n, REAL *y) {   
 void linearize_##SUFFIX(int N, int n, int m, int nb, int T, int P, int rotor, double omega0, \
                         double dt, double h, const REAL *theta, const int64_t *tau,         \
                         const REAL *x, const REAL *u, const REAL *bias, REAL *xn, REAL *A,  \
-                        REAL *Bm, REAL *G) {                                                \
+                        REAL *Bm, REAL *G) { ht_clear_upper();                              \
     int d = n - 1, D = d + m + nb, r, j, i, sgn;                                            \
     REAL dx[16], xp[14], up[8], bp[8], yp[14], e[2][16];                                    \
     for (r = 0; r < N; r++) {                                                               \
@@ -211,7 +212,7 @@ void linearize_##SUFFIX(int N, int n, int m, int nb, int T, int P, int rotor, do
 #define DEFINE_STEP(REAL, SUFFIX)                                                           \
 void step_##SUFFIX(int N, int n, int T, int P, int rotor, double omega0, double dt,         \
                    const REAL *theta, const int64_t *tau, const REAL *x, const REAL *u,     \
-                   REAL *out) {                                                             \
+                   REAL *out) { ht_clear_upper();                                           \
     int r;                                                                                  \
     for (r = 0; r < N; r++) {                                                               \
         int64_t t = tau ? tau[r] : 0;                                                       \

@@ -9,6 +9,7 @@
    86 us with 4 doubles, same CPU). So VL is the register width: 64 bytes with
    AVX-512, 32 with AVX, 16 otherwise (SSE2, NEON); -DHT_VECTOR_BYTES=N overrides. */
 #include <math.h>
+#include "ht_simd.h"
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -30,7 +31,9 @@
 #define SUF(name) name##_f64
 #define VL (HT_VECTOR_BYTES / 8)
 #define VEC vec_f64
+#define INFO_EXPLICIT 1
 #include "kalman_impl.h"
+#undef INFO_EXPLICIT
 #undef REAL
 #undef SUF
 #undef VL
@@ -40,6 +43,7 @@
 #define SUF(name) name##_f32
 #define VL (HT_VECTOR_BYTES / 4)
 #define VEC vec_f32
+#define INFO_EXPLICIT 0
 #include "kalman_impl.h"
 
 /* the vector width this library was built with, in bytes (for the benchmarks' report) */

@@ -84,15 +84,10 @@ static void SUF(transpose)(int n, int ld, const REAL *restrict A, REAL *restrict
         for (int j = 0; j < n; j++) B[j * ld + i] = A[i * ld + j];
 }
 
-/* copy the lower triangle onto the upper one, or the upper onto the lower */
+/* copy the lower triangle onto the upper one */
 static void SUF(mirror_lower)(int n, int ld, REAL *A) {
     for (int i = 0; i < n; i++)
         for (int j = 0; j < i; j++) A[j * ld + i] = A[i * ld + j];
-}
-
-static void SUF(mirror_upper)(int n, int ld, REAL *A) {
-    for (int i = 0; i < n; i++)
-        for (int j = i + 1; j < n; j++) A[j * ld + i] = A[i * ld + j];
 }
 
 /* upper Cholesky factor U of A (U^T U = A; reads A's upper triangle; U's lower part
@@ -136,19 +131,22 @@ static int SUF(chol_upper)(int n, int ld, const REAL *restrict A, REAL *restrict
 }
 
 /* X = U^{-T} X (forward substitution with the lower U^T), in place: rows i..i+3 at a
-   time, their sums over the rows k < i shared, then the 4 x 4 triangle in registers */
-static void SUF(solve_ut)(int n, int ld, const REAL *restrict U, REAL *restrict X) {
+   time, their sums over the rows k < i shared, then the 4 x 4 triangle in registers.
+   tri: X is lower triangular (X = I gives U^{-T}), so row i's sums stop at column i
+   (its later columns stay 0): n^3 / 6 multiply-adds instead of n^3 / 2 */
+static void SUF(solve_ut)(int n, int ld, const REAL *restrict U, REAL *restrict X, int tri) {
     int i = 0;
     for (; i + 4 <= n; i += 4) {
         const REAL *u = U + i;  /* u[k * ld + r] = U[k, i + r] */
+        const int je = tri ? ((i + 3) / VL + 1) * VL : ld;  /* the vectors up to column i + 3 */
         /* the pivots' reciprocals: a multiply per element instead of a division (a
            division costs 4-5 multiplies' issue slots; the result moves by <= 1 ulp) */
         const REAL d0 = 1 / U[i * ld + i], d1 = 1 / U[(i + 1) * ld + i + 1];
         const REAL d2 = 1 / U[(i + 2) * ld + i + 2], d3 = 1 / U[(i + 3) * ld + i + 3];
         REAL *x = X + i * ld;
         /* the sums over k < i: two vectors per row at a time (8 sums in registers) */
-        SUF(rowsum4)(ld, 0, ld, 0, i, u, ld, 1, -1, X, x, x);
-        for (int j = 0; j < ld; j += VL) {  /* then the 4 x 4 triangle */
+        SUF(rowsum4)(ld, 0, je, 0, i, u, ld, 1, -1, X, x, x);
+        for (int j = 0; j < je; j += VL) {  /* then the 4 x 4 triangle */
             VEC a0 = LDV(x + j), a1 = LDV(x + ld + j), a2 = LDV(x + 2 * ld + j), a3 = LDV(x + 3 * ld + j);
             a0 *= d0;
             a1 -= u[i * ld + 1] * a0; a1 *= d1;
@@ -158,12 +156,12 @@ static void SUF(solve_ut)(int n, int ld, const REAL *restrict U, REAL *restrict 
         }
     }
     for (; i < n; i++)
-        SUF(rowsum)(ld, 0, ld, 0, i, U + i, ld, -1, X, X + i * ld, U[i * ld + i], X + i * ld);
+        SUF(rowsum)(ld, 0, tri ? (i / VL + 1) * VL : ld, 0, i, U + i, ld, -1, X, X + i * ld, U[i * ld + i], X + i * ld);
 }
 
 /* X = U^{-1} X (back substitution with the upper U), in place, blocked likewise from the
    bottom: rows i-3..i, their sums over the rows k > i shared */
-static void SUF(solve_u)(int n, int ld, const REAL *restrict U, REAL *restrict X) {
+static inline void SUF(solve_u)(int n, int ld, const REAL *restrict U, REAL *restrict X) {
     int i = n - 1;
     for (; i >= 3; i -= 4) {
         const int i0 = i - 3;
@@ -185,17 +183,47 @@ static void SUF(solve_u)(int n, int ld, const REAL *restrict U, REAL *restrict X
 }
 
 /* the lower triangle of C0 + A^T B into C (and a few entries right of the diagonal),
-   four rows at a time */
+   four rows at a time; tri: A is lower triangular (A[k, i] = 0 for k < i), so row i's
+   sum starts at k = i (A = B = V lower: V^T V in n^3 / 6 instead of n^3 / 2) */
 static void SUF(atb_lower)(int n, int ld, const REAL *restrict A, const REAL *restrict B, const REAL *C0,
-                          REAL *restrict C) {
+                          REAL *restrict C, int tri) {
     int i = 0;
     for (; i + 4 <= n; i += 4) {
         const int ld_i = ((i + 3) / VL + 1) * VL;  /* the vectors up to the diagonal of row i + 3 */
-        SUF(rowsum4)(ld, 0, ld_i, 0, n, A + i, ld, 1, 1, B, C0 ? C0 + i * ld : 0, C + i * ld);
+        SUF(rowsum4)(ld, 0, ld_i, tri ? i : 0, n, A + i, ld, 1, 1, B, C0 ? C0 + i * ld : 0, C + i * ld);
     }
     for (; i < n; i++) {
         const int ld_i = (i / VL + 1) * VL;
-        SUF(rowsum)(ld, 0, ld_i, 0, n, A + i, ld, 1, B, C0 ? C0 + i * ld : 0, 1, C + i * ld);
+        SUF(rowsum)(ld, 0, ld_i, tri ? i : 0, n, A + i, ld, 1, B, C0 ? C0 + i * ld : 0, 1, C + i * ld);
+    }
+}
+
+/* X = I (padded) */
+static inline void SUF(identity)(int n, int ld, REAL *X) {
+    memset(X, 0, sizeof(REAL) * (size_t)n * ld);
+    for (int i = 0; i < n; i++) X[i * ld + i] = 1;
+}
+
+/* the columns [lo[i], hi[i]) outside which row i of the n x n row-major F is 0, and the
+   same union over each block of four rows (lo4, hi4 at i / 4): the products with F then
+   skip its zeros. The E-step's F has 12 dense rows over 22 columns and 25 diagonal ones
+   (the bias and drift random walks): F P costs 0.27 n^3 instead of n^3. Skipping exact
+   zeros leaves every sum as it was (x + 0 b = x for finite b). */
+static void SUF(row_ranges)(int n, const REAL *F, int *lo, int *hi, int *lo4, int *hi4) {
+    for (int i = 0; i < n; i++) {
+        const REAL *f = F + (int64_t)i * n;
+        int a = 0, b = n;
+        while (a < n && f[a] == 0) a++;
+        while (b > a && f[b - 1] == 0) b--;
+        if (a == n) a = b = 0;
+        lo[i] = a; hi[i] = b;
+    }
+    for (int i = 0; i < n; i += 4) {
+        int a = n, b = 0;
+        for (int r = i; r < i + 4 && r < n; r++)
+            if (hi[r] > lo[r]) { if (lo[r] < a) a = lo[r]; if (hi[r] > b) b = hi[r]; }
+        if (a >= b) a = b = 0;
+        lo4[i / 4] = a; hi4[i / 4] = b;
     }
 }
 
@@ -229,12 +257,15 @@ void SUF(info_smoother)(int T, int n, int q_shared,
                        const REAL *F, const REAL *c, const REAL *Q, const REAL *J, const REAL *h,
                        const REAL *m0, const REAL *P0,
                        REAL *mean, REAL *cov, REAL *cross, REAL *fmean, REAL *fcov, double *ll2, int *status) {
+    ht_clear_upper();
     const int ld = (n + VL - 1) / VL * VL;
     const int64_t nn = (int64_t)n * n, mm = (int64_t)n * ld;
     const int nbuf = 11;
     REAL *work = (REAL *)calloc(nbuf * mm + 4 * ld + 2 * VL, sizeof(REAL));
-    if (!work) { *status = -1; return; }
-    REAL *W = work, *Up = W + mm, *Ft = Up + mm, *B = Ft + mm, *C = B + mm, *Us = C + mm, *X = Us + mm;
+    int *rng = (int *)malloc(sizeof(int) * (2 * (size_t)n + 2 * ((size_t)n / 4 + 1)));
+    if (!work || !rng) { free(work); free(rng); *status = -1; return; }
+    int *lo = rng, *hi = lo + n, *lo4 = hi + n, *hi4 = lo4 + n / 4 + 1;
+    REAL *W = work, *Up = W + mm, *Wt = Up + mm, *B = Wt + mm, *C = B + mm, *Us = C + mm, *X = Us + mm;
     REAL *Pf = X + mm, *Pp = Pf + mm, *G = Pp + mm, *Qp = G + mm;
     REAL *mp = Qp + mm, *Jm = mp + ld, *v = Jm + ld, *u = v + ld;
     int fails = 0;
@@ -242,6 +273,7 @@ void SUF(info_smoother)(int T, int n, int q_shared,
     if (T > 1 && q_shared) SUF(load)(n, ld, Q, Qp);
     for (int t = 0; t < T; t++) {
         REAL *mf = fmean + t * n;
+        double logdet = 0;
         if (t == 0) {
             for (int i = 0; i < n; i++) mp[i] = m0[i];
             SUF(load)(n, ld, P0, W);
@@ -249,31 +281,61 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             fails += SUF(chol_upper)(n, ld, W, Up) != 0;
         } else {
             const REAL *Fm = F + (t - 1) * nn, *mprev = fmean + (t - 1) * n;
-            for (int i = 0; i < n; i++)
-                for (int j = 0; j < n; j++) Ft[j * ld + i] = Fm[i * n + j];
-            SUF(vm)(n, ld, mprev, Ft, mp);             /* m_{t|t-1} = F m_{t-1} + c */
-            for (int i = 0; i < n; i++) mp[i] += c[(t - 1) * n + i];
-            for (int i = 0; i < n; i++) mean[(t - 1) * n + i] = mp[i];
+            SUF(row_ranges)(n, Fm, lo, hi, lo4, hi4);
+            for (int i = 0; i < n; i++) {              /* m_{t|t-1} = F m_{t-1} + c */
+                REAL s = c[(t - 1) * n + i];
+                for (int k = lo[i]; k < hi[i]; k++) s += Fm[i * n + k] * mprev[k];
+                mp[i] = s;
+                mean[(t - 1) * n + i] = s;
+            }
             if (!q_shared) SUF(load)(n, ld, Q + (t - 1) * nn, Qp);
-            SUF(mm)(n, ld, Fm, n, Pf, W);              /* W = F P_{t-1} */
-            int i = 0;                                /* upper of P_{t|t-1} = Q + W F^T */
-            for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, 0, n, W + i * ld, 1, ld, 1, Ft, Qp + i * ld, Pp + i * ld);
-            for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, 0, n, W + i * ld, 1, 1, Ft, Qp + i * ld, 1, Pp + i * ld);
-            SUF(mirror_upper)(n, ld, Pp);
+            int i = 0;                                /* W = F P_{t-1}, over F's nonzero columns */
+            for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, lo4[i / 4], hi4[i / 4], Fm + i * n, 1, n, 1, Pf, 0, W + i * ld);
+            for (; i < n; i++) SUF(rowsum)(ld, 0, ld, lo[i], hi[i], Fm + i * n, 1, 1, Pf, 0, 1, W + i * ld);
+            SUF(transpose)(n, ld, W, Wt);              /* W^T = P_{t-1} F^T */
+            /* upper of P_{t|t-1} = Q + F W^T (= Q + F P F^T; F on the left, so its zeros are skipped) */
+            for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, lo4[i / 4], hi4[i / 4], Fm + i * n, 1, n, 1, Wt, Qp + i * ld, Pp + i * ld);
+            for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, lo[i], hi[i], Fm + i * n, 1, 1, Wt, Qp + i * ld, 1, Pp + i * ld);
+            /* (only its upper triangle is read: by the Cholesky factorisation) */
             SUF(store)(n, ld, W, cov + (t - 1) * nn);    /* F_{t-1} P_{t-1}, for the backward pass */
             fails += SUF(chol_upper)(n, ld, Pp, Up) != 0;
+#if !INFO_EXPLICIT
             memcpy(G, W, sizeof(REAL) * mm);
-            SUF(solve_ut)(n, ld, Up, G);               /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
+            SUF(solve_ut)(n, ld, Up, G, 0);            /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
             SUF(solve_u)(n, ld, Up, G);
             SUF(store)(n, ld, G, cross + (t - 1) * nn);
+#endif
         }
         SUF(load)(n, ld, J + t * nn, X);
         const REAL *ht = h + t * n;
-        int i = 0;                                    /* B = U_p J (U_p[i, k < i] = 0) */
-        for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, i, n, Up + i * ld, 1, ld, 1, X, 0, B + i * ld);
-        for (; i < n; i++) SUF(rowsum)(ld, 0, ld, i, n, Up + i * ld, 1, 1, X, 0, 1, B + i * ld);
+        int i;
         SUF(vm)(n, ld, mp, X, Jm);                     /* J m_{t|t-1} (J symmetric) */
         for (i = 0; i < n; i++) v[i] = ht[i] - Jm[i];
+#if INFO_EXPLICIT
+        /* the information update with explicit inverses (double only; cond(P_{t|t-1}) of
+           the E-step ~1e4, so ~1e-12 from the S form below), 2 n^3 with the gain against
+           3.2 n^3: V = U_p^{-T}, P_{t|t-1}^{-1} = V^T V, G^T = P_{t|t-1}^{-1} W,
+           Lambda = P_{t|t-1}^{-1} + J_t = U_l^T U_l, P_t = Y^T Y with Y = U_l^{-T};
+           log det S_t = log det P_{t|t-1} + log det Lambda */
+        SUF(identity)(n, ld, B);
+        SUF(solve_ut)(n, ld, Up, B, 1);                /* B = V = U_p^{-T} (lower) */
+        SUF(atb_lower)(n, ld, B, B, 0, C, 1);          /* C = P_{t|t-1}^{-1} = V^T V */
+        SUF(mirror_lower)(n, ld, C);
+        if (t > 0) {
+            SUF(mm)(n, ld, C, ld, W, G);               /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
+            SUF(store)(n, ld, G, cross + (t - 1) * nn);
+        }
+        for (i = 0; i < n; i++)                       /* upper of Lambda = P_{t|t-1}^{-1} + J_t */
+            for (int j = i; j < n; j++) Pp[i * ld + j] = C[i * ld + j] + X[i * ld + j];
+        fails += SUF(chol_upper)(n, ld, Pp, Us) != 0;  /* U_l */
+        SUF(identity)(n, ld, X);
+        SUF(solve_ut)(n, ld, Us, X, 1);                /* Y = U_l^{-T} (lower) */
+        SUF(atb_lower)(n, ld, X, X, 0, Pf, 1);         /* P_t = Y^T Y */
+        for (i = 0; i < n; i++) logdet += 2.0 * (log((double)Up[i * ld + i]) + log((double)Us[i * ld + i]));
+#else
+        for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, i, n, Up + i * ld, 1, ld, 1, X, 0, B + i * ld);
+        for (; i < n; i++) SUF(rowsum)(ld, 0, ld, i, n, Up + i * ld, 1, 1, X, 0, 1, B + i * ld);
+        /* B = U_p J (U_p[i, k < i] = 0) */
         SUF(transpose)(n, ld, B, C);                   /* C = J U_p^T */
         memset(W, 0, sizeof(REAL) * mm);              /* upper of S = I + U_p C */
         for (i = 0; i < n; i++) W[i * ld + i] = 1;
@@ -281,16 +343,17 @@ void SUF(info_smoother)(int T, int n, int q_shared,
         for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, i, n, Up + i * ld, 1, 1, C, W + i * ld, 1, W + i * ld);
         fails += SUF(chol_upper)(n, ld, W, Us) != 0;
         memcpy(X, Up, sizeof(REAL) * mm);
-        SUF(solve_ut)(n, ld, Us, X);                   /* X = U_s^{-T} U_p */
-        SUF(atb_lower)(n, ld, X, X, 0, Pf);            /* P_t = X^T X */
+        SUF(solve_ut)(n, ld, Us, X, 0);                /* X = U_s^{-T} U_p */
+        SUF(atb_lower)(n, ld, X, X, 0, Pf, 0);         /* P_t = X^T X */
+        for (i = 0; i < n; i++) logdet += 2.0 * log((double)Us[i * ld + i]);
+#endif
         SUF(mirror_lower)(n, ld, Pf);
         SUF(store)(n, ld, Pf, fcov + t * nn);
         SUF(vm)(n, ld, v, Pf, u);                      /* u = P_t v, and |X v|^2 = v^T P_t v */
-        double quad = 0, logdet = 0;
+        double quad = 0;
         for (i = 0; i < n; i++) {
             mf[i] = mp[i] + u[i];
             quad += -2.0 * (double)ht[i] * mp[i] + (double)mp[i] * Jm[i] - (double)v[i] * u[i];
-            logdet += 2.0 * log((double)Us[i * ld + i]);
         }
         acc += quad + logdet;
     }
@@ -322,11 +385,12 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             for (int j = n; j < ld; j++) D[i * ld + j] = 0;
         }
         SUF(load)(n, ld, fcov + t * nn, X);
-        SUF(atb_lower)(n, ld, G, D, X, Z);             /* P^s_t = P_t + G_t D */
+        SUF(atb_lower)(n, ld, G, D, X, Z, 0);          /* P^s_t = P_t + G_t D */
         SUF(mirror_lower)(n, ld, Z);
         SUF(store)(n, ld, Z, cov + t * nn);
         REAL *tmp = Psn; Psn = Z; Z = tmp;
     }
     free(work);
+    free(rng);
     *status = fails;
 }

@@ -2,6 +2,7 @@
    float: backward_f32); the recursion is in heli_torch/control/_native.py. Compiled
    with -ffp-contract=off: no fused multiply-adds, the rounding of the torch code. */
 #include <math.h>
+#include "ht_simd.h"
 #include <stdint.h>
 
 #define DEFINE_BACKWARD(REAL, SUFFIX)                                                       \
@@ -113,7 +114,7 @@ static void boxqp_##SUFFIX(const REAL *H, const REAL *g, const REAL *lo, const R
 void backward_##SUFFIX(int B, int H, int D1, int m, int bounded, double tol,                \
                        const REAL *Fh, const REAL *Lh, const REAL *VT, const REAL *mu,      \
                        const REAL *lo, const REAL *hi, REAL *Kk, REAL *V, REAL *Qr,         \
-                       int32_t *info) {                                                     \
+                       int32_t *info) { ht_clear_upper();                                   \
     int Dm1 = D1 + m, D = D1 - 1, b, t, i, j, k;                                            \
     REAL W[D1 * Dm1], Q[Dm1 * Dm1], QM[Dm1 * D1], Hr[64], L[64], S[8 * D1], R[8 * D1];      \
     for (b = 0; b < B; b++) {                                                               \
