@@ -39,7 +39,9 @@ within 1e-12 of the torch code's), so float32 keeps the S form, whose ``S_t >= I
 With the E-step's transition (12 dense rows over 22 columns, 25 diagonal: the bias and
 drift random walks) the prediction costs ``0.3 n^3`` instead of ``1.5 n^3``. Per step at
 n = 37 on the E-step's pattern, ~3.8 n^3 in all against 6.2 n^3 before these two
-(README "Kalman smoother").
+(README "Kalman smoother"). Each step also prefetches the next step's n x n blocks (F,
+Q, J and the three outputs it will write; backward, the three it will read), a share
+after each phase, as they are out of cache.
 
 The backward pass's last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3``
 product less than the first, which the torch code uses. No workspace in time beyond the outputs:
