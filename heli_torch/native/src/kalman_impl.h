@@ -322,7 +322,9 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             SUF(pf_add)(&pf, cross + t * nn, nn, 1);
             SUF(pf_add)(&pf, fcov + (t + 1) * nn, nn, 1);
         }
-        SUF(pf_share)(&pf, 9);
+        /* as many shares as this step makes pf_run calls: 4 in the prediction and the
+           gain (t > 0), then 5 in the explicit update or 4 in the S form */
+        SUF(pf_share)(&pf, (t > 0 ? 4 : 0) + (INFO_EXPLICIT ? 5 : 4));
         if (t == 0) {
             for (int i = 0; i < n; i++) mp[i] = m0[i];
             SUF(load)(n, ld, P0, W);
@@ -355,6 +357,7 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             memcpy(G, W, sizeof(REAL) * mm);
             SUF(solve_ut)(n, ld, Up, G, 0);            /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
             SUF(solve_u)(n, ld, Up, G);
+            SUF(pf_run)(&pf);
             SUF(store)(n, ld, G, cross + (t - 1) * nn);
 #endif
         }
@@ -399,10 +402,14 @@ void SUF(info_smoother)(int T, int n, int q_shared,
         for (i = 0; i < n; i++) W[i * ld + i] = 1;
         for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, i, n, Up + i * ld, 1, ld, 1, C, W + i * ld, W + i * ld);
         for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, i, n, Up + i * ld, 1, 1, C, W + i * ld, 1, W + i * ld);
+        SUF(pf_run)(&pf);
         fails += SUF(chol_upper)(n, ld, W, Us) != 0;
+        SUF(pf_run)(&pf);
         memcpy(X, Up, sizeof(REAL) * mm);
         SUF(solve_ut)(n, ld, Us, X, 0);                /* X = U_s^{-T} U_p */
+        SUF(pf_run)(&pf);
         SUF(atb_lower)(n, ld, X, X, 0, Pf, 0);         /* P_t = X^T X */
+        SUF(pf_run)(&pf);
         for (i = 0; i < n; i++) logdet += 2.0 * log((double)Us[i * ld + i]);
 #endif
         SUF(mirror_lower)(n, ld, Pf);
@@ -427,7 +434,7 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             SUF(pf_add)(&pf, fcov + (t - 1) * nn, nn, 0);
             SUF(pf_add)(&pf, cov + (t - 1) * nn, nn, 0);
         }
-        SUF(pf_share)(&pf, 5);
+        SUF(pf_share)(&pf, 5);                         /* the five pf_run calls below */
         REAL *ms = mean + t * n;
         const REAL *msn = mean + (t + 1) * n, *mft = fmean + t * n;
         SUF(load)(n, ld, cross + t * nn, G);           /* G_t^T */
