@@ -19,7 +19,9 @@ Runs, in one process and interleaved per repeat (so that machine load hits all a
 
 Prints CPU microseconds per time step (the fastest of ``--repeats``; wall-clock beside
 it) and the ratio to dynamax's extended smoother, and checks that the linear smoothers
-agree.
+agree. ``--threads 2`` gives every method two threads (ours: the native smoother's
+second thread; torch's and XLA's intra-op pools), and the ratio is then of the
+wall-clock, as CPU time adds up the threads.
 
 The model (``--model``) is by default the E-step's: its transition has the zero pattern
 of trajectory learning's augmented state (12 dense vehicle-state rows over 22 columns;
@@ -165,6 +167,9 @@ def main() -> None:
         vb = lib.kalman_vector_bytes() if lib is not None else None
         print(f"# ours information native [{tgt}]: " + (f"compiled, SIMD {vb} bytes" if lib is not None else
               f"NOT AVAILABLE ({native.status()['failed'].get(('kalman', tgt), 'native code off')})"))  # fmt: skip
+    from heli_torch.inference._kalman_native import smoother_threads
+
+    print(f"# ours native rows: {smoother_threads()} thread(s) (2 where torch may use two or more: --threads)")
     pick = native.choice("kalman")
     print(f"# ours E-step: target {native.target()}, dispatcher picks {pick['use']} ({pick['why']})")
     rows = []
@@ -276,15 +281,20 @@ def main() -> None:
         if "pykalman linear (numpy)" in results:
             checks["pykalman linear (numpy)"] = results["pykalman linear (numpy)"][0]
         diffs = {name: float(np.abs(v - ours.mean.numpy()).max()) for name, v in checks.items()}
-        base = best.get("dynamax EKS (jit, serial)")
+        # the ratio's measure: CPU time on one thread; wall-clock on more, where CPU time
+        # adds up the threads (ours: two on two cores; XLA's, torch's: their pools)
+        measure = best if ARGS.threads == 1 else wall
+        base = measure.get("dynamax EKS (jit, serial)")
         for name, dt in best.items():
-            rows.append((T, name, dt / T * 1e6, wall[name] / T * 1e6, None if base is None else dt / base, diffs.get(name)))
+            ratio = None if base is None else measure[name] / base
+            rows.append((T, name, dt / T * 1e6, wall[name] / T * 1e6, ratio, diffs.get(name)))
     print(f"{'T':>6}  {'method':<40} {'us/step':>10} {'(wall)':>8} {'x dynamax EKS':>14} {'max|mean diff|':>15}")
     for T, name, us, uw, ratio, diff in rows:
         r = "" if ratio is None else f"{ratio:.2f}"
         d = "" if diff is None else f"{diff:.1e}"
         print(f"{T:>6}  {name:<40} {us:>10.1f} {uw:>8.1f} {r:>14} {d:>15}")
-    print("# us/step: CPU microseconds per step, the best of --repeats; (wall): wall-clock, the best")
+    print("# us/step: CPU microseconds per step (all threads), the best of --repeats; (wall): wall-clock, the best; "
+          f"x dynamax EKS: of the {'CPU time' if ARGS.threads == 1 else 'wall-clock'}")
     print(f"# load average at the end {os.getloadavg()[0]:.1f}")
     sys.stdout.flush()
 

@@ -256,6 +256,44 @@ def test_native_information_smoother_equals_torch(T, n, shared_q, sparse):
         torch.testing.assert_close(x.double(), z, rtol=1e-3, atol=1e-3 * scale, msg=lambda m: f"{name}: {m}")
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("T, n, sparse, late", [(3, 5, False, False), (9, 37, True, False), (41, 12, False, False),
+                                                (41, 12, False, True), (300, 37, True, True)])  # fmt: skip
+def test_native_smoother_two_threads_equal_one_to_the_bit(T, n, sparse, late, dtype):
+    """With two threads a worker takes the forward pass's gains (behind the filter, a
+    ring of 8 slots: T = 41 wraps it five times; T = 3 is shorter than one batch) and
+    chunks of each backward step, claimed by whichever thread runs. late: the worker
+    starts 2 ms late, so the filter claims gains (T = 41: all of them, and every
+    backward chunk) and the two share the rest (T = 300). Every output equals the
+    one-thread result exactly, and both equal the torch reference. A lost wake-up or a
+    claim never finished would hang the call (and the test)."""
+    kn = _native_kalman_or_skip()
+    from heli_torch.inference.kalman import _information_smoother_torch
+
+    args = _information_problem(T, n, seed=T + n, shared_q=False, sparse=sparse, dtype=dtype)
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        kn._late_worker = late
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            assert kn.smoother_threads() == threads
+            for rep in range(3):  # repeated: the handoff's timing differs from call to call
+                r = kn.native_information_smoother(*args)
+                assert r is not None
+                if threads in out:
+                    for x, z in zip(r, out[threads]):
+                        assert torch.equal(x, z)
+                out[threads] = r
+    finally:
+        torch.set_num_threads(before)
+        kn._late_worker = False
+    for name, x, z in zip(("mean", "cov", "cross", "fmean", "fcov", "ll", "ok"), out[2], out[1]):
+        assert torch.equal(x, z), name
+    if dtype == torch.float64:
+        _assert_results_close(type(_information_smoother_torch(*args))(*out[2]), _information_smoother_torch(*args), 1e-10)
+
+
 @pytest.mark.parametrize("where", ["P0", "S", "Q"])
 def test_information_smoother_not_positive_definite_gives_not_ok(where):
     """A prior, an innovation-side matrix S_t = I + Lp^T J_t Lp, or a predicted covariance

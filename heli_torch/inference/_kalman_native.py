@@ -43,6 +43,22 @@ n = 37 on the E-step's pattern, ~3.8 n^3 in all against 6.2 n^3 before these two
 Q, J and the three outputs it will write; backward, the three it will read), a share
 after each phase, as they are out of cache.
 
+On two threads (:func:`smoother_threads`: where torch may use two or more), the work
+that is off the filter's critical path moves to a second one. Forward, the gain
+``G_{t-1}^T`` (an ``n^3`` product for float64, two triangular solves for float32) and the
+stores of ``G_{t-1}^T`` and ``F P_{t-1}`` run on a worker, pipelined behind the filter
+through a ring of 8 slots (``M``, the factor the gain needs, and ``W``); idle, the worker
+spins for about a step, then sleeps on a condition variable until 4 more are posted.
+Backward, each step's rows are cut into chunks (``Y`` and ``D`` by count, ``P^s_t``'s
+lower triangle by area), two phases a step. All of it is claimed, not assigned: the
+filter runs a gain itself when the ring is full, and either thread takes the next
+chunk, so a worker the OS deschedules (other processes, the OpenMP threads that torch
+leaves spinning after a parallel op) costs its share of the work, not a stall. Every
+value is computed by the same operations in the same order as on one thread, so the
+results are equal to the bit (``tests/test_kalman.py``). E-step pattern, AMD EPYC Zen 5, quiet:
+x86-64-v2 36.0 -> 28.0 us per step, x86-64-v3 23.0 -> 18.6, native 18.1 -> 16.2 (README
+"Kalman smoother").
+
 The backward pass's last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3``
 product less than the first, which the torch code uses. No workspace in time beyond the outputs:
 the forward pass keeps ``m_{t+1|t}`` in ``mean[t]``, ``F_t P_t`` in ``cov[t]`` and
@@ -126,6 +142,17 @@ class SmootherWorkspace:
         return b
 
 
+def smoother_threads() -> int:
+    """Threads the native smoother runs on: 2 where torch may use two or more
+    (``torch.set_num_threads``, ``OMP_NUM_THREADS``), else 1. With 2, the forward pass's
+    gain products run on a second thread behind the filter (the same operations: the
+    results are equal to the bit)."""
+    return 2 if torch.get_num_threads() >= 2 else 1
+
+
+_late_worker = False  # tests: the second thread starts 2 ms late, so the filter claims its share
+
+
 def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace: SmootherWorkspace | None = None):
     """``(mean, cov, cross, filtered_mean, filtered_cov, log_likelihood, ok)`` of
     :func:`~.kalman.information_smoother` (shapes checked by it), or None where the
@@ -153,7 +180,9 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace: Smoo
     ll2, status = ctypes.c_double(), ctypes.c_int()
     fn = lib.info_smoother_f64 if dtype == torch.float64 else lib.info_smoother_f32
     p = ctypes.c_void_p
-    fn(T, n, int(Q.shape[0] == 1), *(p(t.data_ptr()) for t in (F, c, Q, J, h, m0, P0, mean, cov, cross, fmean, fcov)),
+    threads = smoother_threads()
+    fn(T, n, int(Q.shape[0] == 1), -2 if _late_worker and threads == 2 else threads,
+       *(p(t.data_ptr()) for t in (F, c, Q, J, h, m0, P0, mean, cov, cross, fmean, fcov)),
        ctypes.byref(ll2), ctypes.byref(status))  # fmt: skip
     fails = status.value
     if fails < 0:

@@ -153,8 +153,9 @@ KERNELS: dict[str, Kernel] = {
     # row copies (~300 of 37 elements per step) into memcpy calls, 15 % of the x86-64-v2
     # build's time in a profile (E-step problem: 41.5 -> 40.2 us per step, v3 27.9 -> 25.1)
     "kalman": Kernel(
-        "kalman", ("kalman.c",), ("kalman_impl.h", "ht_simd.h"), ("-O3", "-fno-math-errno", "-funroll-loops", "-fno-tree-loop-distribute-patterns"),
-        {**{f"info_smoother_{s}": (None, [_I] * 3 + [_P] * 14) for s in ("f64", "f32")},
+        "kalman", ("kalman.c",), ("kalman_impl.h", "ht_simd.h"),
+        ("-O3", "-fno-math-errno", "-funroll-loops", "-fno-tree-loop-distribute-patterns", "-pthread"),
+        {**{f"info_smoother_{s}": (None, [_I] * 4 + [_P] * 14) for s in ("f64", "f32")},
          "kalman_vector_bytes": (_I, [])},
         native_flags=("-mtune=generic",),
         probe_module="heli_torch.inference._kalman_native",

@@ -72,11 +72,17 @@ static inline void SUF(rowsum4)(int ld, int jv0, int je, int k0, int k1, const R
     }
 }
 
-/* C = A B (A's rows of lda elements, B and C padded), four rows of C at a time */
-static void SUF(mm)(int n, int ld, const REAL *restrict A, int lda, const REAL *restrict B, REAL *restrict C) {
-    int i = 0;
-    for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, 0, n, A + i * lda, 1, lda, 1, B, 0, C + i * ld);
-    for (; i < n; i++) SUF(rowsum)(ld, 0, ld, 0, n, A + i * lda, 1, 1, B, 0, 1, C + i * ld);
+/* rows r0 <= i < r1 of C = A B (A's rows of lda elements, B and C padded), four rows
+   of C at a time */
+static void SUF(mm_rows)(int n, int ld, const REAL *restrict A, int lda, const REAL *restrict B, REAL *restrict C,
+                         int r0, int r1) {
+    int i = r0;
+    for (; i + 4 <= r1; i += 4) SUF(rowsum4)(ld, 0, ld, 0, n, A + i * lda, 1, lda, 1, B, 0, C + i * ld);
+    for (; i < r1; i++) SUF(rowsum)(ld, 0, ld, 0, n, A + i * lda, 1, 1, B, 0, 1, C + i * ld);
+}
+
+static inline void SUF(mm)(int n, int ld, const REAL *restrict A, int lda, const REAL *restrict B, REAL *restrict C) {
+    SUF(mm_rows)(n, ld, A, lda, B, C, 0, n);
 }
 
 static void SUF(transpose)(int n, int ld, const REAL *restrict A, REAL *restrict B) {
@@ -182,20 +188,27 @@ static inline void SUF(solve_u)(int n, int ld, const REAL *restrict U, REAL *res
         SUF(rowsum)(ld, 0, ld, i + 1, n, U + i * ld, 1, -1, X, X + i * ld, U[i * ld + i], X + i * ld);
 }
 
-/* the lower triangle of C0 + A^T B into C (and a few entries right of the diagonal),
-   four rows at a time; tri: A is lower triangular (A[k, i] = 0 for k < i), so row i's
-   sum starts at k = i (A = B = V lower: V^T V in n^3 / 6 instead of n^3 / 2) */
-static void SUF(atb_lower)(int n, int ld, const REAL *restrict A, const REAL *restrict B, const REAL *C0,
-                          REAL *restrict C, int tri) {
-    int i = 0;
-    for (; i + 4 <= n; i += 4) {
+/* rows r0 <= i < r1 of the lower triangle of C0 + A^T B into C (and a few entries right
+   of the diagonal), four rows at a time; tri: A is lower triangular (A[k, i] = 0 for
+   k < i), so row i's sum starts at k = i (A = B = V lower: V^T V in n^3 / 6 instead of
+   n^3 / 2) */
+static void SUF(atb_lower_rows)(int n, int ld, const REAL *restrict A, const REAL *restrict B, const REAL *C0,
+                                REAL *restrict C, int tri, int r0, int r1) {
+    int i = r0;
+    for (; i + 4 <= r1; i += 4) {
         const int ld_i = ((i + 3) / VL + 1) * VL;  /* the vectors up to the diagonal of row i + 3 */
         SUF(rowsum4)(ld, 0, ld_i, tri ? i : 0, n, A + i, ld, 1, 1, B, C0 ? C0 + i * ld : 0, C + i * ld);
     }
-    for (; i < n; i++) {
+    for (; i < r1; i++) {
         const int ld_i = (i / VL + 1) * VL;
         SUF(rowsum)(ld, 0, ld_i, tri ? i : 0, n, A + i, ld, 1, B, C0 ? C0 + i * ld : 0, 1, C + i * ld);
     }
+}
+
+/* all n rows */
+static inline void SUF(atb_lower)(int n, int ld, const REAL *restrict A, const REAL *restrict B, const REAL *C0,
+                                  REAL *restrict C, int tri) {
+    SUF(atb_lower_rows)(n, ld, A, B, C0, C, tri, 0, n);
 }
 
 /* A prefetch cursor over the next step's n x n blocks, run a share at a time between the
@@ -290,46 +303,252 @@ static void SUF(store)(int n, int ld, const REAL *restrict src, REAL *restrict d
     for (int i = 0; i < n; i++) SUF(copy_row)(n, src + i * ld, dst + (int64_t)i * n);
 }
 
+/* The backward pass in chunks of rows, claimed in order by whichever thread runs
+   (ht_pipe.bnext): per step s = 0..T-2 (t = T-2-s), first nA chunks of rows of Y and D
+   (phase A), then nB chunks of rows of P^s_t's lower triangle (phase B, split by area:
+   row i costs i + 1 columns), then a last nA chunks that finish t = 0. A phase starts
+   once every chunk before it is finished (bdone). Phase A's chunk of rows R of step s
+   first finishes rows R of step s - 1 (P^s_{t+1}'s upper part from its lower triangle,
+   and rows R of it and of Y into cov[t + 1] and cross[t + 1]), then Y = P^s_{t+1} G_t^T
+   and D rows R: its rows of P^s_{t+1} are then whole, and cross[t + 1] (G_{t+1}^T, which
+   a thread joining late reads) is overwritten only once phase B of step s - 1 is done.
+   Chunk 0 of phase A also runs the means. */
+typedef struct {
+    int T, n, ld, nA, nB, total;
+    int ra[8 + 1], rb[8 + 1];  /* phase A's row bounds (nA chunks), phase B's */
+    REAL *mean, *cov, *cross;
+    const REAL *fmean, *fcov;
+    REAL *buf[2];         /* P^s of step s in buf[(s + 1) & 1]; buf[0] = P_{T-1} on entry */
+    REAL *D, *Y, *X;      /* shared, by rows */
+    REAL *G[2], *v, *mp;  /* G_t^T: one copy per thread */
+    ht_pipe *pipe;
+} SUF(back_ctx);
+
+static void SUF(back_setup)(SUF(back_ctx) *b) {
+    const int n = b->n;
+    int nA = (n + 7) / 8;
+    if (nA > 8) nA = 8;
+    b->nA = b->nB = nA;
+    for (int k = 0; k <= nA; k++) {
+        b->ra[k] = k == nA ? n : (int)((double)n * k / nA + 2) / 4 * 4;  /* multiples of 4 */
+        b->rb[k] = k == nA ? n : (int)(n * sqrt((double)k / nA) + 2) / 4 * 4;  /* equal areas */
+        if (b->rb[k] > n) b->rb[k] = n;
+    }
+    b->total = b->T > 1 ? (b->T - 1) * 2 * nA + nA : 0;
+}
+
+static inline void SUF(prefetch_rows)(const REAL *p, int64_t count) {
+    const char *c = (const char *)p;
+    for (int64_t off = 0; off < count * (int64_t)sizeof(REAL); off += 64) __builtin_prefetch(c + off, 0, 3);
+}
+
+/* one chunk of the backward pass (index idx of the sequence above), on thread w */
+static void SUF(back_chunk)(SUF(back_ctx) *b, int idx, int w, int *gstep) {
+    const int T = b->T, n = b->n, ld = b->ld, per = b->nA + b->nB;
+    const int64_t nn = (int64_t)n * n;
+    const int s = idx / per, r = idx % per, t = T - 2 - s;
+    REAL *Psn = b->buf[s & 1], *Z = b->buf[(s + 1) & 1], *G = b->G[w], *Y = b->Y, *D = b->D;
+    if (s <= T - 2 && *gstep != t) {                   /* G_t^T, this thread's copy */
+        SUF(load)(n, ld, b->cross + t * nn, G);
+        *gstep = t;
+    }
+    if (r < b->nA) {                                   /* phase A: rows [r0, r1) */
+        const int r0 = b->ra[r], r1 = b->ra[r + 1];
+        if (s > 0)                                     /* finish rows R of step s - 1 (t + 1) */
+            for (int j = r0; j < r1; j++) {
+                REAL *zj = Psn + j * ld;
+                for (int i = j + 1; i < n; i++) zj[i] = Psn[i * ld + j];
+                SUF(copy_row)(n, zj, b->cov + (t + 1) * nn + j * n);
+                SUF(copy_row)(n, Y + j * ld, b->cross + (t + 1) * nn + j * n);
+            }
+        if (s > T - 2) return;                         /* (the last chunks: only that) */
+        if (r == 0) {                                  /* the means */
+            REAL *ms = b->mean + t * n, *v = b->v, *mp = b->mp;
+            const REAL *msn = b->mean + (t + 1) * n, *mft = b->fmean + t * n;
+            for (int k = 0; k < n; k++) v[k] = msn[k] - ms[k];  /* ms holds m_{t+1|t} */
+            for (int i = 0; i < n; i++) mp[i] = mft[i];
+            for (int k = 0; k < n; k++) {                      /* m_t + G (.) */
+                const REAL a = v[k];
+                const REAL *restrict gk = G + k * ld;
+                for (int i = 0; i < n; i++) mp[i] += a * gk[i];
+            }
+            for (int i = 0; i < n; i++) ms[i] = mp[i];
+        }
+        const int rh = (r0 + r1) / 2 / 4 * 4 > r0 ? (r0 + r1) / 2 / 4 * 4 : r1;
+        SUF(mm_rows)(n, ld, Psn, ld, G, Y, r0, rh);
+        if (t > 0) SUF(prefetch_rows)(b->cov + (t - 1) * nn + r0 * n, (int64_t)(r1 - r0) * n);
+        SUF(mm_rows)(n, ld, Psn, ld, G, Y, rh, r1);
+        if (t > 0) SUF(prefetch_rows)(b->cross + (t - 1) * nn + r0 * n, (int64_t)(r1 - r0) * n);
+        /* D = (P^s_{t+1} - P_{t+1|t}) G_t^T = Y - F_t P_t, as P_{t+1|t} G_t^T = F_t P_t (the
+           forward pass left F_t P_t in cov[t]): one n^3 product less than forming the
+           difference first */
+        for (int i = r0; i < r1; i++) {
+            const REAL *wr = b->cov + t * nn + i * n;
+            for (int j = 0; j < n; j++) D[i * ld + j] = Y[i * ld + j] - wr[j];
+            for (int j = n; j < ld; j++) D[i * ld + j] = 0;
+        }
+    } else {                                           /* phase B: rows [r0, r1) of P^s_t */
+        const int r0 = b->rb[r - b->nA], r1 = b->rb[r - b->nA + 1];
+        for (int i = r0; i < r1; i++) SUF(copy_row)(n, b->fcov + t * nn + i * n, b->X + i * ld);
+        if (t > 0) SUF(prefetch_rows)(b->fcov + (t - 1) * nn + r0 * n, (int64_t)(r1 - r0) * n);
+        SUF(atb_lower_rows)(n, ld, G, D, b->X, Z, 0, r0, r1);  /* P^s_t = P_t + G_t D */
+    }
+}
+
+/* claim and run backward chunks until none is left */
+static void SUF(back_run)(SUF(back_ctx) *b, int w) {
+    ht_pipe *p = b->pipe;
+    const int per = b->nA + b->nB;
+    int gstep = -1;
+    for (;;) {
+        const int idx = atomic_fetch_add(&p->bnext, 1);
+        if (idx >= b->total) break;
+        const int r = idx % per;
+        ht_wait_ge(&p->bdone, idx - r + (r < b->nA ? 0 : b->nA));  /* its phase's start */
+        SUF(back_chunk)(b, idx, w, &gstep);
+        atomic_fetch_add(&p->bdone, 1);
+    }
+}
+
+/* The gain's share of the forward pass: the ring of slots (each M, the factor the gain
+   needs, and W = F_{t-1} P_{t-1}, n x ld) and where its results go */
+typedef struct {
+    ht_pipe *pipe;
+    int T, n, ld, late;  /* late: the worker starts 2 ms late (tests: the filter's claims) */
+    REAL *ring, *G;
+    REAL *cov, *cross;
+    SUF(back_ctx) *back;  /* then the backward pass */
+} SUF(gain_ctx);
+
+/* step t >= 1 of the gain: G_{t-1}^T = P_{t|t-1}^{-1} W into cross[t - 1], and W into
+   cov[t - 1] (F_{t-1} P_{t-1}, for the backward pass); G: the caller's workspace */
+static void SUF(gain_step)(SUF(gain_ctx) *g, int t, REAL *G) {
+    const int n = g->n, ld = g->ld;
+    const int64_t nn = (int64_t)n * n, mm = (int64_t)n * ld;
+    const REAL *M = g->ring + (t % HT_SLOTS) * 2 * mm, *W = M + mm;
+#if INFO_EXPLICIT
+    SUF(mm)(n, ld, M, ld, W, G);                      /* M = P_{t|t-1}^{-1} */
+#else
+    memcpy(G, W, sizeof(REAL) * mm);                  /* M = U_p: two triangular solves */
+    SUF(solve_ut)(n, ld, M, G, 0);
+    SUF(solve_u)(n, ld, M, G);
+#endif
+    SUF(store)(n, ld, G, g->cross + (t - 1) * nn);
+    SUF(store)(n, ld, W, g->cov + (t - 1) * nn);
+}
+
+/* claim and run one posted gain up to step `last`: 1 if one was run */
+static int SUF(gain_claim)(SUF(gain_ctx) *g, int last, REAL *G) {
+    ht_pipe *p = g->pipe;
+    const int s = ht_claim(&p->gnext, last);
+    if (s < 0) return 0;
+    SUF(gain_step)(g, s, G);
+    atomic_store(&p->gdone[s % HT_SLOTS], s);
+    atomic_fetch_add(&p->gcount, 1);
+    return 1;
+}
+
+static void *SUF(gain_worker)(void *arg) {
+    SUF(gain_ctx) *g = (SUF(gain_ctx) *)arg;
+    ht_pipe *p = g->pipe;
+    ht_clear_upper();
+    if (g->late) {
+        struct timespec d = {0, 2000000};
+        nanosleep(&d, 0);
+    }
+    for (;;) {
+        if (SUF(gain_claim)(g, atomic_load(&p->posted), g->G)) continue;
+        const int next = atomic_load(&p->gnext);
+        if (next >= g->T) break;                       /* every gain claimed */
+        ht_pipe_wait_posted(p, next, next + HT_BATCH - 1 < g->T - 1 ? next + HT_BATCH - 1 : g->T - 1);
+    }
+    ht_wait_ge(&p->fwd_done, 1);
+    SUF(back_run)(g->back, 1);
+    return 0;
+}
+
 /* the whole filter and smoother: *status = the number of failed factorisations, or -1
-   if out of memory; *ll2 = sum_t (quad_t + logdet_t) */
-void SUF(info_smoother)(int T, int n, int q_shared,
+   if out of memory; *ll2 = sum_t (quad_t + logdet_t). threads 2: a second thread takes
+   the forward pass's gains (G_{t-1}^T from P_{t|t-1}^{-1} and W, pipelined behind the
+   filter: gain_worker) and backward chunks (back_run), claimed by whichever thread
+   runs; the same operations either way, so the same results to the bit. 1 (or no
+   thread to be had): all on this one. -2: two, the second starting 2 ms late (for the
+   tests: the filter then claims the worker's share). */
+void SUF(info_smoother)(int T, int n, int q_shared, int threads,
                        const REAL *F, const REAL *c, const REAL *Q, const REAL *J, const REAL *h,
                        const REAL *m0, const REAL *P0,
                        REAL *mean, REAL *cov, REAL *cross, REAL *fmean, REAL *fcov, double *ll2, int *status) {
     ht_clear_upper();
     const int ld = (n + VL - 1) / VL * VL;
     const int64_t nn = (int64_t)n * n, mm = (int64_t)n * ld;
-    const int nbuf = 11;
+    const int nbuf = 10 + 2 * HT_SLOTS;
     REAL *work = (REAL *)calloc(nbuf * mm + 4 * ld + 2 * VL, sizeof(REAL));
     int *rng = (int *)malloc(sizeof(int) * (2 * (size_t)n + 2 * ((size_t)n / 4 + 1)));
     if (!work || !rng) { free(work); free(rng); *status = -1; return; }
     int *lo = rng, *hi = lo + n, *lo4 = hi + n, *hi4 = lo4 + n / 4 + 1;
-    REAL *W = work, *Up = W + mm, *Wt = Up + mm, *B = Wt + mm, *C = B + mm, *Us = C + mm, *X = Us + mm;
-    REAL *Pf = X + mm, *Pp = Pf + mm, *G = Pp + mm, *Qp = G + mm;
-    REAL *mp = Qp + mm, *Jm = mp + ld, *v = Jm + ld, *u = v + ld;
+    REAL *Wt = work, *B = Wt + mm, *C = B + mm, *Us = C + mm, *X = Us + mm;
+    REAL *Pf = X + mm, *Pp = Pf + mm, *G = Pp + mm, *Gf = G + mm, *Qp = Gf + mm, *ring = Qp + mm;
+    REAL *mp = ring + 2 * HT_SLOTS * mm, *Jm = mp + ld, *v = Jm + ld, *u = v + ld;
+    ht_pipe pipe;
+    atomic_init(&pipe.posted, 0);
+    atomic_init(&pipe.gnext, 1);
+    atomic_init(&pipe.gcount, 0);
+    for (int k = 0; k < HT_SLOTS; k++) atomic_init(&pipe.gdone[k], k == 0 ? 0 : -1);  /* step 0 has no gain */
+    atomic_init(&pipe.sleeping, 0);
+    atomic_init(&pipe.waitfor, 0);
+    atomic_init(&pipe.fwd_done, 0);
+    atomic_init(&pipe.bnext, 0);
+    atomic_init(&pipe.bdone, 0);
+    /* the worker's G (gains, then its copy of G_t^T backward) and the filter's (Gf) */
+    SUF(back_ctx) bk = {.T = T, .n = n, .ld = ld, .mean = mean, .cov = cov, .cross = cross, .fmean = fmean,
+                        .fcov = fcov, .buf = {Pf, C}, .D = Wt, .Y = B, .X = X, .G = {Gf, G}, .v = v, .mp = mp,
+                        .pipe = &pipe};
+    SUF(back_setup)(&bk);
+    SUF(gain_ctx) gc = {.pipe = &pipe, .T = T, .n = n, .ld = ld, .ring = ring, .G = G, .cov = cov, .cross = cross,
+                        .back = &bk};
+    pthread_t worker;
+    int threaded = 0;
+    gc.late = threads == -2;
+    if ((threads > 1 || threads == -2) && T > 2 && pthread_mutex_init(&pipe.mu, 0) == 0) {
+        if (pthread_cond_init(&pipe.cv, 0) == 0) {
+            threaded = pthread_create(&worker, 0, SUF(gain_worker), &gc) == 0;
+            if (!threaded) pthread_cond_destroy(&pipe.cv);
+        }
+        if (!threaded) pthread_mutex_destroy(&pipe.mu);
+    }
     int fails = 0;
     double acc = 0;
     if (T > 1 && q_shared) SUF(load)(n, ld, Q, Qp);
     for (int t = 0; t < T; t++) {
         REAL *mf = fmean + t * n;
         double logdet = 0;
+        /* this step's slot: M (P_{t|t-1}^{-1} or U_p) and W; free once the gain of step
+           t - HT_SLOTS is finished (if the worker has not claimed it, run it here) */
+        REAL *M = ring + (t % HT_SLOTS) * 2 * mm, *W = M + mm;
+        if (threaded)
+            for (int spin = 0; atomic_load(&pipe.gdone[t % HT_SLOTS]) < t - HT_SLOTS; spin++)
+                if (!SUF(gain_claim)(&gc, t - HT_SLOTS, Gf)) {
+                    if (spin < 1024) ht_pause();
+                    else sched_yield();
+                }
         SUF(prefetch_t) pf = {{0}, {0}, {0}, 0, 0, 0};  /* step t + 1's blocks */
         if (t + 1 < T) {
             SUF(pf_add)(&pf, F + t * nn, nn, 0);
             if (!q_shared) SUF(pf_add)(&pf, Q + t * nn, nn, 0);
             SUF(pf_add)(&pf, J + (t + 1) * nn, nn, 0);
-            SUF(pf_add)(&pf, cov + t * nn, nn, 1);
-            SUF(pf_add)(&pf, cross + t * nn, nn, 1);
+            if (!threaded) {  /* the outputs the gain writes (the worker's, when threaded) */
+                SUF(pf_add)(&pf, cov + t * nn, nn, 1);
+                SUF(pf_add)(&pf, cross + t * nn, nn, 1);
+            }
             SUF(pf_add)(&pf, fcov + (t + 1) * nn, nn, 1);
         }
-        /* as many shares as this step makes pf_run calls: 4 in the prediction and the
-           gain (t > 0), then 5 in the explicit update or 4 in the S form */
-        SUF(pf_share)(&pf, (t > 0 ? 4 : 0) + (INFO_EXPLICIT ? 5 : 4));
+        /* as many shares as this step makes pf_run calls: 3 in the prediction (t > 0),
+           then 4 in the explicit update or 3 in the S form */
+        SUF(pf_share)(&pf, (t > 0 ? 3 : 0) + (INFO_EXPLICIT ? 4 : 3));
         if (t == 0) {
             for (int i = 0; i < n; i++) mp[i] = m0[i];
-            SUF(load)(n, ld, P0, W);
-            SUF(mirror_lower)(n, ld, W);  /* the torch code reads P0's lower triangle */
-            fails += SUF(chol_upper)(n, ld, W, Up) != 0;
+            SUF(load)(n, ld, P0, Pp);
+            SUF(mirror_lower)(n, ld, Pp);  /* the torch code reads P0's lower triangle */
         } else {
             const REAL *Fm = F + (t - 1) * nn, *mprev = fmean + (t - 1) * n;
             SUF(row_ranges)(n, Fm, lo, hi, lo4, hi4);
@@ -350,16 +569,7 @@ void SUF(info_smoother)(int T, int n, int q_shared,
             for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, lo4[i / 4], hi4[i / 4], Fm + i * n, 1, n, 1, Wt, Qp + i * ld, Pp + i * ld);
             for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, lo[i], hi[i], Fm + i * n, 1, 1, Wt, Qp + i * ld, 1, Pp + i * ld);
             /* (only its upper triangle is read: by the Cholesky factorisation) */
-            SUF(store)(n, ld, W, cov + (t - 1) * nn);    /* F_{t-1} P_{t-1}, for the backward pass */
-            fails += SUF(chol_upper)(n, ld, Pp, Up) != 0;
             SUF(pf_run)(&pf);
-#if !INFO_EXPLICIT
-            memcpy(G, W, sizeof(REAL) * mm);
-            SUF(solve_ut)(n, ld, Up, G, 0);            /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
-            SUF(solve_u)(n, ld, Up, G);
-            SUF(pf_run)(&pf);
-            SUF(store)(n, ld, G, cross + (t - 1) * nn);
-#endif
         }
         SUF(load)(n, ld, J + t * nn, X);
         const REAL *ht = h + t * n;
@@ -369,47 +579,53 @@ void SUF(info_smoother)(int T, int n, int q_shared,
 #if INFO_EXPLICIT
         /* the information update with explicit inverses (double only; cond(P_{t|t-1}) of
            the E-step ~1e4, so ~1e-12 from the S form below), 2 n^3 with the gain against
-           3.2 n^3: V = U_p^{-T}, P_{t|t-1}^{-1} = V^T V, G^T = P_{t|t-1}^{-1} W,
-           Lambda = P_{t|t-1}^{-1} + J_t = U_l^T U_l, P_t = Y^T Y with Y = U_l^{-T};
-           log det S_t = log det P_{t|t-1} + log det Lambda */
+           3.2 n^3: V = U_p^{-T}, P_{t|t-1}^{-1} = V^T V (into the slot: M),
+           G^T = P_{t|t-1}^{-1} W (gain_step), Lambda = P_{t|t-1}^{-1} + J_t = U_l^T U_l,
+           P_t = Y^T Y with Y = U_l^{-T}; log det S_t = log det P_{t|t-1} + log det Lambda */
+        fails += SUF(chol_upper)(n, ld, Pp, Us) != 0;  /* U_p */
+        for (i = 0; i < n; i++) logdet += 2.0 * log((double)Us[i * ld + i]);
         SUF(identity)(n, ld, B);
-        SUF(solve_ut)(n, ld, Up, B, 1);                /* B = V = U_p^{-T} (lower) */
+        SUF(solve_ut)(n, ld, Us, B, 1);                /* B = V = U_p^{-T} (lower) */
         SUF(pf_run)(&pf);
-        SUF(atb_lower)(n, ld, B, B, 0, C, 1);          /* C = P_{t|t-1}^{-1} = V^T V */
+        SUF(atb_lower)(n, ld, B, B, 0, M, 1);          /* M = P_{t|t-1}^{-1} = V^T V */
         SUF(pf_run)(&pf);
-        SUF(mirror_lower)(n, ld, C);
+        SUF(mirror_lower)(n, ld, M);
         if (t > 0) {
-            SUF(mm)(n, ld, C, ld, W, G);               /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
-            SUF(pf_run)(&pf);
-            SUF(store)(n, ld, G, cross + (t - 1) * nn);
+            if (threaded) ht_pipe_post(&pipe, t);
+            else SUF(gain_step)(&gc, t, Gf);
         }
         for (i = 0; i < n; i++)                       /* upper of Lambda = P_{t|t-1}^{-1} + J_t */
-            for (int j = i; j < n; j++) Pp[i * ld + j] = C[i * ld + j] + X[i * ld + j];
+            for (int j = i; j < n; j++) Pp[i * ld + j] = M[i * ld + j] + X[i * ld + j];
         fails += SUF(chol_upper)(n, ld, Pp, Us) != 0;  /* U_l */
         SUF(pf_run)(&pf);
         SUF(identity)(n, ld, X);
         SUF(solve_ut)(n, ld, Us, X, 1);                /* Y = U_l^{-T} (lower) */
         SUF(pf_run)(&pf);
         SUF(atb_lower)(n, ld, X, X, 0, Pf, 1);         /* P_t = Y^T Y */
-        SUF(pf_run)(&pf);
-        for (i = 0; i < n; i++) logdet += 2.0 * (log((double)Up[i * ld + i]) + log((double)Us[i * ld + i]));
+        for (i = 0; i < n; i++) logdet += 2.0 * log((double)Us[i * ld + i]);
 #else
+        REAL *Up = M;
+        fails += SUF(chol_upper)(n, ld, Pp, Up) != 0;  /* U_p (into the slot: M) */
+        if (t > 0) {
+            if (threaded) ht_pipe_post(&pipe, t);
+            else SUF(gain_step)(&gc, t, Gf);              /* G^T = P_{t|t-1}^{-1} F P_{t-1} */
+        }
         for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, i, n, Up + i * ld, 1, ld, 1, X, 0, B + i * ld);
         for (; i < n; i++) SUF(rowsum)(ld, 0, ld, i, n, Up + i * ld, 1, 1, X, 0, 1, B + i * ld);
         /* B = U_p J (U_p[i, k < i] = 0) */
         SUF(transpose)(n, ld, B, C);                   /* C = J U_p^T */
-        memset(W, 0, sizeof(REAL) * mm);              /* upper of S = I + U_p C */
-        for (i = 0; i < n; i++) W[i * ld + i] = 1;
-        for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, i, n, Up + i * ld, 1, ld, 1, C, W + i * ld, W + i * ld);
-        for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, i, n, Up + i * ld, 1, 1, C, W + i * ld, 1, W + i * ld);
+        REAL *S = Pp;                                  /* upper of S = I + U_p C */
+        memset(S, 0, sizeof(REAL) * mm);
+        for (i = 0; i < n; i++) S[i * ld + i] = 1;
+        for (i = 0; i + 4 <= n; i += 4) SUF(rowsum4)(ld, i / VL, ld, i, n, Up + i * ld, 1, ld, 1, C, S + i * ld, S + i * ld);
+        for (; i < n; i++) SUF(rowsum)(ld, i / VL, ld, i, n, Up + i * ld, 1, 1, C, S + i * ld, 1, S + i * ld);
         SUF(pf_run)(&pf);
-        fails += SUF(chol_upper)(n, ld, W, Us) != 0;
+        fails += SUF(chol_upper)(n, ld, S, Us) != 0;
         SUF(pf_run)(&pf);
         memcpy(X, Up, sizeof(REAL) * mm);
         SUF(solve_ut)(n, ld, Us, X, 0);                /* X = U_s^{-T} U_p */
         SUF(pf_run)(&pf);
         SUF(atb_lower)(n, ld, X, X, 0, Pf, 0);         /* P_t = X^T X */
-        SUF(pf_run)(&pf);
         for (i = 0; i < n; i++) logdet += 2.0 * log((double)Us[i * ld + i]);
 #endif
         SUF(mirror_lower)(n, ld, Pf);
@@ -423,49 +639,23 @@ void SUF(info_smoother)(int T, int n, int q_shared,
         acc += quad + logdet;
     }
     *ll2 = acc;
-    /* backward: Pf holds P^s_{t+1} (padded), from P_{T-1} */
+    if (threaded) {  /* the gains still running or unclaimed */
+        for (int spin = 0; atomic_load(&pipe.gcount) < T - 1; spin++)
+            if (!SUF(gain_claim)(&gc, T - 1, Gf)) {
+                if (spin < 1024) ht_pause();
+                else sched_yield();
+            }
+    }
+    /* backward: buf[0] = Pf holds P_{T-1} (padded, whole) */
     for (int i = 0; i < n; i++) mean[(T - 1) * n + i] = fmean[(T - 1) * n + i];
     memcpy(cov + (T - 1) * nn, fcov + (T - 1) * nn, sizeof(REAL) * nn);
-    REAL *Psn = Pf, *D = W, *Y = B, *Z = C;
-    for (int t = T - 2; t >= 0; t--) {
-        SUF(prefetch_t) pf = {{0}, {0}, {0}, 0, 0, 0};  /* step t - 1's blocks */
-        if (t > 0) {
-            SUF(pf_add)(&pf, cross + (t - 1) * nn, nn, 0);
-            SUF(pf_add)(&pf, fcov + (t - 1) * nn, nn, 0);
-            SUF(pf_add)(&pf, cov + (t - 1) * nn, nn, 0);
-        }
-        SUF(pf_share)(&pf, 5);                         /* the five pf_run calls below */
-        REAL *ms = mean + t * n;
-        const REAL *msn = mean + (t + 1) * n, *mft = fmean + t * n;
-        SUF(load)(n, ld, cross + t * nn, G);           /* G_t^T */
-        SUF(pf_run)(&pf);
-        for (int k = 0; k < n; k++) v[k] = msn[k] - ms[k];      /* ms holds m_{t+1|t} */
-        for (int i = 0; i < n; i++) mp[i] = mft[i];
-        for (int k = 0; k < n; k++) {                          /* m_t + G (.) */
-            const REAL a = v[k];
-            const REAL *restrict gk = G + k * ld;
-            for (int i = 0; i < n; i++) mp[i] += a * gk[i];
-        }
-        for (int i = 0; i < n; i++) ms[i] = mp[i];
-        SUF(mm)(n, ld, Psn, ld, G, Y);                 /* Y = P^s_{t+1} G_t^T, the cross-covariance */
-        SUF(pf_run)(&pf);
-        SUF(store)(n, ld, Y, cross + t * nn);
-        SUF(pf_run)(&pf);
-        /* D = (P^s_{t+1} - P_{t+1|t}) G_t^T = Y - F_t P_t, as P_{t+1|t} G_t^T = F_t P_t (the
-           forward pass left F_t P_t in cov[t]): one n^3 product less than forming the
-           difference first */
-        for (int i = 0; i < n; i++) {
-            const REAL *w = cov + t * nn + i * n;
-            for (int j = 0; j < n; j++) D[i * ld + j] = Y[i * ld + j] - w[j];
-            for (int j = n; j < ld; j++) D[i * ld + j] = 0;
-        }
-        SUF(load)(n, ld, fcov + t * nn, X);
-        SUF(pf_run)(&pf);
-        SUF(atb_lower)(n, ld, G, D, X, Z, 0);          /* P^s_t = P_t + G_t D */
-        SUF(pf_run)(&pf);
-        SUF(mirror_lower)(n, ld, Z);
-        SUF(store)(n, ld, Z, cov + t * nn);
-        REAL *tmp = Psn; Psn = Z; Z = tmp;
+    atomic_store(&pipe.fwd_done, 1);
+    SUF(back_run)(&bk, 0);
+    if (threaded) {
+        ht_wait_ge(&pipe.bdone, bk.total);  /* the worker's last chunk */
+        pthread_join(worker, 0);
+        pthread_cond_destroy(&pipe.cv);
+        pthread_mutex_destroy(&pipe.mu);
     }
     free(work);
     free(rng);
