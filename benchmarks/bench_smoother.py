@@ -169,7 +169,8 @@ def main() -> None:
               f"NOT AVAILABLE ({native.status()['failed'].get(('kalman', tgt), 'native code off')})"))  # fmt: skip
     from heli_torch.inference._kalman_native import smoother_threads
 
-    print(f"# ours native rows: {smoother_threads()} thread(s) (2 where torch may use two or more: --threads)")
+    native.set_threads(ARGS.threads)
+    print(f"# ours native rows: {smoother_threads()} thread(s) (--threads)")
     pick = native.choice("kalman")
     print(f"# ours E-step: target {native.target()}, dispatcher picks {pick['use']} ({pick['why']})")
     rows = []

@@ -85,6 +85,7 @@ local_models:         # paper section 4; null to skip
 dtype: float64
 device: cpu
 threads: 1            # small-op workloads: 1 intra-op thread is fastest on few cores
+native_threads: null  # the native kernels' threads (the smoother takes up to 2); null = the CPUs this process may use
 tensorboard: true
 progress: true
 

@@ -271,12 +271,13 @@ def test_native_smoother_two_threads_equal_one_to_the_bit(T, n, sparse, late, dt
     from heli_torch.inference.kalman import _information_smoother_torch
 
     args = _information_problem(T, n, seed=T + n, shared_q=False, sparse=sparse, dtype=dtype)
-    before = torch.get_num_threads()
+    from heli_torch import native
+
     out = {}
     try:
         kn._late_worker = late
         for threads in (1, 2):
-            torch.set_num_threads(threads)
+            native.set_threads(threads)
             assert kn.smoother_threads() == threads
             for rep in range(3):  # repeated: the handoff's timing differs from call to call
                 r = kn.native_information_smoother(*args)
@@ -286,7 +287,7 @@ def test_native_smoother_two_threads_equal_one_to_the_bit(T, n, sparse, late, dt
                         assert torch.equal(x, z)
                 out[threads] = r
     finally:
-        torch.set_num_threads(before)
+        native.set_threads(1)  # as tests/conftest.py sets it
         kn._late_worker = False
     for name, x, z in zip(("mean", "cov", "cross", "fmean", "fcov", "ll", "ok"), out[2], out[1]):
         assert torch.equal(x, z), name

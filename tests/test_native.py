@@ -371,3 +371,39 @@ def test_the_smoother_workspace_reuses_two_buffers_with_the_same_results():
     assert r3.cov.data_ptr() == r1.cov.data_ptr() and torch.equal(r3.cov, ref2.cov)  # the first buffer, reused
     r4 = information_smoother(*probe_problem(12, 37, 17, seed=5), workspace=ws)  # another size: new buffers
     assert r4.cov.shape == (12, 37, 37) and torch.equal(r3.cov, ref2.cov)
+
+
+def test_native_threads_setting(monkeypatch):
+    """The native kernels' threads: set_threads() over HELI_TORCH_NATIVE_THREADS over the
+    CPUs this process may run on; the smoother takes 2 where two or more are allowed;
+    a bad value is refused with the name of what was wrong, in the library and in the
+    commands' ``native_threads``."""
+    import os
+
+    from heli_torch import native
+    from heli_torch.inference._kalman_native import smoother_threads
+    from heli_torch.workflows.common import CommandError, set_threads
+
+    try:
+        native.set_threads(None)
+        monkeypatch.setenv("HELI_TORCH_NATIVE_THREADS", "1")
+        assert native.threads() == 1 and smoother_threads() == 1
+        monkeypatch.setenv("HELI_TORCH_NATIVE_THREADS", "3")
+        assert native.threads() == 3 and smoother_threads() == 2
+        native.set_threads(1)
+        assert native.threads() == 1  # the explicit setting wins over the variable
+        native.set_threads(None)
+        monkeypatch.setenv("HELI_TORCH_NATIVE_THREADS", "two")
+        with pytest.raises(ValueError, match="HELI_TORCH_NATIVE_THREADS"):
+            native.threads()
+        monkeypatch.delenv("HELI_TORCH_NATIVE_THREADS")
+        assert native.threads() == len(os.sched_getaffinity(0))
+        for bad in (0, -2, 1.5, True):
+            with pytest.raises(ValueError, match="native threads"):
+                native.set_threads(bad)
+            with pytest.raises(CommandError, match="native_threads"):
+                set_threads(None, bad)
+        set_threads(None, 2)
+        assert native.threads() == 2
+    finally:
+        native.set_threads(1)  # as tests/conftest.py sets it

@@ -43,7 +43,7 @@ n = 37 on the E-step's pattern, ~3.8 n^3 in all against 6.2 n^3 before these two
 Q, J and the three outputs it will write; backward, the three it will read), a share
 after each phase, as they are out of cache.
 
-On two threads (:func:`smoother_threads`: where torch may use two or more), the work
+On two threads (:func:`smoother_threads`: where the native kernels may use two), the work
 that is off the filter's critical path moves to a second one. Forward, the gain
 ``G_{t-1}^T`` (an ``n^3`` product for float64, two triangular solves for float32) and the
 stores of ``G_{t-1}^T`` and ``F P_{t-1}`` run on a worker, pipelined behind the filter
@@ -143,11 +143,10 @@ class SmootherWorkspace:
 
 
 def smoother_threads() -> int:
-    """Threads the native smoother runs on: 2 where torch may use two or more
-    (``torch.set_num_threads``, ``OMP_NUM_THREADS``), else 1. With 2, the forward pass's
-    gain products run on a second thread behind the filter (the same operations: the
-    results are equal to the bit)."""
-    return 2 if torch.get_num_threads() >= 2 else 1
+    """Threads the native smoother runs on: 2 where the native kernels may use two or
+    more (:func:`heli_torch.native.threads`: by default the CPUs this process may run
+    on), else 1 (the same results to the bit)."""
+    return 2 if native.threads() >= 2 else 1
 
 
 _late_worker = False  # tests: the second thread starts 2 ms late, so the filter claims its share

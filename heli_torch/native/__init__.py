@@ -37,6 +37,11 @@ library keyed to this CPU's model and feature flags), ``x86-64-v3`` (AVX2, FMA),
 ``x86-64-v2`` (SSE4.2) or ``generic`` (the compiler's default). The benchmarks build
 and time every target in one run (:func:`override`).
 
+**Threads.** :func:`threads`: how many threads a kernel may use (the smoother uses up to
+2): :func:`set_threads`, else ``HELI_TORCH_NATIVE_THREADS``, else the CPUs this process
+may run on. Independent of torch's intra-op threads (``torch.set_num_threads``), which
+train.py keeps at 1 because torch's small ops only lose by more.
+
 **Cache.** ``$HELI_TORCH_CACHE/native``, else ``$XDG_CACHE_HOME/heli_torch/native``,
 else ``~/.cache/heli_torch/native``: created 0700 and used only while the directory is
 a real directory owned by this user with no access for group or others, and every
@@ -251,6 +256,38 @@ def target() -> str:
     if t not in TARGETS:
         raise ValueError(f"HELI_TORCH_NATIVE_TARGET={t!r}: expected one of {list(TARGETS)}")
     return t
+
+
+_threads: int | None = None
+
+
+def set_threads(n: int | None) -> None:
+    """Threads the native kernels may use (>= 1), or None: ``HELI_TORCH_NATIVE_THREADS``,
+    else the CPUs this process may run on."""
+    global _threads
+    if n is not None and (isinstance(n, bool) or int(n) != n or n < 1):
+        raise ValueError(f"native threads: expected an integer >= 1 or None, got {n!r}")
+    _threads = None if n is None else int(n)
+
+
+def threads() -> int:
+    """Threads the native kernels may use: :func:`set_threads`, else
+    ``HELI_TORCH_NATIVE_THREADS``, else the CPUs this process may run on (its affinity)."""
+    if _threads is not None:
+        return _threads
+    raw = os.environ.get("HELI_TORCH_NATIVE_THREADS", "").strip()
+    if raw:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"HELI_TORCH_NATIVE_THREADS={raw!r}: expected an integer >= 1")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 @contextlib.contextmanager

@@ -63,11 +63,20 @@ def write_json(path: str | Path, obj) -> Path:
     return p
 
 
-def set_threads(n: int | None) -> None:
+def set_threads(n: int | None, native_threads: int | None = None) -> None:
+    """torch's intra-op threads (``threads``; None: torch's default) and the native
+    kernels' (``native_threads``, see :func:`heli_torch.native.threads`; None: the CPUs
+    this process may run on)."""
+    for key, v in (("threads", n), ("native_threads", native_threads)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise CommandError(f"{key}: expected an integer >= 1 or null, got {v!r}")
     if n:
         import torch
 
         torch.set_num_threads(int(n))
+    from .. import native
+
+    native.set_threads(native_threads)
 
 
 def hydra_command(cfg, body: Callable[[dict], object], run_subdir: str = "run", prepare: Callable[[dict], None] | None = None) -> None:
@@ -87,8 +96,7 @@ def hydra_command(cfg, body: Callable[[dict], object], run_subdir: str = "run", 
         d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / run_subdir)
     if prepare is not None:
         prepare(d)
-    set_threads(d.get("threads"))
-    rc = run_cli(lambda: body(d))
+    rc = run_cli(lambda: (set_threads(d.get("threads"), d.get("native_threads")), body(d))[1])
     if rc:
         sys.exit(rc)
 

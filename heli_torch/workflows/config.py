@@ -65,6 +65,7 @@ class TrainConfig:
     dtype: str = "float64"  # float64 | float32
     device: str = "cpu"
     threads: Optional[int] = 1
+    native_threads: Optional[int] = None  # the native kernels' threads; null = the CPUs this process may use
     tensorboard: bool = True
     progress: bool = True
 
