@@ -55,9 +55,9 @@ filter runs a gain itself when the ring is full, and either thread takes the nex
 chunk, so a worker the OS deschedules (other processes, the OpenMP threads that torch
 leaves spinning after a parallel op) costs its share of the work, not a stall. Every
 value is computed by the same operations in the same order as on one thread, so the
-results are equal to the bit (``tests/test_kalman.py``). E-step pattern, AMD EPYC Zen 5, quiet:
-x86-64-v2 36.0 -> 28.0 us per step, x86-64-v3 23.0 -> 18.6, native 18.1 -> 16.2 (README
-"Kalman smoother").
+results are equal to the bit (``tests/test_kalman.py``). E-step pattern, AMD EPYC
+Zen 5, quiet, wall-clock: x86-64-v2 35 -> 26 us per step, x86-64-v3 22 -> 18, native
+17 -> 15 (README "Kalman smoother").
 
 The backward pass's last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3``
 product less than the first, which the torch code uses. No workspace in time beyond the outputs:
