@@ -96,7 +96,11 @@ def hydra_command(cfg, body: Callable[[dict], object], run_subdir: str = "run", 
         d["out_dir"] = str(Path(HydraConfig.get().runtime.output_dir) / run_subdir)
     if prepare is not None:
         prepare(d)
-    rc = run_cli(lambda: (set_threads(d.get("threads"), d.get("native_threads")), body(d))[1])
+    def run():
+        set_threads(d.get("threads"), d.get("native_threads"))  # a bad value: a one-line error
+        return body(d)
+
+    rc = run_cli(run)
     if rc:
         sys.exit(rc)
 

@@ -9,9 +9,9 @@
    86 us with 4 doubles, same CPU). So VL is the register width: 64 bytes with
    AVX-512, 32 with AVX, 16 otherwise (SSE2, NEON); -DHT_VECTOR_BYTES=N overrides.
 
-   threads = 2: a second (POSIX) thread takes the forward gains and half of each
-   backward step (kalman_impl.h: gain_worker, backward); the results are the same to
-   the bit as with one. */
+   threads = 2: a second (POSIX) thread takes forward gains and chunks of each backward
+   step, whichever it claims first (kalman_impl.h: gain_worker, back_run); the results
+   are the same to the bit as with one. */
 #include <math.h>
 #include "ht_simd.h"
 #include <pthread.h>

@@ -305,7 +305,7 @@ static void SUF(store)(int n, int ld, const REAL *restrict src, REAL *restrict d
 
 /* The backward pass in chunks of rows, claimed in order by whichever thread runs
    (ht_pipe.bnext): per step s = 0..T-2 (t = T-2-s), first nA chunks of rows of Y and D
-   (phase A), then nB chunks of rows of P^s_t's lower triangle (phase B, split by area:
+   (phase A), then nA chunks of rows of P^s_t's lower triangle (phase B, split by area:
    row i costs i + 1 columns), then a last nA chunks that finish t = 0. A phase starts
    once every chunk before it is finished (bdone). Phase A's chunk of rows R of step s
    first finishes rows R of step s - 1 (P^s_{t+1}'s upper part from its lower triangle,
@@ -314,8 +314,8 @@ static void SUF(store)(int n, int ld, const REAL *restrict src, REAL *restrict d
    a thread joining late reads) is overwritten only once phase B of step s - 1 is done.
    Chunk 0 of phase A also runs the means. */
 typedef struct {
-    int T, n, ld, nA, nB, total;
-    int ra[8 + 1], rb[8 + 1];  /* phase A's row bounds (nA chunks), phase B's */
+    int T, n, ld, nA, total;   /* nA chunks in each phase */
+    int ra[8 + 1], rb[8 + 1];  /* phase A's row bounds, phase B's */
     REAL *mean, *cov, *cross;
     const REAL *fmean, *fcov;
     REAL *buf[2];         /* P^s of step s in buf[(s + 1) & 1]; buf[0] = P_{T-1} on entry */
@@ -328,7 +328,7 @@ static void SUF(back_setup)(SUF(back_ctx) *b) {
     const int n = b->n;
     int nA = (n + 7) / 8;
     if (nA > 8) nA = 8;
-    b->nA = b->nB = nA;
+    b->nA = nA;
     for (int k = 0; k <= nA; k++) {
         b->ra[k] = k == nA ? n : (int)((double)n * k / nA + 2) / 4 * 4;  /* multiples of 4 */
         b->rb[k] = k == nA ? n : (int)(n * sqrt((double)k / nA) + 2) / 4 * 4;  /* equal areas */
@@ -344,7 +344,7 @@ static inline void SUF(prefetch_rows)(const REAL *p, int64_t count) {
 
 /* one chunk of the backward pass (index idx of the sequence above), on thread w */
 static void SUF(back_chunk)(SUF(back_ctx) *b, int idx, int w, int *gstep) {
-    const int T = b->T, n = b->n, ld = b->ld, per = b->nA + b->nB;
+    const int T = b->T, n = b->n, ld = b->ld, per = 2 * b->nA;
     const int64_t nn = (int64_t)n * n;
     const int s = idx / per, r = idx % per, t = T - 2 - s;
     REAL *Psn = b->buf[s & 1], *Z = b->buf[(s + 1) & 1], *G = b->G[w], *Y = b->Y, *D = b->D;
@@ -398,7 +398,7 @@ static void SUF(back_chunk)(SUF(back_ctx) *b, int idx, int w, int *gstep) {
 /* claim and run backward chunks until none is left */
 static void SUF(back_run)(SUF(back_ctx) *b, int w) {
     ht_pipe *p = b->pipe;
-    const int per = b->nA + b->nB;
+    const int per = 2 * b->nA;
     int gstep = -1;
     for (;;) {
         const int idx = atomic_fetch_add(&p->bnext, 1);
@@ -446,6 +446,16 @@ static int SUF(gain_claim)(SUF(gain_ctx) *g, int last, REAL *G) {
     atomic_store(&p->gdone[s % HT_SLOTS], s);
     atomic_fetch_add(&p->gcount, 1);
     return 1;
+}
+
+/* the filter: wait until *x >= v (a slot's gdone, or gcount), meanwhile running any
+   posted gain up to step `last` that the worker has not claimed */
+static void SUF(gain_wait)(SUF(gain_ctx) *g, atomic_int *x, int v, int last, REAL *G) {
+    for (int spin = 0; atomic_load(x) < v; spin++)
+        if (!SUF(gain_claim)(g, last, G)) {
+            if (spin < 1024) ht_pause();
+            else sched_yield();
+        }
 }
 
 static void *SUF(gain_worker)(void *arg) {
@@ -525,12 +535,7 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
         /* this step's slot: M (P_{t|t-1}^{-1} or U_p) and W; free once the gain of step
            t - HT_SLOTS is finished (if the worker has not claimed it, run it here) */
         REAL *M = ring + (t % HT_SLOTS) * 2 * mm, *W = M + mm;
-        if (threaded)
-            for (int spin = 0; atomic_load(&pipe.gdone[t % HT_SLOTS]) < t - HT_SLOTS; spin++)
-                if (!SUF(gain_claim)(&gc, t - HT_SLOTS, Gf)) {
-                    if (spin < 1024) ht_pause();
-                    else sched_yield();
-                }
+        if (threaded) SUF(gain_wait)(&gc, &pipe.gdone[t % HT_SLOTS], t - HT_SLOTS, t - HT_SLOTS, Gf);
         SUF(prefetch_t) pf = {{0}, {0}, {0}, 0, 0, 0};  /* step t + 1's blocks */
         if (t + 1 < T) {
             SUF(pf_add)(&pf, F + t * nn, nn, 0);
@@ -639,13 +644,7 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
         acc += quad + logdet;
     }
     *ll2 = acc;
-    if (threaded) {  /* the gains still running or unclaimed */
-        for (int spin = 0; atomic_load(&pipe.gcount) < T - 1; spin++)
-            if (!SUF(gain_claim)(&gc, T - 1, Gf)) {
-                if (spin < 1024) ht_pause();
-                else sched_yield();
-            }
-    }
+    if (threaded) SUF(gain_wait)(&gc, &pipe.gcount, T - 1, T - 1, Gf);  /* the gains still running or unclaimed */
     /* backward: buf[0] = Pf holds P_{T-1} (padded, whole) */
     for (int i = 0; i < n; i++) mean[(T - 1) * n + i] = fmean[(T - 1) * n + i];
     memcpy(cov + (T - 1) * nn, fcov + (T - 1) * nn, sizeof(REAL) * nn);
