@@ -51,7 +51,12 @@ def _parse():
                     help="the transition's zero pattern: the E-step's (12 dense rows over 22 columns, the rest "
                          "diagonal: what trajectory learning runs) or dense")  # fmt: skip
     ap.add_argument("--threads", type=int, default=1, help="intra-op threads for torch, XLA and BLAS")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="calls of every method at least")
+    ap.add_argument("--fixed-threads", action="store_true",
+                    help="with --threads 2: our native rows on exactly two threads, not the default pick per call")
+    ap.add_argument("--min-time", type=float, default=0.5,
+                    help="and more calls of a method until they add up to this many seconds (short calls are "
+                         "the noisiest: a 30 ms call meets another tenant's time slice)")  # fmt: skip
     ap.add_argument("--ekf-max-T", type=int, default=1000, help="skip our per-step EKF-RTS above this T")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--no-dynamax-parallel", action="store_true",
@@ -136,7 +141,8 @@ def timed(fn, sync=lambda r: r):
 
 def main() -> None:
     print(f"# smoother benchmark: n={ARGS.n} states, k={ARGS.k} observations, model {ARGS.model}, float64, "
-          f"threads={ARGS.threads}, torch {torch.__version__}, best of {ARGS.repeats}")  # fmt: skip
+          f"threads={ARGS.threads}, torch {torch.__version__}, best of >= {ARGS.repeats} calls and >= {ARGS.min_time:g} s "
+          "per method")  # fmt: skip
     peers = {}
     if not ARGS.no_peers:
         try:
@@ -167,10 +173,13 @@ def main() -> None:
         vb = lib.kalman_vector_bytes() if lib is not None else None
         print(f"# ours information native [{tgt}]: " + (f"compiled, SIMD {vb} bytes" if lib is not None else
               f"NOT AVAILABLE ({native.status()['failed'].get(('kalman', tgt), 'native code off')})"))  # fmt: skip
-    from heli_torch.inference._kalman_native import smoother_threads
+    from heli_torch.inference import _kalman_native as kn
 
-    native.set_threads(ARGS.threads)
-    print(f"# ours native rows: {smoother_threads()} thread(s) (--threads)")
+    # --threads 1: one; more: the library's default (one or two per call, each call's
+    # pick from the calls' own times), or exactly two with --fixed-threads
+    native.set_threads(ARGS.threads if ARGS.threads == 1 or ARGS.fixed_threads else None)
+    how = "set" if native.threads_fixed() else "up to, picked per call"
+    print(f"# ours native rows: {min(native.threads(), 2)} thread(s), {how} (--threads {ARGS.threads})")
     pick = native.choice("kalman")
     print(f"# ours E-step: target {native.target()}, dispatcher picks {pick['use']} ({pick['why']})")
     rows = []
@@ -266,12 +275,26 @@ def main() -> None:
         best = {name: float("inf") for name in cases}
         wall = dict(best)
         results = {}
-        for _ in range(ARGS.repeats):
-            for name, fn in cases.items():
-                dt, dw, r = timed(fn, sync.get(name, lambda r: r))
+        calls = dict.fromkeys(cases, 0)
+        spent = dict.fromkeys(cases, 0.0)
+        # passes over the methods, alternated, so that a slow phase of the machine is
+        # shared; a method drops out after --repeats calls and --min-time seconds
+        while True:
+            due = [name for name in cases if calls[name] < ARGS.repeats or spent[name] < ARGS.min_time]
+            if not due:
+                break
+            for name in due:
+                dt, dw, r = timed(cases[name], sync.get(name, lambda r: r))
                 best[name] = min(best[name], dt)
                 wall[name] = min(wall[name], dw)
+                calls[name] += 1
+                spent[name] += dw
                 results[name] = r
+        print(f"# T={T}: calls per method " + ", ".join(f"{name} {c}" for name, c in calls.items()))
+        for key, s in kn.chooser.summary().items():  # the default thread count: each call's pick
+            if key[-1] == T.bit_length():
+                print(f"# T={T}: native threads picked, {key[0]}: {s['calls'][1]} calls on 1, {s['calls'][2]} on 2; "
+                      f"us per step (latest estimates) {s['us_per_step']}, now {s['threads']}")
         # agreement of the linear smoothers on the same linearised model
         ours = results["ours linear parallel"]
         checks = {name: results[name].mean.numpy() for name in results

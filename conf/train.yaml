@@ -85,7 +85,7 @@ local_models:         # paper section 4; null to skip
 dtype: float64
 device: cpu
 threads: 1            # small-op workloads: 1 intra-op thread is fastest on few cores
-native_threads: null  # the native kernels' threads (the smoother takes up to 2); null = the CPUs this process may use
+native_threads: null  # the native kernels' threads (the smoother takes up to 2); null = up to the CPUs this process may use, the smoother picking 1 or 2 per call from its own timings
 tensorboard: true
 progress: true
 

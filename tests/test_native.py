@@ -407,3 +407,77 @@ def test_native_threads_setting(monkeypatch):
         assert native.threads() == 2
     finally:
         native.set_threads(1)  # as tests/conftest.py sets it
+
+
+def test_thread_chooser_follows_the_faster_count():
+    """ThreadChooser against a scripted machine (seconds per step per count, changing over
+    the calls): after the warm-up it probes the other count, keeps the faster, probes the
+    loser at growing intervals (8, 16, 32, 32: the calls on the slower count stay a few
+    per cent), and when the count in use slows past the other it probes at the next
+    call and moves."""
+    from heli_torch.inference._kalman_native import ThreadChooser
+
+    ch = ThreadChooser(warmup=2, every=8, max_every=32, window=3)
+    key = "problem"
+    speed = {1: 20.0, 2: 10.0}  # two threads twice as fast
+    picks = []
+
+    def call():
+        k = ch.pick(key)
+        picks.append(k)
+        ch.record(key, k, speed[k])
+
+    for _ in range(200):
+        call()
+    assert picks[:3] == [2, 2, 2] and picks[3] == 1  # warm-up, one measure, the probe
+    probes = [i for i, k in enumerate(picks) if k == 1]
+    assert probes == [3, 12, 29, 62, 95, 128, 161, 194]  # intervals 8, 16, 32, 32, ... (+1: the probe call)
+    speed[2] = 30.0  # the second thread now costs more than it saves
+    for _ in range(5):
+        call()
+    assert picks[-5:] == [2, 2, 2, 1, 1]  # its fastest of 3 past one thread's: the probe, kept
+    for _ in range(20):
+        call()
+    assert picks[-20:].count(2) == 1  # its first probe, 8 calls on (the next is 16 after that)
+    speed[2] = 5.0
+    for _ in range(40):
+        call()
+    assert picks[-5:] == [2] * 5  # back on two at its next probe
+    s = ch.summary()[key]
+    assert s["threads"] == 2 and s["calls"][1] + s["calls"][2] == len(picks)
+    assert s["us_per_step"][2] == pytest.approx(5e6) and s["us_per_step"][1] == pytest.approx(20e6)
+    speed[2] = 12.0  # one slow call on the count in use: no early probe (the fastest of its last 3 holds)
+    call()
+    st = ch._state[key]
+    assert picks[-1] == 2 and st["probe_at"] > st["calls"]
+
+
+def test_native_smoother_picks_threads_by_default(monkeypatch):
+    """By default (no count set, two CPUs or more) the native smoother's calls go through
+    the chooser, which times them and runs some on each count; the results are the same
+    to the bit whichever it picks. A count that is set bypasses it."""
+    kn = pytest.importorskip("heli_torch.inference._kalman_native")
+    if kn._lib() is None:
+        pytest.skip("native kalman library not available")
+    from heli_torch import native
+
+    args = kn.probe_problem(40, 9, 4, seed=2)
+    monkeypatch.setattr(kn, "chooser", kn.ThreadChooser(warmup=1, every=2, max_every=2))
+    monkeypatch.delenv("HELI_TORCH_NATIVE_THREADS", raising=False)
+    monkeypatch.setattr(native, "threads", lambda: 2)
+    try:
+        native.set_threads(None)
+        assert not native.threads_fixed()
+        outs = [kn.native_information_smoother(*args) for _ in range(8)]
+        (s,) = kn.chooser.summary().values()
+        assert s["calls"][1] >= 2 and s["calls"][2] >= 2  # probes and picks on both counts
+        for r in outs[1:]:
+            for x, z in zip(r, outs[0]):
+                assert torch.equal(x, z)
+        native.set_threads(2)
+        assert native.threads_fixed() and kn.smoother_threads(("any",)) == 2
+        kn.native_information_smoother(*args)
+        (s,) = kn.chooser.summary().values()
+        assert sum(s["calls"].values()) == 8  # that call was not recorded
+    finally:
+        native.set_threads(1)  # as tests/conftest.py sets it

@@ -60,7 +60,13 @@ def test_train_writes_its_outputs(dataset, tmp_path):
         tau = torch.tensor(d["tau"])
         steps = tau[1:] - tau[:-1]
         assert tau[0] == 0 and tau[-1] == T - 1 and (steps >= 1).all() and (steps <= 3).all()
-    assert len(json.loads((out / "summary.json").read_text())["objective"]) == 3
+    sm = json.loads((out / "summary.json").read_text())
+    assert len(sm["objective"]) == 3
+    from heli_torch import native
+
+    nat = sm["native"]  # how the native layer ran: tests/conftest.py sets one thread
+    assert nat["target"] == native.target() and nat["threads"] == 1 and nat["threads_fixed"] is True
+    assert isinstance(nat["smoother_threads"], list)
 
 
 def test_train_refuses_to_overwrite_and_resumes(dataset, tmp_path):

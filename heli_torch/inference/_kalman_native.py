@@ -57,7 +57,10 @@ leaves spinning after a parallel op) costs its share of the work, not a stall. E
 value is computed by the same operations in the same order as on one thread, so the
 results are equal to the bit (``tests/test_kalman.py``). E-step pattern, AMD EPYC
 Zen 5, quiet, wall-clock: x86-64-v2 35 -> 26 us per step, x86-64-v3 22 -> 18, native
-17 -> 15 (README "Kalman smoother").
+17 -> 15 (README "Kalman smoother"). But not at every moment: on the same 2-vCPU VM, in
+other minutes, two threads took 1.6-2x one thread's time (both threads slower, neither
+waiting), so by default each call's count is picked from the calls' own times
+(:class:`ThreadChooser`); a count that is set is used as given.
 
 The backward pass's last form, exact as ``P_{t+1|t} G_t^T = F_t P_t``, takes one ``n^3``
 product less than the first, which the torch code uses. No workspace in time beyond the outputs:
@@ -71,6 +74,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import time
 
 import torch
 from torch import Tensor
@@ -89,8 +93,6 @@ def _lib():
 def _probe() -> tuple[float, float]:
     """Seconds of the smoother natively and in torch at the E-step's state size (n = 37,
     T = 48, a shared Q, J of rank 17), the best of 3."""
-    import time
-
     from .kalman import _information_smoother_torch
 
     args = probe_problem(48, 37, 17)
@@ -142,11 +144,107 @@ class SmootherWorkspace:
         return b
 
 
-def smoother_threads() -> int:
-    """Threads the native smoother runs on: 2 where the native kernels may use two or
-    more (:func:`heli_torch.native.threads`: by default the CPUs this process may run
-    on), else 1 (the same results to the bit)."""
-    return 2 if native.threads() >= 2 else 1
+class ThreadChooser:
+    """One or two threads for each call of the native smoother, from the calls' own
+    wall-clock times per step, per problem (build target, dtype, n, T to a power of 2).
+
+    Why: whether the second thread pays depends on where the machine runs the two
+    threads, and that changes while a process runs. On the 2-vCPU development VM (AMD
+    EPYC Zen 5, native build, the C harness alternating one and two threads call by
+    call) two threads took 15-17 us per step against 19-20 on one in some minutes, and
+    32-33 against 20 in others: then both threads ran slower (the forward pass 15 us
+    per step against 11, the backward 12.6 against 5) while neither waited for the
+    other more than 5 % of the call, i.e. the shared cache lines cost more, not the
+    hand-offs. The threads give the same results to the bit, so the choice only moves
+    the time.
+
+    The policy: the first ``warmup`` calls of a problem run on two threads, unrecorded
+    (they fault in fresh output buffers, EM's two reused ones included); then the other
+    count is probed (one call), and the faster kept. The other is probed again after
+    ``every`` calls, then after twice as many each time (up to ``max_every``), and from
+    ``every`` again once a probe wins. A call's time only ever gains from interference
+    (another process, a busy second core), so the count in use is judged by the fastest
+    of its last ``window`` calls, and the other by its latest probe; when the former
+    rises above the latter, the other is probed at the next call. A count set with
+    ``heli_torch.native.set_threads`` or ``HELI_TORCH_NATIVE_THREADS`` bypasses the
+    chooser (:func:`smoother_threads`). Not thread-safe: one chooser per process, and
+    EM calls the smoother from one thread."""
+
+    def __init__(self, warmup: int = 2, every: int = 8, max_every: int = 32, window: int = 3):
+        self.warmup, self.every, self.max_every, self.window = warmup, every, max_every, window
+        self._state: dict = {}
+
+    def _get(self, key):
+        s = self._state.get(key)
+        if s is None:
+            s = self._state[key] = {"calls": 0, "choice": 2, "recent": {1: [], 2: []}, "every": self.every,
+                                    "probe_at": self.warmup + 1, "runs": {1: 0, 2: 0}}  # fmt: skip
+        return s
+
+    @staticmethod
+    def _est(s, k):
+        r = s["recent"][k]
+        return min(r) if r else None
+
+    def pick(self, key) -> int:
+        """The thread count (1 or 2) for the next call of problem ``key``."""
+        s = self._get(key)
+        return 3 - s["choice"] if s["calls"] == s["probe_at"] else s["choice"]
+
+    def record(self, key, threads: int, seconds_per_step: float) -> None:
+        """The wall-clock time per step of the call that :meth:`pick` gave ``threads``."""
+        s = self._get(key)
+        calls = s["calls"]
+        s["calls"] += 1
+        s["runs"][threads] += 1
+        if calls < self.warmup:
+            return
+        choice = s["choice"]
+        if threads != choice:  # a probe: the faster kept
+            mine = self._est(s, choice)
+            s["recent"][threads] = [seconds_per_step]
+            if mine is None or seconds_per_step < mine:  # won: now the count in use
+                s["choice"], s["every"] = threads, self.every
+                s["recent"][choice] = [] if mine is None else [mine]  # its mark, as a probe's
+            s["probe_at"] = s["calls"] + s["every"]  # the other's next probe: 8, 16, 32, 32 calls on
+            s["every"] = min(2 * s["every"], self.max_every)
+            return
+        r = s["recent"][choice]
+        r.append(seconds_per_step)
+        del r[: -self.window]
+        other = self._est(s, 3 - choice)
+        if other is not None and min(r) > other:
+            s["probe_at"] = s["calls"]  # the count in use got slower than the other's latest probe
+
+    def report(self) -> list[dict]:
+        """:meth:`summary` as JSON-ready rows (train.py's summary.json ``native``)."""
+        return [{"target": k[0], "dtype": k[1], "n": k[2], "T_below": 2 ** k[3], **v} for k, v in self.summary().items()]
+
+    def summary(self) -> dict:
+        """Per problem key: the count in use, its calls on 1 and 2 threads, and the
+        estimates (us per step: the count in use's fastest recent call, the other's
+        latest probe)."""
+        return {
+            key: {"threads": s["choice"], "calls": dict(s["runs"]),
+                  "us_per_step": {k: None if self._est(s, k) is None else round(self._est(s, k) * 1e6, 2) for k in (1, 2)}}
+            for key, s in self._state.items()
+        }  # fmt: skip
+
+
+chooser = ThreadChooser()
+
+
+def smoother_threads(key=None) -> int:
+    """Threads the native smoother runs on: 1 where the native kernels may use only one
+    (:func:`heli_torch.native.threads`); 2 where a count >= 2 is set
+    (:func:`heli_torch.native.threads_fixed`); by default, where this process may run on
+    two CPUs or more, the :data:`chooser`'s pick for problem ``key`` (2 without a key).
+    The results are the same to the bit on one thread and on two."""
+    if native.threads() < 2:
+        return 1
+    if key is None or native.threads_fixed():
+        return 2
+    return chooser.pick(key)
 
 
 _late_worker = False  # tests: the second thread starts 2 ms late, so the filter claims its share
@@ -179,10 +277,15 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace: Smoo
     ll2, status = ctypes.c_double(), ctypes.c_int()
     fn = lib.info_smoother_f64 if dtype == torch.float64 else lib.info_smoother_f32
     p = ctypes.c_void_p
-    threads = smoother_threads()
+    key = (native.target(), str(dtype).removeprefix("torch."), n, T.bit_length())
+    threads = smoother_threads(key)
+    adaptive = T > 2 and native.threads() >= 2 and not native.threads_fixed()
+    t0 = time.perf_counter()
     fn(T, n, int(Q.shape[0] == 1), -2 if _late_worker and threads == 2 else threads,
        *(p(t.data_ptr()) for t in (F, c, Q, J, h, m0, P0, mean, cov, cross, fmean, fcov)),
        ctypes.byref(ll2), ctypes.byref(status))  # fmt: skip
+    if adaptive:
+        chooser.record(key, threads, (time.perf_counter() - t0) / T)
     fails = status.value
     if fails < 0:
         raise MemoryError("information_smoother: native workspace could not be allocated")

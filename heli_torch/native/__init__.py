@@ -39,8 +39,10 @@ and time every target in one run (:func:`override`).
 
 **Threads.** :func:`threads`: how many threads a kernel may use (the smoother uses up to
 2): :func:`set_threads`, else ``HELI_TORCH_NATIVE_THREADS``, else the CPUs this process
-may run on. Independent of torch's intra-op threads (``torch.set_num_threads``), which
-train.py keeps at 1 because torch's small ops only lose by more.
+may run on. A count that is set (:func:`threads_fixed`) is used as given; by default
+the smoother picks one or two per call from its own timings (``_kalman_native.
+ThreadChooser``). Independent of torch's intra-op threads (``torch.set_num_threads``),
+which train.py keeps at 1 because torch's small ops only lose by more.
 
 **Cache.** ``$HELI_TORCH_CACHE/native``, else ``$XDG_CACHE_HOME/heli_torch/native``,
 else ``~/.cache/heli_torch/native``: created 0700 and used only while the directory is
@@ -97,8 +99,11 @@ __all__ = [
     "mode",
     "override",
     "register_probe",
+    "set_threads",
     "status",
     "target",
+    "threads",
+    "threads_fixed",
 ]
 
 FORMAT = 1  # of the manifest and the cache key: bump to invalidate every cached library
@@ -268,6 +273,13 @@ def set_threads(n: int | None) -> None:
     if n is not None and (isinstance(n, bool) or int(n) != n or n < 1):
         raise ValueError(f"native threads: expected an integer >= 1 or None, got {n!r}")
     _threads = None if n is None else int(n)
+
+
+def threads_fixed() -> bool:
+    """Whether the thread count is set (:func:`set_threads` or ``HELI_TORCH_NATIVE_THREADS``)
+    rather than the default, which leaves a kernel free to use fewer where it measures
+    that they are faster."""
+    return _threads is not None or bool(os.environ.get("HELI_TORCH_NATIVE_THREADS", "").strip())
 
 
 def threads() -> int:

@@ -65,7 +65,7 @@ class TrainConfig:
     dtype: str = "float64"  # float64 | float32
     device: str = "cpu"
     threads: Optional[int] = 1
-    native_threads: Optional[int] = None  # the native kernels' threads; null = the CPUs this process may use
+    native_threads: Optional[int] = None  # the native kernels' threads; null = up to the CPUs this process may use (picked per call)
     tensorboard: bool = True
     progress: bool = True
 

@@ -338,6 +338,17 @@ def _local_model_config(d: dict | None):
 # --------------------------------------------------------------------------- model.learn=true (issue 13)
 
 
+def _native_report() -> dict:
+    """The native layer as this run used it: mode, build target, the kernels' thread
+    count (``fixed``: set, else up to it) and the smoother's picks of one or two threads
+    per problem (calls on each, latest us per step)."""
+    from .. import native
+    from ..inference import _kalman_native
+
+    return {"mode": native.mode(), "target": native.target(), "threads": native.threads(),
+            "threads_fixed": native.threads_fixed(), "smoother_threads": _kalman_native.chooser.report()}  # fmt: skip
+
+
 def learnable_model(model, lcfg: TrajectoryLearningConfig, demos, residual: int = 0):
     """``model.learn=true``: a trainable crude model started from least squares on the
     demos (heli_torch.dynamics.identify, the fit ``python -m heli_torch.identify`` makes),
@@ -592,6 +603,7 @@ def run_train(cfg: dict) -> dict:
         "priors": priors,
         "device": str(device),
         "dtype": str(dtype),
+        "native": _native_report(),
     }
     write_json(out / "summary.json", summary)
     if model_report["chosen"] == "identified":  # (and whenever the controller's is: control_model)
