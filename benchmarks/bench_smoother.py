@@ -17,11 +17,13 @@ Runs, in one process and interleaved per repeat (so that machine load hits all a
   on the same linearised model;
 - pykalman: its (numpy) Kalman smoother on the same linearised model.
 
-Prints CPU microseconds per time step (the fastest of ``--repeats``; wall-clock beside
-it) and the ratio to dynamax's extended smoother, and checks that the linear smoothers
-agree. ``--threads 2`` gives every method two threads (ours: the native smoother's
-second thread; torch's and XLA's intra-op pools), and the ratio is then of the
-wall-clock, as CPU time adds up the threads.
+Prints CPU microseconds per time step (the fastest of at least ``--repeats`` calls and
+``--min-time`` seconds per method; wall-clock beside it) and the ratio to dynamax's
+extended smoother, and checks that the linear smoothers agree. ``--threads 2`` gives
+every method two threads (ours: up to two, each call's pick of one or two as the
+library does by default, or exactly two with ``--fixed-threads``; torch's and XLA's
+intra-op pools), and the ratio is then of the wall-clock, as CPU time adds up the
+threads.
 
 The model (``--model``) is by default the E-step's: its transition has the zero pattern
 of trajectory learning's augmented state (12 dense vehicle-state rows over 22 columns;
@@ -29,7 +31,7 @@ the bias and drift random walks diagonal), which the native smoother skips and t
 peers, dense, do not; ``--model dense`` times a dense transition.
 
 Usage: python benchmarks/bench_smoother.py [--T 1000 6000] [--threads 1] [--repeats 3]
-       [--model estep|dense] [--targets x86-64-v2 x86-64-v3 native]
+       [--min-time 0.5] [--fixed-threads] [--model estep|dense] [--targets x86-64-v2 x86-64-v3 native]
 """
 
 from __future__ import annotations

@@ -411,13 +411,15 @@ def test_native_threads_setting(monkeypatch):
 
 def test_thread_chooser_follows_the_faster_count():
     """ThreadChooser against a scripted machine (seconds per step per count, changing over
-    the calls): after the warm-up it probes the other count, keeps the faster, probes the
-    loser at growing intervals (8, 16, 32, 32: the calls on the slower count stay a few
-    per cent), and when the count in use slows past the other it probes at the next
-    call and moves."""
+    the calls): after the warm-up and two calls in use it probes the other count for two
+    calls, keeps the faster, probes the loser at growing intervals (8, 16, 32, 32: the
+    calls on the slower count stay a few per cent), moves within a few calls when the
+    count in use slows past the other, and a single slow call does not set off a probe."""
     from heli_torch.inference._kalman_native import ThreadChooser
 
-    ch = ThreadChooser(warmup=2, every=8, max_every=32, window=3)
+    with pytest.raises(ValueError, match="probe"):
+        ThreadChooser(probe=4, window=3)
+    ch = ThreadChooser(warmup=2, probe=2, every=8, max_every=32, window=3)
     key = "problem"
     speed = {1: 20.0, 2: 10.0}  # two threads twice as fast
     picks = []
@@ -427,29 +429,32 @@ def test_thread_chooser_follows_the_faster_count():
         picks.append(k)
         ch.record(key, k, speed[k])
 
-    for _ in range(200):
+    for _ in range(210):  # (the next scheduled probe is at call 236)
         call()
-    assert picks[:3] == [2, 2, 2] and picks[3] == 1  # warm-up, one measure, the probe
-    probes = [i for i, k in enumerate(picks) if k == 1]
-    assert probes == [3, 12, 29, 62, 95, 128, 161, 194]  # intervals 8, 16, 32, 32, ... (+1: the probe call)
+    assert picks[:6] == [2, 2, 2, 2, 1, 1]  # warm-up, two calls in use, the two-call probe
+    starts = [i for i in range(len(picks)) if picks[i] == 1 and picks[i - 1] == 2]
+    assert [b - a for a, b in zip(starts, starts[1:])] == [10, 18] + [34] * 5  # probe + 8, 16, 32, 32, ...
+    assert picks.count(1) == 2 * len(starts)
     speed[2] = 30.0  # the second thread now costs more than it saves
     for _ in range(5):
         call()
-    assert picks[-5:] == [2, 2, 2, 1, 1]  # its fastest of 3 past one thread's: the probe, kept
-    for _ in range(20):
+    assert picks[-5:] == [2, 2, 2, 1, 1]  # its last 3 calls slower than one thread's probe: probed at once
+    assert ch._state[key]["choice"] == 1
+    n0 = len(picks)
+    for _ in range(40):
         call()
-    assert picks[-20:].count(2) == 1  # its first probe, 8 calls on (the next is 16 after that)
+    assert picks[n0:].count(2) == 4  # its probes only: 2 calls 8 on, 2 calls 16 after that
     speed[2] = 5.0
     for _ in range(40):
         call()
     assert picks[-5:] == [2] * 5  # back on two at its next probe
-    s = ch.summary()[key]
-    assert s["threads"] == 2 and s["calls"][1] + s["calls"][2] == len(picks)
-    assert s["us_per_step"][2] == pytest.approx(5e6) and s["us_per_step"][1] == pytest.approx(20e6)
+    st = ch.summary()[key]
+    assert st["threads"] == 2 and st["calls"][1] + st["calls"][2] == len(picks)
+    assert st["us_per_step"][2] == pytest.approx(5e6) and st["us_per_step"][1] == pytest.approx(20e6)
     speed[2] = 12.0  # one slow call on the count in use: no early probe (the fastest of its last 3 holds)
     call()
-    st = ch._state[key]
-    assert picks[-1] == 2 and st["probe_at"] > st["calls"]
+    state = ch._state[key]
+    assert picks[-1] == 2 and state["probe_at"] > state["calls"] and not state["probing"]
 
 
 def test_native_smoother_picks_threads_by_default(monkeypatch):

@@ -159,26 +159,30 @@ class ThreadChooser:
     the time.
 
     The policy: the first ``warmup`` calls of a problem run on two threads, unrecorded
-    (they fault in fresh output buffers, EM's two reused ones included); then the other
-    count is probed (one call), and the faster kept. The other is probed again after
-    ``every`` calls, then after twice as many each time (up to ``max_every``), and from
-    ``every`` again once a probe wins. A call's time only ever gains from interference
-    (another process, a busy second core), so the count in use is judged by the fastest
-    of its last ``window`` calls, and the other by its latest probe; when the former
-    rises above the latter, the other is probed at the next call. A count set with
+    (they fault in fresh output buffers, EM's two reused ones included). Then the other
+    count is probed for ``probe`` calls in a row, and the faster kept: the fastest of
+    the probe's calls against the fastest of as many calls just before it (a call's
+    time only ever gains from interference, another process or a busy second core, so
+    the fastest is the measure, and the same number of calls on both sides keeps the
+    comparison fair). The other is probed again after ``every`` calls, then after twice
+    as many each time (up to ``max_every``), and from ``every`` again once a probe
+    wins. When the fastest of the last ``window`` calls in use is slower than the
+    other's last probe, the other is probed at once. A count set with
     ``heli_torch.native.set_threads`` or ``HELI_TORCH_NATIVE_THREADS`` bypasses the
     chooser (:func:`smoother_threads`). Not thread-safe: one chooser per process, and
     EM calls the smoother from one thread."""
 
-    def __init__(self, warmup: int = 2, every: int = 8, max_every: int = 32, window: int = 3):
-        self.warmup, self.every, self.max_every, self.window = warmup, every, max_every, window
+    def __init__(self, warmup: int = 2, probe: int = 2, every: int = 8, max_every: int = 32, window: int = 3):
+        if not 1 <= probe <= window:
+            raise ValueError(f"ThreadChooser: expected 1 <= probe <= window, got probe={probe}, window={window}")
+        self.warmup, self.probe, self.every, self.max_every, self.window = warmup, probe, every, max_every, window
         self._state: dict = {}
 
     def _get(self, key):
         s = self._state.get(key)
-        if s is None:
+        if s is None:  # the first probe once `probe` calls in use are recorded
             s = self._state[key] = {"calls": 0, "choice": 2, "recent": {1: [], 2: []}, "every": self.every,
-                                    "probe_at": self.warmup + 1, "runs": {1: 0, 2: 0}}  # fmt: skip
+                                    "probe_at": self.warmup + self.probe, "probing": 0, "runs": {1: 0, 2: 0}}  # fmt: skip
         return s
 
     @staticmethod
@@ -189,7 +193,7 @@ class ThreadChooser:
     def pick(self, key) -> int:
         """The thread count (1 or 2) for the next call of problem ``key``."""
         s = self._get(key)
-        return 3 - s["choice"] if s["calls"] == s["probe_at"] else s["choice"]
+        return 3 - s["choice"] if s["probing"] or s["calls"] == s["probe_at"] else s["choice"]
 
     def record(self, key, threads: int, seconds_per_step: float) -> None:
         """The wall-clock time per step of the call that :meth:`pick` gave ``threads``."""
@@ -199,22 +203,28 @@ class ThreadChooser:
         s["runs"][threads] += 1
         if calls < self.warmup:
             return
-        choice = s["choice"]
-        if threads != choice:  # a probe: the faster kept
-            mine = self._est(s, choice)
-            s["recent"][threads] = [seconds_per_step]
-            if mine is None or seconds_per_step < mine:  # won: now the count in use
+        choice, recent = s["choice"], s["recent"]
+        if threads != choice:  # a probe's call
+            if not s["probing"]:
+                recent[threads] = []
+                s["probing"] = self.probe
+            recent[threads].append(seconds_per_step)
+            s["probing"] -= 1
+            if s["probing"]:
+                return
+            mine = recent[choice][-self.probe :]
+            if not mine or min(recent[threads]) < min(mine):  # won: now the count in use
                 s["choice"], s["every"] = threads, self.every
-                s["recent"][choice] = [] if mine is None else [mine]  # its mark, as a probe's
+                recent[choice] = mine
             s["probe_at"] = s["calls"] + s["every"]  # the other's next probe: 8, 16, 32, 32 calls on
             s["every"] = min(2 * s["every"], self.max_every)
             return
-        r = s["recent"][choice]
+        r = recent[choice]
         r.append(seconds_per_step)
         del r[: -self.window]
         other = self._est(s, 3 - choice)
         if other is not None and min(r) > other:
-            s["probe_at"] = s["calls"]  # the count in use got slower than the other's latest probe
+            s["probe_at"] = s["calls"]  # the count in use got slower than the other's last probe
 
     def report(self) -> list[dict]:
         """:meth:`summary` as JSON-ready rows (train.py's summary.json ``native``)."""
