@@ -295,7 +295,7 @@ def main() -> None:
         print(f"# T={T}: calls per method " + ", ".join(f"{name} {c}" for name, c in calls.items()))
         for key, s in kn.chooser.summary().items():  # the default thread count: each call's pick
             if key[-1] == T.bit_length():
-                print(f"# T={T}: native threads picked, {key[0]}: {s['calls'][1]} calls on 1, {s['calls'][2]} on 2; "
+                print(f"# T={T}: native threads picked, {key[0]}: {s['calls'][1]} timed calls on 1, {s['calls'][2]} on 2; "
                       f"us per step (latest estimates) {s['us_per_step']}, now {s['threads']}")
         # agreement of the linear smoothers on the same linearised model
         ours = results["ours linear parallel"]

@@ -479,10 +479,15 @@ def test_native_smoother_picks_threads_by_default(monkeypatch):
         for r in outs[1:]:
             for x, z in zip(r, outs[0]):
                 assert torch.equal(x, z)
+        ws = kn.SmootherWorkspace()  # its two buffers' first calls time the page faults: not recorded
+        for expect in (False, False, True):
+            kn.native_information_smoother(*args, workspace=ws)
+            (s2,) = kn.chooser.summary().values()
+            assert (sum(s2["calls"].values()) == sum(s["calls"].values()) + 1) == expect
         native.set_threads(2)
         assert native.threads_fixed() and kn.smoother_threads(("any",)) == 2
         kn.native_information_smoother(*args)
         (s,) = kn.chooser.summary().values()
-        assert sum(s["calls"].values()) == 8  # that call was not recorded
+        assert sum(s["calls"].values()) == 9  # that call was not recorded
     finally:
         native.set_threads(1)  # as tests/conftest.py sets it

@@ -131,6 +131,7 @@ class SmootherWorkspace:
     def __init__(self):
         self._bufs: list = [None, None]
         self._next = 0
+        self.fresh = False  # whether the last take() gave new buffers (their first touch is slow)
 
     def take(self, h: Tensor, T: int, n: int):
         """``(mean, fmean, cov, fcov, cross)`` for ``T`` steps of ``n`` states, dtype and
@@ -138,7 +139,8 @@ class SmootherWorkspace:
         i = self._next
         self._next ^= 1
         b = self._bufs[i]
-        if b is None or b[0].shape != (T, n) or b[0].dtype != h.dtype or b[0].device != h.device:
+        self.fresh = b is None or b[0].shape != (T, n) or b[0].dtype != h.dtype or b[0].device != h.device
+        if self.fresh:
             b = (h.new_empty(T, n), h.new_empty(T, n), *_outputs(h, T, n))
             self._bufs[i] = b
         return b
@@ -158,8 +160,9 @@ class ThreadChooser:
     hand-offs. The threads give the same results to the bit, so the choice only moves
     the time.
 
-    The policy: the first ``warmup`` calls of a problem run on two threads, unrecorded
-    (they fault in fresh output buffers, EM's two reused ones included). Then the other
+    The policy: the first ``warmup`` calls of a problem run on two threads, unrecorded,
+    and so does every call that writes into fresh buffers of a workspace (EM's two
+    reused ones: their first touch times the page faults, not the threads). Then the other
     count is probed for ``probe`` calls in a row, and the faster kept: the fastest of
     the probe's calls against the fastest of as many calls just before it (a call's
     time only ever gains from interference, another process or a busy second core, so
@@ -172,7 +175,7 @@ class ThreadChooser:
     chooser (:func:`smoother_threads`). Not thread-safe: one chooser per process, and
     EM calls the smoother from one thread."""
 
-    def __init__(self, warmup: int = 2, probe: int = 2, every: int = 8, max_every: int = 32, window: int = 3):
+    def __init__(self, warmup: int = 1, probe: int = 2, every: int = 8, max_every: int = 32, window: int = 3):
         if not 1 <= probe <= window:
             raise ValueError(f"ThreadChooser: expected 1 <= probe <= window, got probe={probe}, window={window}")
         self.warmup, self.probe, self.every, self.max_every, self.window = warmup, probe, every, max_every, window
@@ -231,7 +234,7 @@ class ThreadChooser:
         return [{"target": k[0], "dtype": k[1], "n": k[2], "T_below": 2 ** k[3], **v} for k, v in self.summary().items()]
 
     def summary(self) -> dict:
-        """Per problem key: the count in use, its calls on 1 and 2 threads, and the
+        """Per problem key: the count in use, its timed calls on 1 and 2 threads, and the
         estimates (us per step: the count in use's fastest recent call, the other's
         latest probe)."""
         return {
@@ -294,7 +297,7 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace: Smoo
     fn(T, n, int(Q.shape[0] == 1), -2 if _late_worker and threads == 2 else threads,
        *(p(t.data_ptr()) for t in (F, c, Q, J, h, m0, P0, mean, cov, cross, fmean, fcov)),
        ctypes.byref(ll2), ctypes.byref(status))  # fmt: skip
-    if adaptive:
+    if adaptive and not (workspace is not None and workspace.fresh):  # (a first touch times the page faults)
         chooser.record(key, threads, (time.perf_counter() - t0) / T)
     fails = status.value
     if fails < 0:
