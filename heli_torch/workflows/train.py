@@ -335,18 +335,18 @@ def _local_model_config(d: dict | None):
     return LocalModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-# --------------------------------------------------------------------------- model.learn=true (issue 13)
-
-
 def _native_report() -> dict:
     """The native layer as this run used it: mode, build target, the kernels' thread
-    count (``fixed``: set, else up to it) and the smoother's picks of one or two threads
-    per problem (calls on each, latest us per step)."""
+    count (``threads_fixed``: set, else up to it) and the smoother's picks of one or two
+    threads per problem (timed calls on each, the estimates in us per step)."""
     from .. import native
     from ..inference import _kalman_native
 
     return {"mode": native.mode(), "target": native.target(), "threads": native.threads(),
             "threads_fixed": native.threads_fixed(), "smoother_threads": _kalman_native.chooser.report()}  # fmt: skip
+
+
+# --------------------------------------------------------------------------- model.learn=true (issue 13)
 
 
 def learnable_model(model, lcfg: TrajectoryLearningConfig, demos, residual: int = 0):
