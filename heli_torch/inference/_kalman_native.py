@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import threading
 import time
 
 import torch
@@ -172,14 +173,15 @@ class ThreadChooser:
     wins. When the fastest of the last ``window`` calls in use is slower than the
     other's last probe, the other is probed at once. A count set with
     ``heli_torch.native.set_threads`` or ``HELI_TORCH_NATIVE_THREADS`` bypasses the
-    chooser (:func:`smoother_threads`). Not thread-safe: one chooser per process, and
-    EM calls the smoother from one thread."""
+    chooser (:func:`smoother_threads`). One chooser per process (:data:`chooser`), its
+    state behind a lock, as smoothers may run in several Python threads."""
 
     def __init__(self, warmup: int = 1, probe: int = 2, every: int = 8, max_every: int = 32, window: int = 3):
         if not 1 <= probe <= window:
             raise ValueError(f"ThreadChooser: expected 1 <= probe <= window, got probe={probe}, window={window}")
         self.warmup, self.probe, self.every, self.max_every, self.window = warmup, probe, every, max_every, window
         self._state: dict = {}
+        self._lock = threading.Lock()
 
     def _get(self, key):
         s = self._state.get(key)
@@ -195,11 +197,16 @@ class ThreadChooser:
 
     def pick(self, key) -> int:
         """The thread count (1 or 2) for the next call of problem ``key``."""
-        s = self._get(key)
-        return 3 - s["choice"] if s["probing"] or s["calls"] == s["probe_at"] else s["choice"]
+        with self._lock:
+            s = self._get(key)
+            return 3 - s["choice"] if s["probing"] or s["calls"] == s["probe_at"] else s["choice"]
 
     def record(self, key, threads: int, seconds_per_step: float) -> None:
         """The wall-clock time per step of the call that :meth:`pick` gave ``threads``."""
+        with self._lock:
+            self._record(key, threads, seconds_per_step)
+
+    def _record(self, key, threads: int, seconds_per_step: float) -> None:
         s = self._get(key)
         calls = s["calls"]
         s["calls"] += 1
@@ -237,10 +244,13 @@ class ThreadChooser:
         """Per problem key: the count in use, its timed calls on 1 and 2 threads, and the
         estimates (us per step: the count in use's fastest recent call, the other's
         latest probe)."""
+        with self._lock:
+            state = {key: {**s, "recent": {k: list(v) for k, v in s["recent"].items()}, "runs": dict(s["runs"])}
+                     for key, s in self._state.items()}  # fmt: skip
         return {
             key: {"threads": s["choice"], "calls": dict(s["runs"]),
                   "us_per_step": {k: None if self._est(s, k) is None else round(self._est(s, k) * 1e6, 2) for k in (1, 2)}}
-            for key, s in self._state.items()
+            for key, s in state.items()
         }  # fmt: skip
 
 
