@@ -301,8 +301,8 @@ def native_information_smoother(F, c, Q, J, h, m0, P0, yy, rows, workspace: Smoo
     fn = lib.info_smoother_f64 if dtype == torch.float64 else lib.info_smoother_f32
     p = ctypes.c_void_p
     key = (native.target(), str(dtype).removeprefix("torch."), n, T.bit_length())
-    threads = smoother_threads(key)
-    adaptive = T > 2 and native.threads() >= 2 and not native.threads_fixed()
+    adaptive = T > 2 and native.threads() >= 2 and not native.threads_fixed()  # (T <= 2: one thread in C)
+    threads = chooser.pick(key) if adaptive else smoother_threads()
     t0 = time.perf_counter()
     fn(T, n, int(Q.shape[0] == 1), -2 if _late_worker and threads == 2 else threads,
        *(p(t.data_ptr()) for t in (F, c, Q, J, h, m0, P0, mean, cov, cross, fmean, fcov)),

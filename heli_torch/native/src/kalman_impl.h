@@ -651,8 +651,7 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
     atomic_store(&pipe.fwd_done, 1);
     SUF(back_run)(&bk, 0);
     if (threaded) {
-        ht_wait_ge(&pipe.bdone, bk.total);  /* the worker's last chunk */
-        pthread_join(worker, 0);
+        pthread_join(worker, 0);  /* the worker returns once its last chunk is finished */
         pthread_cond_destroy(&pipe.cv);
         pthread_mutex_destroy(&pipe.mu);
     }
