@@ -423,19 +423,16 @@ typedef struct {
     ht_pipe *pipe;
     int T, n, ld, late;  /* late: the worker starts 2 ms late (tests: the filter's claims) */
     REAL *ring, *G;
-    REAL *cov, *cross, *fcov;
+    REAL *cov, *cross;
     SUF(back_ctx) *back;  /* then the backward pass */
 } SUF(gain_ctx);
 
-/* step t >= 1 of the gain: G_{t-1}^T = P_{t|t-1}^{-1} W into cross[t - 1], W into
-   cov[t - 1] (F_{t-1} P_{t-1}, for the backward pass), and P_{t-1} (the slot of step
-   t - 1) into fcov[t - 1]: the filter's output stores are the gain's, off the
-   filter's chain when a second thread runs the gains; G: the caller's workspace */
+/* step t >= 1 of the gain: G_{t-1}^T = P_{t|t-1}^{-1} W into cross[t - 1], and W into
+   cov[t - 1] (F_{t-1} P_{t-1}, for the backward pass); G: the caller's workspace */
 static void SUF(gain_step)(SUF(gain_ctx) *g, int t, REAL *G) {
     const int n = g->n, ld = g->ld;
     const int64_t nn = (int64_t)n * n, mm = (int64_t)n * ld;
-    const REAL *M = g->ring + (t % HT_SLOTS) * 3 * mm, *W = M + mm;
-    const REAL *Pprev = g->ring + ((t - 1) % HT_SLOTS) * 3 * mm + 2 * mm;
+    const REAL *M = g->ring + (t % HT_SLOTS) * 2 * mm, *W = M + mm;
 #if INFO_EXPLICIT
     SUF(mm)(n, ld, M, ld, W, G);                      /* M = P_{t|t-1}^{-1} */
 #else
@@ -445,7 +442,6 @@ static void SUF(gain_step)(SUF(gain_ctx) *g, int t, REAL *G) {
 #endif
     SUF(store)(n, ld, G, g->cross + (t - 1) * nn);
     SUF(store)(n, ld, W, g->cov + (t - 1) * nn);
-    SUF(store)(n, ld, Pprev, g->fcov + (t - 1) * nn);
 }
 
 /* claim and run one posted gain up to step `last`: 1 if one was run */
@@ -502,14 +498,14 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
     ht_clear_upper();
     const int ld = (n + VL - 1) / VL * VL;
     const int64_t nn = (int64_t)n * n, mm = (int64_t)n * ld;
-    const int nbuf = 10 + 3 * HT_SLOTS;
+    const int nbuf = 10 + 2 * HT_SLOTS;
     REAL *work = (REAL *)calloc(nbuf * mm + 4 * ld + 2 * VL, sizeof(REAL));
     int *rng = (int *)malloc(sizeof(int) * (2 * (size_t)n + 2 * ((size_t)n / 4 + 1)));
     if (!work || !rng) { free(work); free(rng); *status = -1; return; }
     int *lo = rng, *hi = lo + n, *lo4 = hi + n, *hi4 = lo4 + n / 4 + 1;
     REAL *Wt = work, *B = Wt + mm, *C = B + mm, *Us = C + mm, *X = Us + mm;
-    REAL *Pb = X + mm, *Pp = Pb + mm, *G = Pp + mm, *Gf = G + mm, *Qp = Gf + mm, *ring = Qp + mm;
-    REAL *mp = ring + 3 * HT_SLOTS * mm, *Jm = mp + ld, *v = Jm + ld, *u = v + ld;
+    REAL *Pf = X + mm, *Pp = Pf + mm, *G = Pp + mm, *Gf = G + mm, *Qp = Gf + mm, *ring = Qp + mm;
+    REAL *mp = ring + 2 * HT_SLOTS * mm, *Jm = mp + ld, *v = Jm + ld, *u = v + ld;
     ht_pipe pipe;
     atomic_init(&pipe.posted, 0);
     atomic_init(&pipe.gnext, 1);
@@ -522,11 +518,11 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
     atomic_init(&pipe.bdone, 0);
     /* the worker's G (gains, then its copy of G_t^T backward) and the filter's (Gf) */
     SUF(back_ctx) bk = {.T = T, .n = n, .ld = ld, .mean = mean, .cov = cov, .cross = cross, .fmean = fmean,
-                        .fcov = fcov, .buf = {Pb, C}, .D = Wt, .Y = B, .X = X, .G = {Gf, G}, .v = v, .mp = mp,
+                        .fcov = fcov, .buf = {Pf, C}, .D = Wt, .Y = B, .X = X, .G = {Gf, G}, .v = v, .mp = mp,
                         .pipe = &pipe};
     SUF(back_setup)(&bk);
     SUF(gain_ctx) gc = {.pipe = &pipe, .T = T, .n = n, .ld = ld, .ring = ring, .G = G, .cov = cov, .cross = cross,
-                        .fcov = fcov, .back = &bk};
+                        .back = &bk};
     pthread_t worker;
     int threaded = 0;
     gc.late = threads == -2;
@@ -543,16 +539,10 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
     for (int t = 0; t < T; t++) {
         REAL *mf = fmean + t * n;
         double logdet = 0;
-        /* this step's slot: M (P_{t|t-1}^{-1} or U_p), W and P_t (Pf); free once the
-           gains that read it are finished, of step t - HT_SLOTS (M, W) and t - HT_SLOTS + 1
-           (P_{t - HT_SLOTS}, which it stores): if the worker has not claimed them, they
-           are run here. Pprev: P_{t-1}, in the slot before */
-        REAL *M = ring + (t % HT_SLOTS) * 3 * mm, *W = M + mm, *Pf = W + mm;
-        const REAL *Pprev = ring + ((t + HT_SLOTS - 1) % HT_SLOTS) * 3 * mm + 2 * mm;
-        if (threaded) {
-            SUF(gain_wait)(&gc, &pipe.gdone[t % HT_SLOTS], t - HT_SLOTS, t - HT_SLOTS, Gf);
-            SUF(gain_wait)(&gc, &pipe.gdone[(t + 1) % HT_SLOTS], t - HT_SLOTS + 1, t - HT_SLOTS + 1, Gf);
-        }
+        /* this step's slot: M (P_{t|t-1}^{-1} or U_p) and W; free once the gain of step
+           t - HT_SLOTS is finished (if the worker has not claimed it, run it here) */
+        REAL *M = ring + (t % HT_SLOTS) * 2 * mm, *W = M + mm;
+        if (threaded) SUF(gain_wait)(&gc, &pipe.gdone[t % HT_SLOTS], t - HT_SLOTS, t - HT_SLOTS, Gf);
         SUF(prefetch_t) pf = {{0}, {0}, {0}, 0, 0, 0};  /* step t + 1's blocks */
         if (t + 1 < T) {
             SUF(pf_add)(&pf, F + t * nn, nn, 0);
@@ -561,8 +551,8 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
             if (!threaded) {  /* the outputs the gain writes (the worker's, when threaded) */
                 SUF(pf_add)(&pf, cov + t * nn, nn, 1);
                 SUF(pf_add)(&pf, cross + t * nn, nn, 1);
-                SUF(pf_add)(&pf, fcov + t * nn, nn, 1);
             }
+            SUF(pf_add)(&pf, fcov + (t + 1) * nn, nn, 1);
         }
         /* as many shares as this step makes pf_run calls: 3 in the prediction (t > 0),
            then 4 in the explicit update or 3 in the S form */
@@ -583,8 +573,8 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
             }
             if (!q_shared) SUF(load)(n, ld, Q + (t - 1) * nn, Qp);
             int i = 0;                                /* W = F P_{t-1}, over F's nonzero columns */
-            for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, lo4[i / 4], hi4[i / 4], Fm + i * n, 1, n, 1, Pprev, 0, W + i * ld);
-            for (; i < n; i++) SUF(rowsum)(ld, 0, ld, lo[i], hi[i], Fm + i * n, 1, 1, Pprev, 0, 1, W + i * ld);
+            for (; i + 4 <= n; i += 4) SUF(rowsum4)(ld, 0, ld, lo4[i / 4], hi4[i / 4], Fm + i * n, 1, n, 1, Pf, 0, W + i * ld);
+            for (; i < n; i++) SUF(rowsum)(ld, 0, ld, lo[i], hi[i], Fm + i * n, 1, 1, Pf, 0, 1, W + i * ld);
             SUF(transpose)(n, ld, W, Wt);              /* W^T = P_{t-1} F^T */
             SUF(pf_run)(&pf);
             /* upper of P_{t|t-1} = Q + F W^T (= Q + F P F^T; F on the left, so its zeros are skipped) */
@@ -650,11 +640,8 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
         SUF(atb_lower)(n, ld, X, X, 0, Pf, 0);         /* P_t = X^T X */
         for (i = 0; i < n; i++) logdet += 2.0 * log((double)Us[i * ld + i]);
 #endif
-        SUF(mirror_lower)(n, ld, Pf);                  /* (stored into fcov[t] by gain t + 1) */
-        if (t == T - 1) {                              /* the last: no gain after it */
-            SUF(store)(n, ld, Pf, fcov + t * nn);
-            memcpy(Pb, Pf, sizeof(REAL) * mm);         /* the backward pass's P_{T-1} */
-        }
+        SUF(mirror_lower)(n, ld, Pf);
+        SUF(store)(n, ld, Pf, fcov + t * nn);
         SUF(vm)(n, ld, v, Pf, u);                      /* u = P_t v, and |X v|^2 = v^T P_t v */
         double quad = 0;
         for (i = 0; i < n; i++) {
@@ -665,7 +652,7 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
     }
     *ll2 = acc;
     if (threaded) SUF(gain_wait)(&gc, &pipe.gcount, T - 1, T - 1, Gf);  /* the gains still running or unclaimed */
-    /* backward: buf[0] = Pb holds P_{T-1} (padded, whole) */
+    /* backward: buf[0] = Pf holds P_{T-1} (padded, whole) */
     for (int i = 0; i < n; i++) mean[(T - 1) * n + i] = fmean[(T - 1) * n + i];
     memcpy(cov + (T - 1) * nn, fcov + (T - 1) * nn, sizeof(REAL) * nn);
     atomic_store(&pipe.fwd_done, 1);
