@@ -318,6 +318,21 @@ static void SUF(vm)(int n, int ld, const REAL *restrict x, const REAL *restrict 
     }
 }
 
+/* y = sum_k x[k] M[k, :] over the n x n rows of M as given (unpadded, n apart) */
+static void SUF(vm_unpadded)(int n, const REAL *restrict x, const REAL *restrict M, REAL *restrict y) {
+    int j = 0;
+    for (; j + VL <= n; j += VL) {
+        VEC acc = {0};
+        for (int k = 0; k < n; k++) acc += x[k] * LDV(M + (int64_t)k * n + j);
+        STV(y + j, acc);
+    }
+    for (; j < n; j++) {
+        REAL acc = 0;
+        for (int k = 0; k < n; k++) acc += x[k] * M[(int64_t)k * n + j];
+        y[j] = acc;
+    }
+}
+
 /* copy n elements (a row; not a memcpy call: ~300 of them per step, each a libc call) */
 static inline void SUF(copy_row)(int n, const REAL *restrict src, REAL *restrict dst) {
     int j = 0;
@@ -606,10 +621,14 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
             /* (only its upper triangle is read: by the Cholesky factorisation) */
             SUF(pf_run)(&pf);
         }
-        SUF(load)(n, ld, J + t * nn, X);
-        const REAL *ht = h + t * n;
+        const REAL *ht = h + t * n, *Jt = J + t * nn;
         int i;
+#if INFO_EXPLICIT
+        SUF(vm_unpadded)(n, mp, Jt, Jm);               /* J m_{t|t-1} (J symmetric), J as given */
+#else
+        SUF(load)(n, ld, Jt, X);                       /* (padded: a factor of U_p J below) */
         SUF(vm)(n, ld, mp, X, Jm);                     /* J m_{t|t-1} (J symmetric) */
+#endif
         for (i = 0; i < n; i++) v[i] = ht[i] - Jm[i];
 #if INFO_EXPLICIT
         /* the information update with explicit inverses (double only; cond(P_{t|t-1}) of
@@ -630,7 +649,7 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
             else SUF(gain_step)(&gc, t, Gf);
         }
         for (i = 0; i < n; i++)                       /* upper of Lambda = P_{t|t-1}^{-1} + J_t */
-            for (int j = i; j < n; j++) Pp[i * ld + j] = M[i * ld + j] + X[i * ld + j];
+            for (int j = i; j < n; j++) Pp[i * ld + j] = M[i * ld + j] + Jt[i * n + j];
         fails += SUF(chol_upper)(n, ld, Pp, Us) != 0;  /* U_l */
         SUF(pf_run)(&pf);
         SUF(identity)(n, ld, X);
