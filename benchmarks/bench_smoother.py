@@ -141,6 +141,9 @@ def timed(fn, sync=lambda r: r):
     return time.process_time() - c0, time.perf_counter() - t0, r
 
 
+SETTLE_CALLS = 12  # the most calls a native row makes for its thread pick to time both counts
+
+
 def main() -> None:
     print(f"# smoother benchmark: n={ARGS.n} states, k={ARGS.k} observations, model {ARGS.model}, float64, "
           f"threads={ARGS.threads}, torch {torch.__version__}, best of >= {ARGS.repeats} calls and >= {ARGS.min_time:g} s "
@@ -279,10 +282,26 @@ def main() -> None:
         results = {}
         calls = dict.fromkeys(cases, 0)
         spent = dict.fromkeys(cases, 0.0)
+        # the native rows' thread pick, where it runs (--threads > 1, not --fixed-threads):
+        # such a row also stays until the pick has timed both counts (a warm-up, calls into
+        # fresh buffers, two in use, then a probe of the other), at most SETTLE_CALLS
+        # calls. Without it a row of 3 calls (T = 6000 in 0.5 s) never leaves the first
+        # count, and reads two threads' time in the minutes when they run 2x slower
+        # (README "Kalman smoother": "one or two threads, picked per call")
+        picking = ARGS.threads > 1 and not ARGS.fixed_threads
+
+        def pick_unsettled(name):
+            if not picking or not name.startswith(("ours information native [", "ours E-step")):
+                return False
+            tgt = native.target() if name == "ours E-step" else name[name.index("[") + 1:-1]
+            runs = [s["calls"] for key, s in kn.chooser.summary().items() if key[0] == tgt and key[-1] == T.bit_length()]
+            return calls[name] < SETTLE_CALLS and not (runs and min(runs[0].get(1, 0), runs[0].get(2, 0)) >= 2)
+
         # passes over the methods, alternated, so that a slow phase of the machine is
         # shared; a method drops out after --repeats calls and --min-time seconds
         while True:
-            due = [name for name in cases if calls[name] < ARGS.repeats or spent[name] < ARGS.min_time]
+            due = [name for name in cases
+                   if calls[name] < ARGS.repeats or spent[name] < ARGS.min_time or pick_unsettled(name)]
             if not due:
                 break
             for name in due:

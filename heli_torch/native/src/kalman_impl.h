@@ -318,18 +318,16 @@ static void SUF(vm)(int n, int ld, const REAL *restrict x, const REAL *restrict 
     }
 }
 
-/* y = sum_k x[k] M[k, :] over the n x n rows of M as given (unpadded, n apart) */
+/* y = sum_k x[k] M[k, :] over the n x n rows of M as given (unpadded, n apart), n >= VL:
+   the last columns as one vector ending at column n (overlapping the one before it), so
+   that every element gets the vector code's operations, as vm on a padded copy (a
+   scalar tail rounds differently where the build contracts the vector sums into FMAs) */
 static void SUF(vm_unpadded)(int n, const REAL *restrict x, const REAL *restrict M, REAL *restrict y) {
-    int j = 0;
-    for (; j + VL <= n; j += VL) {
+    for (int j0 = 0; j0 < n; j0 += VL) {
+        const int j = j0 + VL <= n ? j0 : n - VL;
         VEC acc = {0};
         for (int k = 0; k < n; k++) acc += x[k] * LDV(M + (int64_t)k * n + j);
         STV(y + j, acc);
-    }
-    for (; j < n; j++) {
-        REAL acc = 0;
-        for (int k = 0; k < n; k++) acc += x[k] * M[(int64_t)k * n + j];
-        y[j] = acc;
     }
 }
 
@@ -623,12 +621,11 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
         }
         const REAL *ht = h + t * n, *Jt = J + t * nn;
         int i;
-#if INFO_EXPLICIT
-        SUF(vm_unpadded)(n, mp, Jt, Jm);               /* J m_{t|t-1} (J symmetric), J as given */
-#else
-        SUF(load)(n, ld, Jt, X);                       /* (padded: a factor of U_p J below) */
-        SUF(vm)(n, ld, mp, X, Jm);                     /* J m_{t|t-1} (J symmetric) */
-#endif
+        if (!INFO_EXPLICIT || n < VL) {                /* (padded: U_p J below needs it) */
+            SUF(load)(n, ld, Jt, X);
+            SUF(vm)(n, ld, mp, X, Jm);                 /* J m_{t|t-1} (J symmetric) */
+        } else
+            SUF(vm_unpadded)(n, mp, Jt, Jm);           /* the same, J as given */
         for (i = 0; i < n; i++) v[i] = ht[i] - Jm[i];
 #if INFO_EXPLICIT
         /* the information update with explicit inverses (double only; cond(P_{t|t-1}) of
