@@ -621,8 +621,8 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
         }
         const REAL *ht = h + t * n, *Jt = J + t * nn;
         int i;
-        if (!INFO_EXPLICIT || n < VL) {                /* (padded: U_p J below needs it) */
-            SUF(load)(n, ld, Jt, X);
+        if (!INFO_EXPLICIT || n < VL) {                /* J padded: the S form's U_p J reads */
+            SUF(load)(n, ld, Jt, X);                   /* it so; vm_unpadded needs n >= VL */
             SUF(vm)(n, ld, mp, X, Jm);                 /* J m_{t|t-1} (J symmetric) */
         } else
             SUF(vm_unpadded)(n, mp, Jt, Jm);           /* the same, J as given */
