@@ -85,18 +85,22 @@ static inline void SUF(mm)(int n, int ld, const REAL *restrict A, int lda, const
     SUF(mm_rows)(n, ld, A, lda, B, C, 0, n);
 }
 
-/* B = A^T, in 2 x 2 blocks: two adjacent elements read and written per row, half the
-   strided accesses of element by element (x86-64-v2, n = 37 in L1: 1.1k -> 0.65k cycles) */
+/* the 2 x 2 block of rows i, i + 1 (a0, a1) and columns j, j + 1, transposed into rows
+   j, j + 1 at columns i, i + 1 of B (rows ld apart): two adjacent elements read and
+   written per row, half the strided accesses of element by element */
+static inline void SUF(block2_t)(int ld, const REAL *a0, const REAL *a1, int i, int j, REAL *B) {
+    const REAL x00 = a0[j], x01 = a0[j + 1], x10 = a1[j], x11 = a1[j + 1];
+    B[j * ld + i] = x00; B[j * ld + i + 1] = x10;
+    B[(j + 1) * ld + i] = x01; B[(j + 1) * ld + i + 1] = x11;
+}
+
+/* B = A^T, in 2 x 2 blocks (x86-64-v2, n = 37 in L1: 1.1k -> 0.65k cycles) */
 static void SUF(transpose)(int n, int ld, const REAL *restrict A, REAL *restrict B) {
     int i = 0;
     for (; i + 2 <= n; i += 2) {
         const REAL *a0 = A + i * ld, *a1 = a0 + ld;
         int j = 0;
-        for (; j + 2 <= n; j += 2) {
-            const REAL x00 = a0[j], x01 = a0[j + 1], x10 = a1[j], x11 = a1[j + 1];
-            B[j * ld + i] = x00; B[j * ld + i + 1] = x10;
-            B[(j + 1) * ld + i] = x01; B[(j + 1) * ld + i + 1] = x11;
-        }
+        for (; j + 2 <= n; j += 2) SUF(block2_t)(ld, a0, a1, i, j, B);
         for (; j < n; j++) { B[j * ld + i] = a0[j]; B[j * ld + i + 1] = a1[j]; }
     }
     for (; i < n; i++)
@@ -108,11 +112,7 @@ static void SUF(mirror_lower)(int n, int ld, REAL *A) {
     int i = 0;
     for (; i + 2 <= n; i += 2) {
         const REAL *a0 = A + i * ld, *a1 = a0 + ld;
-        for (int j = 0; j + 2 <= i; j += 2) {
-            const REAL x00 = a0[j], x01 = a0[j + 1], x10 = a1[j], x11 = a1[j + 1];
-            A[j * ld + i] = x00; A[j * ld + i + 1] = x10;
-            A[(j + 1) * ld + i] = x01; A[(j + 1) * ld + i + 1] = x11;
-        }
+        for (int j = 0; j + 2 <= i; j += 2) SUF(block2_t)(ld, a0, a1, i, j, A);
         A[i * ld + i + 1] = a1[i];  /* the block on the diagonal */
     }
     for (; i < n; i++)
@@ -309,24 +309,16 @@ static void SUF(row_ranges)(int n, const REAL *F, int *lo, int *hi, int *lo4, in
     }
 }
 
-/* y = sum_k x[k] M[k, :] over padded rows (M symmetric or transposed: y = M^T x) */
-static void SUF(vm)(int n, int ld, const REAL *restrict x, const REAL *restrict M, REAL *restrict y) {
-    for (int j = 0; j < ld; j += VL) {
+/* y[:w] = sum_k x[k] M[k, :w] over the n rows of M, rs apart (M symmetric or transposed:
+   y = M^T x), w >= VL: padded rows (rs = w = ld), or n x n as given (rs = w = n). Where w
+   is not a multiple of VL the last vector ends at column w, overlapping the one before
+   it, so that every element gets the vector code's operations (a scalar tail would
+   round differently where the build contracts the sums into FMAs) */
+static void SUF(vm)(int n, int rs, int w, const REAL *restrict x, const REAL *restrict M, REAL *restrict y) {
+    for (int j0 = 0; j0 < w; j0 += VL) {
+        const int j = j0 + VL <= w ? j0 : w - VL;
         VEC acc = {0};
-        for (int k = 0; k < n; k++) acc += x[k] * LDV(M + k * ld + j);
-        STV(y + j, acc);
-    }
-}
-
-/* y = sum_k x[k] M[k, :] over the n x n rows of M as given (unpadded, n apart), n >= VL:
-   the last columns as one vector ending at column n (overlapping the one before it), so
-   that every element gets the vector code's operations, as vm on a padded copy (a
-   scalar tail rounds differently where the build contracts the vector sums into FMAs) */
-static void SUF(vm_unpadded)(int n, const REAL *restrict x, const REAL *restrict M, REAL *restrict y) {
-    for (int j0 = 0; j0 < n; j0 += VL) {
-        const int j = j0 + VL <= n ? j0 : n - VL;
-        VEC acc = {0};
-        for (int k = 0; k < n; k++) acc += x[k] * LDV(M + (int64_t)k * n + j);
+        for (int k = 0; k < n; k++) acc += x[k] * LDV(M + (int64_t)k * rs + j);
         STV(y + j, acc);
     }
 }
@@ -622,10 +614,10 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
         const REAL *ht = h + t * n, *Jt = J + t * nn;
         int i;
         if (!INFO_EXPLICIT || n < VL) {                /* J padded: the S form's U_p J reads */
-            SUF(load)(n, ld, Jt, X);                   /* it so; vm_unpadded needs n >= VL */
-            SUF(vm)(n, ld, mp, X, Jm);                 /* J m_{t|t-1} (J symmetric) */
+            SUF(load)(n, ld, Jt, X);                   /* it so; vm over J as given, n >= VL */
+            SUF(vm)(n, ld, ld, mp, X, Jm);             /* J m_{t|t-1} (J symmetric) */
         } else
-            SUF(vm_unpadded)(n, mp, Jt, Jm);           /* the same, J as given */
+            SUF(vm)(n, n, n, mp, Jt, Jm);              /* the same, J as given */
         for (i = 0; i < n; i++) v[i] = ht[i] - Jm[i];
 #if INFO_EXPLICIT
         /* the information update with explicit inverses (double only; cond(P_{t|t-1}) of
@@ -681,7 +673,7 @@ void SUF(info_smoother)(int T, int n, int q_shared, int threads,
 #endif
         SUF(mirror_lower)(n, ld, Pf);
         SUF(store)(n, ld, Pf, fcov + t * nn);
-        SUF(vm)(n, ld, v, Pf, u);                      /* u = P_t v, and |X v|^2 = v^T P_t v */
+        SUF(vm)(n, ld, ld, v, Pf, u);                  /* u = P_t v, and |X v|^2 = v^T P_t v */
         double quad = 0;
         for (i = 0; i < n; i++) {
             mf[i] = mp[i] + u[i];
